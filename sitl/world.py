@@ -1,0 +1,108 @@
+"""The simulated world: vehicles, the target, private odometry frames and the sensors.
+
+One :class:`World` advances every vehicle with eq. ``dynamic`` and measures what each agent may know.
+The ground truth stays here; :meth:`World.sense` returns only sensor data.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from swarmctl.config.mission import Mission
+from swarmctl.config.vehicle import VehicleProfile
+from swarmctl.core import graph
+from swarmctl.core.agent import Measurements
+
+from . import dynamics, sensors
+from .target import Target
+
+FloatArray = NDArray[np.float64]
+
+
+class World:
+    """Ground truth and sensors of one mission at period T.
+
+    Attributes
+    ----------
+    position, velocity : (n, 2) float
+        True horizontal state, world frame, m and m/s.
+    altitude : (n,) float
+        Flight altitude, m.
+    target : Target
+    visible : (n,) bool
+        Whether each camera saw the target at the last :meth:`sense`.
+    """
+
+    def __init__(self, mission: Mission, profile: VehicleProfile, rng: np.random.Generator) -> None:
+        self.mission = mission
+        self.profile = profile
+        n = mission.vehicles.count
+        self.n = n
+        self.k = 0
+        self.period_s = mission.period
+        streams = rng.spawn(4)
+        self._rng_dyn, self._rng_sense, self._rng_target, rng_setup = streams
+        self.position = np.array(mission.vehicles.initial_positions, dtype=float)
+        self.velocity = np.zeros((n, 2))
+        self.altitude = mission.altitudes(profile.altitude)
+        spread = mission.world.origin_spread
+        self.origin = rng_setup.uniform(-spread, spread, (n, 2))
+        self.target = Target(mission.target, mission.period, self._rng_target)
+        self.nbr, _, self.nbr_used = graph.neighbour_table(mission.adjacency())
+        obstacles = mission.world.obstacles
+        self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2)
+        self._radii = np.array([o.radius for o in obstacles], dtype=float)
+        self._odom_prev = self.odometry()
+        self.visible = np.zeros(n, dtype=bool)
+        self.kind = mission.controller.setpoint or profile.setpoint
+        self._collision_reach = mission.controller.collision.d_safe if mission.controller.collision else None
+
+    @property
+    def time_s(self) -> float:
+        return self.k * self.period_s
+
+    def position3(self) -> FloatArray:
+        """(n, 3) positions with altitude, world frame, m."""
+        return np.column_stack([self.position, self.altitude])
+
+    def odometry(self) -> FloatArray:
+        """Each vehicle's position in its own private odometry frame (n, 2), m."""
+        return self.position - self.origin
+
+    def occluded(self) -> NDArray[np.bool_]:
+        """(n,) vehicles inside an occlusion window now."""
+        out = np.zeros(self.n, dtype=bool)
+        t = self.time_s
+        for occ in self.mission.world.occlusions:
+            if occ.start <= t < occ.end:
+                out[np.array(occ.vehicles) - 1] = True
+        return out
+
+    def sense(self) -> Measurements:
+        """What every agent measures at step k (eq. ``measurements``)."""
+        s, rng = self.mission.sensors, self._rng_sense
+        odom = self.odometry()
+        delta = odom - self._odom_prev + rng.normal(0.0, s.odometry_noise, (self.n, 2))
+        self._odom_prev = odom
+        p3 = self.position3()
+        d = sensors.ranges(p3, self.nbr, self.nbr_used, s.range_noise, rng)
+        p0 = self.target.position
+        self.visible = sensors.visible(self.position, self.altitude, p0, s.camera_fov_deg,
+                                       self._centers, self._radii, self.occluded())
+        q = self.position - p0[None, :] + rng.normal(0.0, s.target_noise, (self.n, 2))
+        prox = sensors.proximity(p3, self._collision_reach) if self._collision_reach else None
+        return Measurements(delta=delta, ranges=d, target=np.where(self.visible[:, None], q, np.nan),
+                            target_valid=self.visible.copy(), proximity=prox)
+
+    def step(self, setpoint: FloatArray) -> None:
+        """Apply the setpoints (n, 2) of ``self.kind`` for one period and advance the target."""
+        noise = self._rng_dyn.normal(0.0, np.sqrt(self.mission.world.process_noise), (self.n, 2))
+        self.position, self.velocity = dynamics.step(
+            self.position, self.velocity, setpoint, kind=self.kind, period_s=self.period_s,
+            substeps=self.mission.world.substeps, max_speed=self.profile.max_speed,
+            max_accel=self.profile.max_accel, time_constant_s=self.profile.velocity_time_constant,
+            accel_noise=noise,
+        )
+        self.target.step()
+        self.k += 1

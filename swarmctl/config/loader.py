@@ -1,0 +1,183 @@
+"""Read mission and vehicle files. The only module that parses YAML.
+
+Every problem becomes a :class:`~swarmctl.errors.ConfigError` whose text is one line,
+``<file>: <key.path>: <what is wrong>``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from ..errors import ConfigError
+from .mission import Mission, Problem, consistency
+from .vehicle import VehicleProfile
+
+M = TypeVar("M", bound=BaseModel)
+
+BUILTIN_VEHICLES = Path(__file__).resolve().parents[2] / "vehicles"
+"""The profiles shipped in the repository (``vehicles/``)."""
+
+
+@dataclass(frozen=True, slots=True)
+class LoadedMission:
+    """A validated mission, its vehicle profile, and the warnings found while checking it."""
+
+    mission: Mission
+    profile: VehicleProfile
+    path: Path
+    profile_path: Path
+    warnings: tuple[Problem, ...]
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """safe_load that refuses duplicate keys (a silently overwritten key is a classic typo)."""
+
+
+def _mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r}", key_node.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+
+
+def read_yaml(path: Path) -> dict[str, Any]:
+    """The top-level mapping of a YAML file."""
+    src = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("no such file", source=src) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read: {exc}", source=src) from None
+    try:
+        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        what = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"not valid YAML ({where}{what})", source=src) from None
+    if data is None:
+        raise ConfigError("the file is empty", source=src)
+    if not isinstance(data, dict):
+        raise ConfigError(f"must be a mapping of keys, got {type(data).__name__}", source=src)
+    return data
+
+
+def _key(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    skip_tag = False
+    for part in loc:
+        if skip_tag:
+            skip_tag = False
+            continue
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + part
+            skip_tag = part == "motion"
+    return out or "(top level)"
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _message(err: dict[str, Any]) -> str:
+    kind, ctx, got = err["type"], err.get("ctx") or {}, err.get("input")
+    bounds = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}
+    if kind in bounds:
+        limit = next(iter(ctx.values()))
+        return f"must be {bounds[kind]} {limit}, got {_shown(got)}"
+    if kind == "extra_forbidden":
+        return "unknown key"
+    if kind == "missing":
+        return "missing required key"
+    if kind == "finite_number":
+        return f"must be a finite number, got {_shown(got)}"
+    if kind in ("float_type", "float_parsing", "int_type", "int_parsing", "int_from_float"):
+        want = "a number" if kind.startswith("float") else "an integer"
+        return f"must be {want}, got {type(got).__name__} {_shown(got)}"
+    if kind == "bool_type":
+        return f"must be true or false, got {_shown(got)}"
+    if kind == "string_type":
+        return f"must be a string, got {type(got).__name__} {_shown(got)}"
+    if kind == "literal_error":
+        return f"must be one of {ctx.get('expected')}, got {_shown(got)}"
+    if kind in ("tuple_type", "list_type"):
+        return f"must be a list, got {type(got).__name__} {_shown(got)}"
+    if kind in ("too_short", "too_long"):
+        return f"must have {'at least' if kind == 'too_short' else 'at most'} " \
+               f"{ctx.get('min_length', ctx.get('max_length'))} items, got {ctx.get('actual_length')}"
+    if kind in ("model_type", "model_attributes_type", "dict_type"):
+        return f"must be a mapping of keys, got {type(got).__name__} {_shown(got)}"
+    if kind == "union_tag_invalid":
+        return f"unknown kind {ctx.get('tag')!r} (expected one of {ctx.get('expected_tags')})"
+    if kind == "union_tag_not_found":
+        return "missing key 'kind'"
+    return str(err["msg"])
+
+
+def validate(model: type[M], data: dict[str, Any], source: str) -> M:
+    """``model`` from ``data``, or the first problem as a one-line ConfigError."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        errs = exc.errors()
+        first = errs[0]
+        more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+        raise ConfigError(_message(first) + more, source=source, key=_key(first["loc"])) from None
+
+
+def load_profile(path: Path) -> VehicleProfile:
+    """A vehicle profile from ``vehicles/<name>.yaml``."""
+    return validate(VehicleProfile, read_yaml(path), str(path))
+
+
+def resolve_profile(name: str, mission_path: Path) -> Path:
+    """Where the profile ``name`` lives: a path relative to the mission, ``$SWARMCTL_VEHICLES``,
+    ``vehicles/`` beside the mission's folder, or the shipped profiles."""
+    if name.endswith((".yaml", ".yml")) or "/" in name:
+        return (mission_path.parent / name).resolve()
+    dirs = [Path(d) for d in os.environ.get("SWARMCTL_VEHICLES", "").split(os.pathsep) if d]
+    dirs += [mission_path.parent.parent / "vehicles", mission_path.parent / "vehicles", BUILTIN_VEHICLES]
+    for d in dirs:
+        candidate = d / f"{name}.yaml"
+        if candidate.is_file():
+            return candidate
+    known = sorted(p.stem for p in BUILTIN_VEHICLES.glob("*.yaml"))
+    raise ConfigError(f"unknown vehicle profile {name!r} (shipped: {', '.join(known)})",
+                      source=str(mission_path), key="vehicles.profile")
+
+
+def load_mission(path: str | os.PathLike[str], overrides: dict[str, Any] | None = None) -> LoadedMission:
+    """Read, validate and cross-check a mission and its vehicle profile.
+
+    ``overrides`` maps top-level keys to new values (``seed``, ``duration``) before validation, so
+    command-line values go through the same checks.
+    """
+    p = Path(path)
+    data = read_yaml(p)
+    data.update(overrides or {})
+    mission = validate(Mission, data, str(p))
+    profile_path = resolve_profile(mission.vehicles.profile, p)
+    profile = load_profile(profile_path)
+    errors, warnings = consistency(mission)
+    if errors:
+        key, msg = errors[0]
+        raise ConfigError(msg, source=str(p), key=key)
+    return LoadedMission(mission=mission, profile=profile, path=p, profile_path=profile_path,
+                         warnings=tuple(warnings))

@@ -1,0 +1,304 @@
+"""The mission file schema (``missions/*.yaml``); see docs/missions.md.
+
+Types and ranges are checked by the models; relations between keys (counts, the graph's
+Assumption 1, Theorem 2) by :func:`consistency`, which reports the key path of each problem.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import Field
+
+from ..core import graph
+from .types import Bool, Int, NonNeg, NonNegInt, Num, Pos, PosInt, Section, Str, Vec2
+
+
+class VehiclesConfig(Section):
+    profile: Str = "generic_quad"
+    """Profile name (``vehicles/<name>.yaml``) or a path to a profile file."""
+    count: Annotated[Int, Field(ge=1, le=4096)]
+    initial_positions: tuple[Vec2, ...]
+    """World-frame start positions, m (simulation only; never given to an agent)."""
+    altitude: Pos | tuple[Pos, ...] | None = None
+    """Flight altitude, m: one for all, one per vehicle, or the profile's default."""
+
+
+class TopologyConfig(Section):
+    kind: Literal["ring", "complete", "circulant", "custom"] = "ring"
+    weight: Pos = 1.0 / 3.0
+    """a_ij of every edge."""
+    target_weight: Pos = 1.0 / 3.0
+    """a_i0 of every vehicle."""
+    offsets: tuple[PosInt, ...] | None = None
+    adjacency: tuple[tuple[NonNeg, ...], ...] | None = None
+
+
+class ConstantVelocity(Section):
+    kind: Literal["constant_velocity"]
+    velocity: Vec2
+    """m/s."""
+
+
+class RotatingAcceleration(Section):
+    """u_0,k = R(2 pi k / period_steps) [0, magnitude] (paper, simulation 2)."""
+
+    kind: Literal["rotating_acceleration"]
+    magnitude: NonNeg
+    period_steps: PosInt
+    initial_velocity: Vec2 = (0.0, 0.0)
+
+
+class Circle(Section):
+    """A circle path starting at ``target.initial_position``; negative speed runs clockwise."""
+
+    kind: Literal["circle"]
+    center: Vec2
+    radius: Pos
+    speed: Num
+
+
+class Waypoints(Section):
+    kind: Literal["waypoints"]
+    points: Annotated[tuple[Vec2, ...], Field(min_length=1)]
+    speed: Pos
+    loop: Bool = False
+
+
+Motion = Annotated[ConstantVelocity | RotatingAcceleration | Circle | Waypoints, Field(discriminator="kind")]
+
+
+class TargetConfig(Section):
+    initial_position: Vec2 = (0.0, 0.0)
+    motion: Motion
+    process_noise: NonNeg = 0.0
+    """Variance of the target's random acceleration, m^2 s^-4 (0: none)."""
+
+
+class FormationConfig(Section):
+    radius: Pos
+    """rho, m."""
+    phase_step: Annotated[Num, Field(gt=-np.pi, lt=np.pi)]
+    """delta theta, rad per step; negative = clockwise."""
+    coupling: tuple[Num, ...] | None = None
+    """K_1..K_n; None = the paper's rule K_l = 1 (l < n), K_n = -1, applied to the vehicles seen."""
+    phase_graph: Literal["complete", "topology"] = "complete"
+    phase_init: Literal["bearing", "random"] = "bearing"
+    phase_weight: Pos | None = None
+    """a_ij in the oscillator for the complete phase graph (default: topology.weight)."""
+    phase_max_age: Pos = 1.0
+    """s: relayed phases older than this leave the oscillator sum."""
+    safe_distance: Pos | None = None
+    """m: warn when two desired positions come closer (default: collision d_safe, else radius / 2)."""
+
+
+class RlseConfig(Section):
+    forgetting: Annotated[Num, Field(gt=0, lt=1)] = 0.9
+    gamma0: Pos = 1.0
+    gamma_max: Pos = 1000.0
+
+
+class DkfConfig(Section):
+    consensus_gain: NonNeg = 0.1
+    p0: Pos = 1.0
+    target_process_noise: NonNeg = 0.04
+    vehicle_process_noise: NonNeg = 0.001
+    warm_start: Bool = True
+    min_measurement_std: Pos = 0.001
+    """m: floor of the noise std the filter assumes (noise-free missions still need R > 0)."""
+
+
+class EstimatorConfig(Section):
+    rlse: RlseConfig = RlseConfig()
+    dkf: DkfConfig = DkfConfig()
+    message_max_age: Pos = 0.5
+    """s: older neighbour messages are ignored."""
+
+
+class CollisionConfig(Section):
+    k1: Pos
+    k2: Pos
+    d_safe: Pos
+    u_max: Pos
+
+
+class ControllerConfig(Section):
+    kp: Pos = 0.9
+    kv: Pos = 0.5
+    u_max: Pos = 0.7
+    """U_trac, m/s^2."""
+    setpoint: Literal["acceleration", "velocity"] | None = None
+    """None: the vehicle profile's preference."""
+    collision: CollisionConfig | None = None
+    allow_unproven_gains: Bool = False
+
+
+class SensorsConfig(Section):
+    odometry_noise: NonNeg = 0.01
+    range_noise: NonNeg = 0.01
+    target_noise: NonNeg = 0.01
+    camera_fov_deg: Annotated[Num, Field(gt=0, lt=180)] = 90.0
+
+
+class Obstacle(Section):
+    center: Vec2
+    radius: Pos
+
+
+class Occlusion(Section):
+    vehicles: Annotated[tuple[PosInt, ...], Field(min_length=1)]
+    """Vehicle ids, from 1."""
+    start: NonNeg
+    end: Pos
+
+
+class WorldConfig(Section):
+    obstacles: tuple[Obstacle, ...] = ()
+    occlusions: tuple[Occlusion, ...] = ()
+    process_noise: NonNeg = 0.001
+    """Q_i: variance of the vehicles' random acceleration, m^2 s^-4."""
+    substeps: PosInt = 1
+    origin_spread: NonNeg = 100.0
+    """m: each vehicle's odometry origin is uniform in +-spread (agents never learn it)."""
+
+
+class CommsConfig(Section):
+    drop: Annotated[Num, Field(ge=0, lt=1)] = 0.0
+    latency_steps: NonNegInt = 0
+
+
+class MetricsConfig(Section):
+    tail_fraction: Annotated[Num, Field(gt=0, le=1)] = 0.25
+    settle_threshold: Pos | None = None
+    """m; None = 0.1 x formation radius."""
+
+
+class Mission(Section):
+    name: Str
+    seed: NonNegInt = 0
+    duration: Pos
+    """s."""
+    period: Pos = 0.1
+    """T, s."""
+    vehicles: VehiclesConfig
+    topology: TopologyConfig = TopologyConfig()
+    target: TargetConfig
+    formation: FormationConfig
+    estimator: EstimatorConfig = EstimatorConfig()
+    controller: ControllerConfig = ControllerConfig()
+    sensors: SensorsConfig = SensorsConfig()
+    world: WorldConfig = WorldConfig()
+    comms: CommsConfig = CommsConfig()
+    metrics: MetricsConfig = MetricsConfig()
+
+    @property
+    def steps(self) -> int:
+        """Number of control steps, round(duration / period)."""
+        return int(round(self.duration / self.period))
+
+    def adjacency(self) -> np.ndarray:
+        """A_f (n, n) of the sensing/communication graph."""
+        n, t = self.vehicles.count, self.topology
+        if t.kind == "ring":
+            return graph.ring(n, t.weight)
+        if t.kind == "complete":
+            return graph.complete(n, t.weight)
+        if t.kind == "circulant":
+            return graph.circulant(n, list(t.offsets or ()), t.weight)
+        return np.asarray(t.adjacency, dtype=float) * t.weight
+
+    def target_weights(self) -> np.ndarray:
+        """a_i0 (n,)."""
+        return np.full(self.vehicles.count, self.topology.target_weight)
+
+    def altitudes(self, default: float) -> np.ndarray:
+        """Flight altitude per vehicle (n,), m."""
+        alt = self.vehicles.altitude
+        if alt is None:
+            alt = default
+        return np.broadcast_to(np.asarray(alt, dtype=float), (self.vehicles.count,)).copy()
+
+    def settle_threshold(self) -> float:
+        return self.metrics.settle_threshold or 0.1 * self.formation.radius
+
+    def safe_distance(self) -> float:
+        if self.formation.safe_distance is not None:
+            return self.formation.safe_distance
+        if self.controller.collision is not None:
+            return self.controller.collision.d_safe
+        return 0.5 * self.formation.radius
+
+
+Problem = tuple[str, str]
+"""(key path, what is wrong)."""
+
+
+def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
+    """Relations between keys. Returns (errors, warnings), each a list of (key, message)."""
+    errors: list[Problem] = []
+    warnings: list[Problem] = []
+    n = m.vehicles.count
+    if len(m.vehicles.initial_positions) != n:
+        errors.append(("vehicles.initial_positions",
+                       f"has {len(m.vehicles.initial_positions)} positions but vehicles.count is {n}"))
+    alt = m.vehicles.altitude
+    if isinstance(alt, tuple) and len(alt) != n:
+        errors.append(("vehicles.altitude", f"has {len(alt)} values but vehicles.count is {n}"))
+    t = m.topology
+    if t.kind == "circulant" and not t.offsets:
+        errors.append(("topology.offsets", "required for kind: circulant"))
+    if t.kind == "custom":
+        if t.adjacency is None:
+            errors.append(("topology.adjacency", "required for kind: custom"))
+        elif len(t.adjacency) != n or any(len(row) != n for row in t.adjacency):
+            errors.append(("topology.adjacency", f"must be a {n}x{n} matrix (vehicles.count is {n})"))
+    if t.kind != "custom" and t.adjacency is not None:
+        errors.append(("topology.adjacency", f"only used with kind: custom, not {t.kind}"))
+    if t.kind != "circulant" and t.offsets is not None:
+        errors.append(("topology.offsets", f"only used with kind: circulant, not {t.kind}"))
+    if m.formation.coupling is not None and len(m.formation.coupling) != n:
+        errors.append(("formation.coupling", f"has {len(m.formation.coupling)} gains but vehicles.count is {n}"))
+    for i, occ in enumerate(m.world.occlusions):
+        bad = [v for v in occ.vehicles if v > n]
+        if bad:
+            errors.append((f"world.occlusions[{i}].vehicles", f"vehicle ids run from 1 to {n}, got {bad[0]}"))
+        if occ.end <= occ.start:
+            errors.append((f"world.occlusions[{i}].end", f"must be > start ({occ.start}), got {occ.end}"))
+    motion = m.target.motion
+    if motion.kind == "circle":
+        r0 = float(np.hypot(*np.subtract(m.target.initial_position, motion.center)))
+        if abs(r0 - motion.radius) > 0.01:
+            errors.append(("target.motion.radius", f"target.initial_position is {r0:.3f} m from the centre, "
+                           f"so the radius must be {r0:.3f}, got {motion.radius}"))
+    if errors:
+        return errors, warnings
+
+    a = m.adjacency()
+    if not graph.is_symmetric(a):
+        errors.append(("topology.adjacency", "must be symmetric (Assumption 1: an undirected graph)"))
+    elif np.any(np.diag(a) != 0):
+        errors.append(("topology.adjacency", "must have a zero diagonal (no self-loops)"))
+    elif n > 1 and not graph.is_connected(a):
+        errors.append(("topology.adjacency" if t.kind == "custom" else "topology",
+                       "the graph is not connected (Assumption 1)"))
+    elif not graph.is_circulant(a):
+        warnings.append(("topology", "the graph is not circulant: Assumption 1 and Lemma 1 do not hold, "
+                         "Theorem 2 is not proven for it"))
+    if errors:
+        return errors, warnings
+
+    eig = graph.eigenvalues_f(a, m.target_weights())
+    c = m.controller
+    chk = graph.theorem2(c.kp, c.kv, m.period, c.u_max, eig)
+    if not chk.ok:
+        msg = (f"violates Theorem 2: need k_p T = {chk.kv_low:.4g} < k_v < 4/(lambda_n T U_trac) = "
+               f"{chk.kv_high:.4g}, got {c.kv}")
+        if c.allow_unproven_gains:
+            warnings.append(("controller.kv", msg))
+        else:
+            errors.append(("controller.kv", msg + " (set controller.allow_unproven_gains: true to fly anyway)"))
+    if m.formation.phase_graph == "topology" and t.kind != "complete":
+        warnings.append(("formation.phase_graph", "'topology' is the paper's literal choice; on a ring of 4 "
+                         "(or 6) it settles into two clusters and two vehicles share a point"))
+    return errors, warnings

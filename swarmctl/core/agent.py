@@ -1,0 +1,350 @@
+"""One vehicle's distributed agent, or a batch of them: the block diagram of the paper (Fig. 2).
+
+A step k has two halves, because the paper's correction at k uses the neighbours' messages of the
+same step (delta_j,k, q_j0,k and x_bar_j0,k):
+
+1. :func:`prepare` (own measurements at k) -> the outgoing :class:`~.messages.AgentMessage`;
+2. the runtime delivers the neighbours' messages (in-process bus, MAVLink mesh, ...);
+3. :func:`update` (own measurements, inbox) -> the setpoint :class:`Command` for [k, k+1).
+
+Agent b reads only its own measurements and the messages in its own inbox row: the batch axis
+exists for speed (a ground station runs the whole swarm at once), never to share information.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import controller, pattern, relative_localization, target_filter
+from .controller import CollisionParams
+from .messages import AgentMessage, Inbox
+from .target_filter import P, V0, VI
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentParams:
+    """Everything an agent batch needs; built from a mission by :mod:`swarmctl.runtime.params`.
+
+    Shapes: B agents in the batch, D neighbour slots, N vehicles in the swarm.
+    """
+
+    period_s: float
+    """T, s."""
+    n_total: int
+    """N: size of the swarm (phase table width)."""
+    index: IntArray
+    """(B,) vehicle index of each agent (0-based)."""
+    nbr: IntArray
+    """(B, D) neighbour vehicle index per slot."""
+    nbr_weight: FloatArray
+    """(B, D) a_ij per slot (0 = unused)."""
+    nbr_used: BoolArray
+    """(B, D) slot in use."""
+    target_weight: FloatArray
+    """(B,) a_i0."""
+    altitude_m: FloatArray
+    """(B,) own flight altitude, m (UWB ranges are 3-D; the estimator works in the plane)."""
+    nbr_altitude_m: FloatArray
+    """(B, D) neighbours' altitudes, m (from the mission)."""
+    forgetting: float
+    """RLSE beta."""
+    gamma0: float
+    """RLSE Gamma_0 = gamma0 I."""
+    gamma_max: float
+    """Bound on trace(Gamma)."""
+    consensus_gain: float
+    """DKF epsilon."""
+    p0: float
+    """DKF P_0 = p0 I."""
+    transition: FloatArray
+    """(3, 3) A per axis."""
+    process_noise: FloatArray
+    """(3, 3) Q per axis."""
+    std_target: float
+    """Camera noise std used by the filter, m."""
+    std_delta: float
+    """Odometry noise std used by the filter, m."""
+    warm_start: bool
+    """Initialise x_hat from the first target measurement."""
+    message_max_age: int
+    """Steps after which a neighbour's message is ignored."""
+    radius_m: float
+    """rho."""
+    phase_step_rad: float
+    """delta theta (negative: clockwise)."""
+    coupling: FloatArray | None
+    """(L,) K_l, or None for the paper's rule applied to the vehicles currently seen."""
+    phase_weights: FloatArray
+    """(B, N) a_ij of the phase graph (0 on the own entry)."""
+    phase_max_age: int
+    """Steps after which a relayed phase is dropped from the oscillator sum."""
+    phase_init: str
+    """``bearing`` or ``random``."""
+    kp: float
+    kv: float
+    u_trac: float
+    """U_trac, m/s^2."""
+    collision: CollisionParams | None
+    max_speed: float
+    """Vehicle limit, m/s."""
+    max_accel: float
+    """Vehicle limit, m/s^2."""
+    dz2: FloatArray | None = None
+    """(B, D) squared altitude difference to each neighbour, m^2; None when all fly at one altitude."""
+
+    @property
+    def rows(self) -> IntArray:
+        """(B, 1) row index for gathers."""
+        return np.arange(self.batch)[:, None]
+
+    @property
+    def cols(self) -> IntArray:
+        """(1, N) vehicle index for gathers."""
+        return np.arange(self.n_total)[None, :]
+
+    def gains_for(self, seen: IntArray) -> FloatArray:
+        """K_l for agents that see ``seen`` (B,) phases: one shared row when all see the whole swarm."""
+        if bool((seen == self.n_total).all()):
+            return pattern.default_coupling(self.n_total)
+        return pattern.coupling_rows(seen, self.n_total)
+
+    @property
+    def batch(self) -> int:
+        return int(self.index.shape[0])
+
+    def select(self, rows: IntArray) -> AgentParams:
+        """The parameters of a sub-batch (for example one agent: ``rows = [b]``)."""
+        per_row = {"index", "nbr", "nbr_weight", "nbr_used", "target_weight", "altitude_m",
+                   "nbr_altitude_m", "phase_weights", "dz2"}
+        kw = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            kw[name] = value[rows] if name in per_row and value is not None else value
+        return AgentParams(**kw)
+
+
+@dataclass(frozen=True, slots=True)
+class Measurements:
+    """An agent batch's own sensor data at step k (leading axis B).
+
+    Attributes
+    ----------
+    delta : (B, 2) float
+        delta_i,k: odometry displacement since k-1, m (NaN: dropout).
+    ranges : (B, D) float
+        UWB range to the neighbour of each slot, m (3-D; NaN: not measured).
+    target : (B, 2) float
+        q_i0,k = p_i - p_0: the vehicle relative to the target, i.e. minus the camera's target vector, m.
+    target_valid : (B,) bool
+        The camera sees the target.
+    proximity : (B, M, 2) float or None
+        Vectors from the vehicle to sensed nearby points (other vehicles), m, NaN-padded.
+    """
+
+    delta: FloatArray
+    ranges: FloatArray
+    target: FloatArray
+    target_valid: BoolArray
+    proximity: FloatArray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """The setpoint for [k, k+1) (leading axis B).
+
+    ``accel`` u_i (m/s^2, clamped to max_accel) and ``velocity`` v_hat_i + T u_i (m/s, clamped to
+    max_speed); the runtime sends the kind the mission chose. ``u_trac`` is the unsaturated consensus
+    term (for the saturation diagnostics).
+    """
+
+    accel: FloatArray
+    velocity: FloatArray
+    u_trac: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class AgentState:
+    """State of an agent batch between steps.
+
+    Attributes
+    ----------
+    k : int
+        The next step to run.
+    rlse : RlseState
+        Edge estimates p_hat_ij (B, D, 2).
+    x, cov : (B, 6), (B, 3, 3)
+        DKF posterior x_hat_i0,k-1 and P^+ (per axis, see :mod:`.target_filter`).
+    x_bar, cov_bar : (B, 6), (B, 3, 3)
+        DKF prediction for step k (set by :func:`prepare`).
+    initialised : (B,) bool
+        Warm start done.
+    theta : (B,) float
+        theta_i,k, rad (NaN until the first step with ``phase_init: bearing``).
+    theta_fallback : (B,) float
+        Random phase used when no bearing is available at the first step.
+    phase_theta, phase_stamp : (B, N)
+        Phase table (rad, step of validity; -1 unknown).
+    u_prev : (B, 2) float
+        u_i,k-1, m/s^2.
+    seq : (B,) int
+        Last message sequence number.
+    """
+
+    k: int
+    rlse: relative_localization.RlseState
+    x: FloatArray
+    cov: FloatArray
+    x_bar: FloatArray
+    cov_bar: FloatArray
+    initialised: BoolArray
+    theta: FloatArray
+    theta_fallback: FloatArray
+    phase_theta: FloatArray
+    phase_stamp: FloatArray
+    u_prev: FloatArray
+    seq: IntArray
+
+
+def init(p: AgentParams, rng: np.random.Generator) -> AgentState:
+    """Initial state (paper section VI: x_hat = 0, P = p0 I, Gamma = gamma0 I, random phases)."""
+    b, d, n = p.batch, p.nbr.shape[1], p.n_total
+    fallback = rng.uniform(0.0, 2.0 * np.pi, size=b)
+    theta = fallback.copy() if p.phase_init == "random" else np.full(b, np.nan)
+    cov = np.broadcast_to(p.p0 * np.eye(3), (b, 3, 3)).copy()
+    return AgentState(
+        k=0,
+        rlse=relative_localization.init(b, d, p.gamma0),
+        x=np.zeros((b, 6)),
+        cov=cov,
+        x_bar=np.zeros((b, 6)),
+        cov_bar=cov.copy(),
+        initialised=np.full(b, not p.warm_start),
+        theta=theta,
+        theta_fallback=fallback,
+        phase_theta=np.full((b, n), np.nan),
+        phase_stamp=np.full((b, n), -1.0),
+        u_prev=np.zeros((b, 2)),
+        seq=np.full(b, -1, dtype=np.int64),
+    )
+
+
+def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState, AgentMessage]:
+    """First half of step k: DKF prediction (eq. ``predictDKF``) and the outgoing message."""
+    k, t = s.k, p.period_s
+    x_bar, cov_bar = target_filter.predict(s.x, s.cov, s.u_prev, p.transition, p.process_noise, t)
+    have_delta = np.all(np.isfinite(m.delta), axis=1)
+    start = ~s.initialised & m.target_valid
+    if start.any():
+        x_bar[start, P] = m.target[start]
+        x_bar[start, V0] = 0.0
+        x_bar[start, VI] = np.where(have_delta[start, None], m.delta[start] / t, 0.0)
+    theta = s.theta
+    if np.isnan(theta).any():
+        bearing = np.arctan2(m.target[:, 1], m.target[:, 0])
+        theta = np.where(np.isnan(theta), np.where(m.target_valid, bearing, s.theta_fallback), theta)
+        theta = np.mod(theta, 2.0 * np.pi)
+    rows = np.arange(p.batch)
+    phase_theta = s.phase_theta.copy()
+    phase_stamp = s.phase_stamp.copy()
+    phase_theta[rows, p.index] = theta
+    phase_stamp[rows, p.index] = k
+    seq = s.seq + 1
+    msg = AgentMessage.pack(
+        sender=p.index, seq=seq, stamp=np.full(p.batch, k), delta=m.delta,
+        q=np.where(m.target_valid[:, None], m.target, np.nan), q_valid=m.target_valid, x_bar=x_bar,
+        v_hat_prev=s.x[:, VI], theta=theta, phase_theta=phase_theta, phase_stamp=phase_stamp,
+    )
+    state = AgentState(
+        k=k, rlse=s.rlse, x=s.x, cov=s.cov, x_bar=x_bar, cov_bar=cov_bar,
+        initialised=s.initialised | m.target_valid, theta=theta, theta_fallback=s.theta_fallback,
+        phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=s.u_prev, seq=seq,
+    )
+    return state, msg
+
+
+def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tuple[AgentState, Command]:
+    """Second half of step k: RLSE, DKF correction, oscillator, controller.
+
+    ``inbox`` (B, D) holds the latest message heard from each neighbour slot. A message of age a > 0
+    steps (lost or late) still serves the DKF and the controller while a <= ``message_max_age``,
+    moved forward by a T (v_bar_j - v_bar_0^j); the RLSE needs delta_j,k itself and otherwise only
+    propagates the edge with the neighbour's predicted velocity.
+    """
+    k, t, dth = s.k, p.period_s, p.phase_step_rad
+    age = k - inbox.stamp
+    usable = p.nbr_used & (inbox.stamp >= 0) & (age <= p.message_max_age)
+    # Unusable slots become zeros, so that they drop out of every weighted sum below.
+    nb = AgentMessage(np.where(usable[..., None], inbox.data, 0.0), p.n_total)
+    x_bar_j = nb.x_bar
+    v_j, v0_j = x_bar_j[..., VI], x_bar_j[..., V0]
+
+    # eq. estimator
+    have_di = np.isfinite(m.delta[:, 0] + m.delta[:, 1])
+    delta_i = m.delta if have_di.all() else np.where(have_di[:, None], m.delta, t * s.x_bar[:, VI])
+    delta_nb = nb.delta
+    have_dj = (age == 0) & usable & np.isfinite(delta_nb[..., 0] + delta_nb[..., 1])
+    delta_j = np.where(have_dj[..., None], delta_nb, t * v_j)
+    d_plane = m.ranges if p.dz2 is None else np.sqrt(np.maximum(m.ranges * m.ranges - p.dz2, 0.0))
+    rlse = relative_localization.update(
+        s.rlse, delta_i[:, None, :] - delta_j, d_plane, have_dj & have_di[:, None],
+        forgetting=p.forgetting, gamma_max=p.gamma_max,
+    )
+    p_ij = rlse.p_hat
+
+    # eqs. z_x_change and correctDKF
+    lag = (age * usable * t)[..., None]
+    shift = (lag * (v_j - v0_j) + p_ij) * usable[..., None]
+    q_valid = usable & nb.q_valid
+    target_aligned = x_bar_j[..., :4].copy()
+    target_aligned[..., P] += shift
+    nbrs = target_filter.Neighbours(
+        q_aligned=np.where(q_valid[..., None], nb.q + shift, 0.0), q_valid=q_valid,
+        target_aligned=target_aligned, usable=usable,
+    )
+    x_hat, cov = target_filter.correct(
+        s.x_bar, s.cov_bar, m.target, m.target_valid, delta_i, have_di, nbrs,
+        period_s=t, std_q=p.std_target, std_delta=p.std_delta, consensus_gain=p.consensus_gain,
+    )
+
+    # eq. oscillator over the relayed phase table: keep, per vehicle, the freshest phase heard
+    nb_stamp = np.where(usable[..., None], inbox.phase_stamp, -1.0)
+    best = nb_stamp.argmax(axis=1)
+    best_stamp = nb_stamp[p.rows, best, p.cols]
+    newer = best_stamp > s.phase_stamp
+    phase_theta = np.where(newer, inbox.phase_theta[p.rows, best, p.cols], s.phase_theta)
+    phase_stamp = np.maximum(best_stamp, s.phase_stamp)
+    phase_age = k - phase_stamp
+    known = (phase_stamp >= 0) & (phase_age <= p.phase_max_age)
+    gains = p.coupling if p.coupling is not None else p.gains_for(known.sum(axis=1))
+    others = np.where(known, phase_theta + phase_age * dth, 0.0)
+    theta_next = pattern.advance(s.theta, others, known * p.phase_weights, gains, phase_step_rad=dth, period_s=t)
+
+    # eqs. desired_* and formationtrackingcontrol
+    theta_all = np.empty((p.batch, 1 + p.nbr.shape[1]))
+    theta_all[:, 0] = s.theta
+    theta_all[:, 1:] = nb.theta + age * dth
+    p_star, v_star, u_star = pattern.desired(theta_all, radius_m=p.radius_m, phase_step_rad=dth, period_s=t)
+    v_i = x_hat[:, VI]
+    u_trac = controller.tracking_term(
+        p_ij, p_star[:, :1] - p_star[:, 1:], v_i, v_j, v_star[:, :1] - v_star[:, 1:], usable * p.nbr_weight,
+        x_hat[:, P], p_star[:, 0], x_hat[:, V0], v_star[:, 0], p.target_weight, kp=p.kp, kv=p.kv,
+    )
+    accel = controller.saturate(u_trac, p.u_trac) + u_star[:, 0]
+    if p.collision is not None and m.proximity is not None:
+        accel = accel + controller.saturate(controller.collision_term(m.proximity, p.collision), p.collision.u_max)
+    accel = controller.saturate(accel, p.max_accel)
+    velocity = controller.saturate(v_i + t * accel, p.max_speed)
+
+    state = AgentState(
+        k=k + 1, rlse=rlse, x=x_hat, cov=cov, x_bar=s.x_bar, cov_bar=s.cov_bar,
+        initialised=s.initialised, theta=theta_next, theta_fallback=s.theta_fallback,
+        phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=accel, seq=s.seq,
+    )
+    return state, Command(accel=accel, velocity=velocity, u_trac=u_trac)

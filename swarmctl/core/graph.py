@@ -1,0 +1,134 @@
+"""The sensing/communication graph (paper section II-A, Assumption 1, Lemma 1, Theorem 2).
+
+Vehicles are indexed 0..n-1 here (ids 1..n in mission files); the target is node 0 of the paper's
+graph G and enters only through the target weights ``a_i0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def ring(n: int, weight: float) -> FloatArray:
+    """Adjacency (n, n) of the ring i ~ i±1 (the paper's graph for n = 4)."""
+    return circulant(n, [1], weight)
+
+
+def complete(n: int, weight: float) -> FloatArray:
+    """Adjacency (n, n) of the complete graph."""
+    a = np.full((n, n), float(weight))
+    np.fill_diagonal(a, 0.0)
+    return a
+
+
+def circulant(n: int, offsets: list[int] | tuple[int, ...], weight: float) -> FloatArray:
+    """Adjacency (n, n) with i ~ i±s for every offset s (symmetric by construction)."""
+    a = np.zeros((n, n))
+    idx = np.arange(n)
+    for s in offsets:
+        a[idx, (idx + s) % n] = weight
+        a[idx, (idx - s) % n] = weight
+    np.fill_diagonal(a, 0.0)
+    return a
+
+
+def laplacian_f(adjacency: FloatArray, target_weights: FloatArray) -> FloatArray:
+    """L_f (n, n): the vehicles' block of the paper's Laplacian, with l_ii = sum_j a_ij + a_i0."""
+    return np.diag(adjacency.sum(axis=1) + target_weights) - adjacency
+
+
+def eigenvalues_f(adjacency: FloatArray, target_weights: FloatArray) -> FloatArray:
+    """Eigenvalues (n,) of L_f in ascending order (Lemma 1: all > 0 under Assumption 1)."""
+    lf = laplacian_f(adjacency, target_weights)
+    return np.sort(np.linalg.eigvalsh(0.5 * (lf + lf.T)))
+
+
+def is_symmetric(adjacency: FloatArray) -> bool:
+    """True if a_ij == a_ji (undirected)."""
+    return bool(np.allclose(adjacency, adjacency.T, atol=1e-12))
+
+
+def is_connected(adjacency: FloatArray) -> bool:
+    """True if the undirected graph of the nonzero entries is connected (breadth-first search)."""
+    n = adjacency.shape[0]
+    if n == 0:
+        return False
+    link = (adjacency != 0) | (adjacency.T != 0)
+    seen = np.zeros(n, dtype=bool)
+    seen[0] = True
+    frontier = seen.copy()
+    while frontier.any():
+        frontier = link[frontier].any(axis=0) & ~seen
+        seen |= frontier
+    return bool(seen.all())
+
+
+def is_circulant(adjacency: FloatArray) -> bool:
+    """True if every row is the previous row shifted right by one."""
+    return all(np.allclose(np.roll(adjacency[0], i), adjacency[i]) for i in range(adjacency.shape[0]))
+
+
+def is_uniform(adjacency: FloatArray) -> bool:
+    """True if every nonzero weight is the same (Assumption 1: uniformly weighted)."""
+    w = adjacency[adjacency != 0]
+    return bool(w.size == 0 or np.allclose(w, w[0]))
+
+
+def neighbour_table(adjacency: FloatArray) -> tuple[NDArray[np.int64], FloatArray, NDArray[np.bool_]]:
+    """Fixed-width neighbour slots for vectorised agents.
+
+    Returns
+    -------
+    ids : (n, D) int
+        Neighbour index per slot (0 where the slot is unused), D = max degree.
+    weights : (n, D) float
+        a_ij per slot (0 where unused).
+    used : (n, D) bool
+        Slot in use.
+    """
+    n = adjacency.shape[0]
+    nbrs = [np.flatnonzero(adjacency[i]) for i in range(n)]
+    d = max((len(x) for x in nbrs), default=0)
+    ids = np.zeros((n, d), dtype=np.int64)
+    weights = np.zeros((n, d))
+    used = np.zeros((n, d), dtype=bool)
+    for i, js in enumerate(nbrs):
+        ids[i, : len(js)] = js
+        weights[i, : len(js)] = adjacency[i, js]
+        used[i, : len(js)] = True
+    return ids, weights, used
+
+
+@dataclass(frozen=True, slots=True)
+class GainCheck:
+    """Theorem 2 gain condition k_p T < k_v < 4 / (lambda_n T U_trac).
+
+    Attributes are the interval bounds (s^-1 for k_v), the largest eigenvalue of L_f, and whether
+    the gains satisfy it. ``spectral_radius`` is max |s| over the roots of the paper's characteristic
+    polynomial p(s, lambda_i) with no saturation (s_i = 1): below 1 means the linear error dynamics
+    (eq. ``error_dynamic``) are stable.
+    """
+
+    kv_low: float
+    kv_high: float
+    lambda_max: float
+    ok: bool
+    spectral_radius: float
+
+
+def theorem2(kp: float, kv: float, period_s: float, u_trac: float, eigenvalues: FloatArray) -> GainCheck:
+    """Check the gains against Theorem 2 (eq. ``kpkv``) for the eigenvalues of L_f."""
+    lam_n = float(np.max(eigenvalues))
+    low = kp * period_s
+    high = 4.0 / (lam_n * period_s * u_trac)
+    radius = 0.0
+    for lam in eigenvalues:
+        b = kv * period_s * lam - 2.0
+        c = kp * period_s**2 * lam - kv * period_s * lam + 1.0
+        radius = max(radius, float(np.max(np.abs(np.roots([1.0, b, c])))))
+    return GainCheck(kv_low=low, kv_high=high, lambda_max=lam_n, ok=bool(low < kv < high), spectral_radius=radius)

@@ -1,0 +1,120 @@
+"""The paper's error series (section VI) from the ground truth and the agents' estimates, and their
+summaries for ``metrics.json``.
+
+The recorder stores raw per-step arrays; the series are computed once, vectorised over time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.distance import pdist
+
+from ..core.pattern import spread_error
+from ..core.target_filter import P, V0
+
+FloatArray = NDArray[np.float64]
+
+SERIES = ("tracking", "relative_localization", "target_position", "target_velocity", "formation")
+"""The paper's five errors, in the order of its figures."""
+
+
+def desired_min_separation(theta: FloatArray, radius_m: float) -> float:
+    """Smallest distance (m) between two desired positions on the circle, for phases (n,)."""
+    if theta.shape[0] < 2:
+        return float("inf")
+    t = np.sort(np.mod(theta, 2.0 * np.pi))
+    gaps = np.diff(np.concatenate([t, t[:1] + 2.0 * np.pi]))
+    return float(2.0 * radius_m * np.sin(0.5 * np.min(gaps)))
+
+
+@dataclass
+class Recorder:
+    """Per-step truth and estimates of a run with ``n`` vehicles and ``d`` neighbour slots."""
+
+    steps: int
+    n: int
+    d: int
+    count: int = 0
+    arrays: dict[str, FloatArray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        s, n, d = self.steps, self.n, self.d
+        shapes = {
+            "p": (s, n, 2), "v": (s, n, 2), "alt": (s, n), "p0": (s, 2), "v0": (s, 2), "x_hat": (s, n, 6),
+            "p_hat": (s, n, d, 2), "theta": (s, n), "accel": (s, n, 2), "vel_sp": (s, n, 2),
+            "u_trac": (s, n, 2), "visible": (s, n),
+        }
+        self.arrays = {k: np.zeros(shape) for k, shape in shapes.items()}
+
+    def record(self, **values: Any) -> None:
+        """Store one step; keyword names are the array names above."""
+        k = self.count
+        for name, value in values.items():
+            self.arrays[name][k] = value
+        self.count = k + 1
+
+    def view(self) -> dict[str, FloatArray]:
+        """The arrays cut to the steps recorded so far."""
+        return {k: v[: self.count] for k, v in self.arrays.items()}
+
+
+def error_series(a: dict[str, FloatArray], nbr: NDArray[np.int64], used: NDArray[np.bool_], radius_m: float
+                 ) -> dict[str, FloatArray]:
+    """The five paper errors and the minimum separation, each (steps,), in m or m/s."""
+    p, v, p0, v0, x = a["p"], a["v"], a["p0"], a["v0"], a["x_hat"]
+    e_t = np.concatenate([p.mean(axis=1) - p0, v.mean(axis=1) - v0], axis=1)
+    true_pij = p[:, :, None, :] - p[:, nbr, :]
+    rel = np.linalg.norm(a["p_hat"] - true_pij, axis=-1)
+    rel = np.where(used[None], rel, 0.0).max(axis=(1, 2)) if used.any() else np.zeros(p.shape[0])
+    p_i0 = p - p0[:, None, :]
+    star = radius_m * np.stack([np.cos(a["theta"]), np.sin(a["theta"])], axis=-1)
+    p3 = np.concatenate([p, a["alt"][..., None]], axis=-1)
+    sep = np.array([pdist(q).min() if q.shape[0] > 1 else np.inf for q in p3])
+    return {
+        "tracking": np.linalg.norm(e_t, axis=1),
+        "relative_localization": rel,
+        "target_position": np.linalg.norm(x[..., P] - p_i0, axis=-1).max(axis=1),
+        "target_velocity": np.linalg.norm(x[..., V0] - v0[:, None, :], axis=-1).max(axis=1),
+        "formation": np.linalg.norm(p_i0 - star, axis=-1).max(axis=1),
+        "min_separation": sep,
+    }
+
+
+def settle_time(series: FloatArray, threshold: float, period_s: float) -> float | None:
+    """Earliest time (s) after which ``series`` stays below ``threshold``; None if it never does."""
+    above = np.flatnonzero(series >= threshold)
+    if above.size == 0:
+        return 0.0
+    last = int(above[-1])
+    return None if last + 1 >= series.shape[0] else round((last + 1) * period_s, 6)
+
+
+def summarize(series: dict[str, FloatArray], *, tail_fraction: float, settle_threshold: float,
+              period_s: float) -> dict[str, Any]:
+    """The ``errors`` block and separation figures of metrics.json."""
+    steps = series["tracking"].shape[0]
+    tail = slice(max(0, steps - max(1, int(round(tail_fraction * steps)))), steps)
+    errors = {}
+    for name in SERIES:
+        s = series[name]
+        errors[name] = {
+            "final": float(s[-1]),
+            "tail_mean": float(s[tail].mean()),
+            "tail_max": float(s[tail].max()),
+            "settle_s": settle_time(s, settle_threshold, period_s),
+        }
+    sep = series["min_separation"]
+    return {
+        "errors": errors,
+        "min_separation_m": float(sep.min()),
+        "tail_min_separation_m": float(sep[tail].min()),
+    }
+
+
+def final_spread_error(theta: FloatArray) -> float:
+    """phase_spread_error_rad: largest deviation of the final phase gaps from 2 pi / n."""
+    return spread_error(theta)
