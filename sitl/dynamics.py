@@ -11,8 +11,8 @@ FloatArray = NDArray[np.float64]
 
 def clamp_norm(x: FloatArray, bound: float) -> FloatArray:
     """Scale rows of x (n, 2) down to norm <= bound."""
-    norm = np.sqrt(np.einsum("nk,nk->n", x, x))
-    return x * np.where(norm > bound, bound / np.maximum(norm, 1e-300), 1.0)[:, None]
+    norm = np.hypot(x[:, 0], x[:, 1])
+    return x * (bound / np.maximum(norm, bound))[:, None]
 
 
 def step(

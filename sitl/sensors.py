@@ -10,16 +10,14 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 
-def ranges(position3: FloatArray, nbr: NDArray[np.int64], used: BoolArray, std: float,
-           rng: np.random.Generator) -> FloatArray:
-    """UWB ranges d_ij (n, D), m: 3-D distances to the neighbour of each slot plus N(0, std^2).
+def ranges(position3: FloatArray, nbr: NDArray[np.int64], used: BoolArray, noise: FloatArray) -> FloatArray:
+    """UWB ranges d_ij (n, D), m: 3-D distances to the neighbour of each slot plus ``noise`` (n, D), m.
 
-    NaN in unused slots.
+    NaN in unused slots; a range is never negative.
     """
     diff = position3[:, None, :] - position3[nbr]
-    d = np.sqrt(np.einsum("ndk,ndk->nd", diff, diff))
-    d = np.abs(d + rng.normal(0.0, std, d.shape)) if std > 0 else d
-    return np.where(used, d, np.nan)
+    d = np.abs(np.sqrt((diff * diff).sum(axis=-1)) + noise)
+    return d if used.all() else np.where(used, d, np.nan)
 
 
 def footprint_radius(altitude_m: FloatArray, fov_deg: float) -> FloatArray:
@@ -41,11 +39,16 @@ def blocked_by(position: FloatArray, target: FloatArray, centers: FloatArray, ra
 
 
 def visible(position: FloatArray, altitude_m: FloatArray, target: FloatArray, fov_deg: float,
-            centers: FloatArray, radii: FloatArray, occluded: BoolArray) -> BoolArray:
-    """Camera sees the target (n,): inside the footprint, line of sight clear, not in an occlusion window."""
-    dist = np.linalg.norm(position - target[None, :], axis=1)
-    inside = dist <= footprint_radius(altitude_m, fov_deg)
-    return inside & ~blocked_by(position, target, centers, radii) & ~occluded
+            centers: FloatArray, radii: FloatArray, occluded: BoolArray | None) -> BoolArray:
+    """Camera sees the target (n,): inside the footprint, line of sight clear, not in an occlusion window
+    (``occluded`` None: no window)."""
+    rel = position - target[None, :]
+    seen = np.hypot(rel[:, 0], rel[:, 1]) <= footprint_radius(altitude_m, fov_deg)
+    if centers.shape[0]:
+        seen &= ~blocked_by(position, target, centers, radii)
+    if occluded is not None:
+        seen &= ~occluded
+    return seen
 
 
 def proximity(position3: FloatArray, reach: float) -> FloatArray:

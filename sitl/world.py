@@ -53,10 +53,13 @@ class World:
         obstacles = mission.world.obstacles
         self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2)
         self._radii = np.array([o.radius for o in obstacles], dtype=float)
+        self._occlusions = mission.world.occlusions
         self._odom_prev = self.odometry()
         self.visible = np.zeros(n, dtype=bool)
         self.kind = mission.controller.setpoint or profile.setpoint
-        self._collision_reach = mission.controller.collision.d_safe if mission.controller.collision else None
+        # The proximity sensor sees twice as far as d_safe, so that closing speeds are known in time.
+        col = mission.controller.collision
+        self._collision_reach = 2.0 * col.d_safe if col else None
 
     @property
     def time_s(self) -> float:
@@ -70,27 +73,31 @@ class World:
         """Each vehicle's position in its own private odometry frame (n, 2), m."""
         return self.position - self.origin
 
-    def occluded(self) -> NDArray[np.bool_]:
-        """(n,) vehicles inside an occlusion window now."""
+    def occluded(self) -> NDArray[np.bool_] | None:
+        """(n,) vehicles inside an occlusion window now (None: no window is defined)."""
+        if not self._occlusions:
+            return None
         out = np.zeros(self.n, dtype=bool)
         t = self.time_s
-        for occ in self.mission.world.occlusions:
+        for occ in self._occlusions:
             if occ.start <= t < occ.end:
                 out[np.array(occ.vehicles) - 1] = True
         return out
 
     def sense(self) -> Measurements:
         """What every agent measures at step k (eq. ``measurements``)."""
-        s, rng = self.mission.sensors, self._rng_sense
+        s = self.mission.sensors
+        # One draw per step for every sensor keeps the stream reproducible whatever is visible.
+        noise = self._rng_sense.standard_normal((self.n, 4 + self.nbr.shape[1]))
         odom = self.odometry()
-        delta = odom - self._odom_prev + rng.normal(0.0, s.odometry_noise, (self.n, 2))
+        delta = odom - self._odom_prev + s.odometry_noise * noise[:, 0:2]
         self._odom_prev = odom
         p3 = self.position3()
-        d = sensors.ranges(p3, self.nbr, self.nbr_used, s.range_noise, rng)
+        d = sensors.ranges(p3, self.nbr, self.nbr_used, s.range_noise * noise[:, 4:])
         p0 = self.target.position
         self.visible = sensors.visible(self.position, self.altitude, p0, s.camera_fov_deg,
                                        self._centers, self._radii, self.occluded())
-        q = self.position - p0[None, :] + rng.normal(0.0, s.target_noise, (self.n, 2))
+        q = self.position - p0[None, :] + s.target_noise * noise[:, 2:4]
         prox = sensors.proximity(p3, self._collision_reach) if self._collision_reach else None
         return Measurements(delta=delta, ranges=d, target=np.where(self.visible[:, None], q, np.nan),
                             target_valid=self.visible.copy(), proximity=prox)

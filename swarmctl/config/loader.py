@@ -101,7 +101,8 @@ def _message(err: dict[str, Any]) -> str:
     bounds = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}
     if kind in bounds:
         limit = next(iter(ctx.values()))
-        return f"must be {bounds[kind]} {limit}, got {_shown(got)}"
+        shown_limit = f"{limit:g}" if isinstance(limit, (int, float)) else str(limit)
+        return f"must be {bounds[kind]} {shown_limit}, got {_shown(got)}"
     if kind == "extra_forbidden":
         return "unknown key"
     if kind == "missing":

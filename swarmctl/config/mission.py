@@ -105,6 +105,8 @@ class DkfConfig(Section):
     target_process_noise: NonNeg = 0.04
     vehicle_process_noise: NonNeg = 0.001
     warm_start: Bool = True
+    indirect_weighting: Literal["adaptive", "paper"] = "adaptive"
+    """How much an aligned neighbour measurement counts: by its learnt error, or like a direct one (paper)."""
     min_measurement_std: Pos = 0.001
     """m: floor of the noise std the filter assumes (noise-free missions still need R > 0)."""
 
@@ -120,7 +122,11 @@ class CollisionConfig(Section):
     k1: Pos
     k2: Pos
     d_safe: Pos
+    """m: range of the proximity sensing that feeds the term."""
     u_max: Pos
+    """U_safe, m/s^2."""
+    priority: Bool = True
+    """Cancel command components that close on a near vehicle (false: the paper's plain sum)."""
 
 
 class ControllerConfig(Section):
@@ -131,6 +137,8 @@ class ControllerConfig(Section):
     setpoint: Literal["acceleration", "velocity"] | None = None
     """None: the vehicle profile's preference."""
     collision: CollisionConfig | None = None
+    range_gate: Pos | None = 0.1
+    """An edge enters u_trac only while | |p_hat_ij| - d_ij | <= range_gate * d_ij (null: always, as the paper)."""
     allow_unproven_gains: Bool = False
 
 
@@ -294,6 +302,14 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     if not chk.ok:
         msg = (f"violates Theorem 2: need k_p T = {chk.kv_low:.4g} < k_v < 4/(lambda_n T U_trac) = "
                f"{chk.kv_high:.4g}, got {c.kv}")
+        if c.allow_unproven_gains:
+            warnings.append(("controller.kv", msg))
+        else:
+            errors.append(("controller.kv", msg + " (set controller.allow_unproven_gains: true to fly anyway)"))
+    elif chk.spectral_radius >= 1.0:
+        msg = (f"satisfies Theorem 2 but the unsaturated error dynamics are unstable (spectral radius "
+               f"{chk.spectral_radius:.4f}): the exact bound is k_v < 2/(lambda_n T) + k_p T/2 = "
+               f"{chk.kv_exact_high:.4g}, got {c.kv}")
         if c.allow_unproven_gains:
             warnings.append(("controller.kv", msg))
         else:

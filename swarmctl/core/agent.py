@@ -96,6 +96,13 @@ class AgentParams:
     """Vehicle limit, m/s."""
     max_accel: float
     """Vehicle limit, m/s^2."""
+    accel_gain: float = 1.0
+    """Share of the commanded u_i the vehicle realises within one period: 1 for acceleration setpoints,
+    1 - exp(-T / tau) for velocity setpoints tracked by a first-order loop (the DKF's B u_i,k-1)."""
+    adaptive_indirect: bool = True
+    """Weight indirect target measurements by their learnt error (False: the paper's R_j0 = R)."""
+    range_gate: float | None = None
+    """Use an edge in the controller only while | |p_hat_ij| - d_ij | <= range_gate * d_ij (None: always)."""
     dz2: FloatArray | None = None
     """(B, D) squared altitude difference to each neighbour, m^2; None when all fly at one altitude."""
 
@@ -154,6 +161,11 @@ class Measurements:
     target_valid: BoolArray
     proximity: FloatArray | None = None
 
+    def take(self, rows: IntArray) -> Measurements:
+        """The measurements of agents ``rows`` only."""
+        prox = None if self.proximity is None else self.proximity[rows]
+        return Measurements(self.delta[rows], self.ranges[rows], self.target[rows], self.target_valid[rows], prox)
+
 
 @dataclass(frozen=True, slots=True)
 class Command:
@@ -195,6 +207,10 @@ class AgentState:
         u_i,k-1, m/s^2.
     seq : (B,) int
         Last message sequence number.
+    ind_var : (B, D) float
+        Learnt variance of each neighbour's aligned target measurement, m^2 (NaN: not yet).
+    proximity : (B, M, 2) float or None
+        The previous proximity reading (for closing speeds).
     """
 
     k: int
@@ -210,12 +226,18 @@ class AgentState:
     phase_stamp: FloatArray
     u_prev: FloatArray
     seq: IntArray
+    ind_var: FloatArray
+    proximity: FloatArray | None = None
 
 
-def init(p: AgentParams, rng: np.random.Generator) -> AgentState:
-    """Initial state (paper section VI: x_hat = 0, P = p0 I, Gamma = gamma0 I, random phases)."""
+def init(p: AgentParams, seed: int) -> AgentState:
+    """Initial state (paper section VI: x_hat = 0, P = p0 I, Gamma = gamma0 I, random phases).
+
+    Each vehicle's random phase comes from its own generator seeded with (seed, vehicle index), so an
+    agent starts the same whether it runs alone on a companion computer or in a batch.
+    """
     b, d, n = p.batch, p.nbr.shape[1], p.n_total
-    fallback = rng.uniform(0.0, 2.0 * np.pi, size=b)
+    fallback = np.array([np.random.default_rng([seed, int(i)]).uniform(0.0, 2.0 * np.pi) for i in p.index])
     theta = fallback.copy() if p.phase_init == "random" else np.full(b, np.nan)
     cov = np.broadcast_to(p.p0 * np.eye(3), (b, 3, 3)).copy()
     return AgentState(
@@ -232,13 +254,14 @@ def init(p: AgentParams, rng: np.random.Generator) -> AgentState:
         phase_stamp=np.full((b, n), -1.0),
         u_prev=np.zeros((b, 2)),
         seq=np.full(b, -1, dtype=np.int64),
+        ind_var=np.full((b, d), np.nan),
     )
 
 
 def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState, AgentMessage]:
     """First half of step k: DKF prediction (eq. ``predictDKF``) and the outgoing message."""
     k, t = s.k, p.period_s
-    x_bar, cov_bar = target_filter.predict(s.x, s.cov, s.u_prev, p.transition, p.process_noise, t)
+    x_bar, cov_bar = target_filter.predict(s.x, s.cov, p.accel_gain * s.u_prev, p.transition, p.process_noise, t)
     have_delta = np.all(np.isfinite(m.delta), axis=1)
     start = ~s.initialised & m.target_valid
     if start.any():
@@ -264,7 +287,8 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
     state = AgentState(
         k=k, rlse=s.rlse, x=s.x, cov=s.cov, x_bar=x_bar, cov_bar=cov_bar,
         initialised=s.initialised | m.target_valid, theta=theta, theta_fallback=s.theta_fallback,
-        phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=s.u_prev, seq=seq,
+        phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=s.u_prev, seq=seq, ind_var=s.ind_var,
+        proximity=s.proximity,
     )
     return state, msg
 
@@ -304,12 +328,23 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     q_valid = usable & nb.q_valid
     target_aligned = x_bar_j[..., :4].copy()
     target_aligned[..., P] += shift
-    nbrs = target_filter.Neighbours(
-        q_aligned=np.where(q_valid[..., None], nb.q + shift, 0.0), q_valid=q_valid,
-        target_aligned=target_aligned, usable=usable,
-    )
+    q_aligned = np.where(q_valid[..., None], nb.q + shift, 0.0)
+    ind_var = s.ind_var
+    if p.adaptive_indirect:
+        # Learn how far each neighbour's aligned measurement falls from our own direct one: that is
+        # the RLSE error the paper's R_j0 leaves out. It is only learnt while both see the target.
+        both = q_valid & m.target_valid[:, None]
+        err = q_aligned - np.where(m.target_valid[:, None], m.target, 0.0)[:, None, :]
+        ind_var = np.where(np.isnan(ind_var), d_plane * d_plane, ind_var)
+        ind_var = np.where(both, 0.95 * ind_var + 0.05 * (err * err).sum(axis=-1), ind_var)
+        precision = 1.0 / (p.std_target * p.std_target + ind_var)
+    else:
+        precision = np.full(q_valid.shape, 1.0 / (p.std_target * p.std_target))
+    nbrs = target_filter.Neighbours(q_aligned=q_aligned, q_valid=q_valid, q_precision=precision,
+                                    target_aligned=target_aligned, usable=usable)
+    # delta_i,k = T v_i,k-1 under eq. dynamic, while H x_k = T v_i,k = T v_i,k-1 + T^2 u_i,k-1.
     x_hat, cov = target_filter.correct(
-        s.x_bar, s.cov_bar, m.target, m.target_valid, delta_i, have_di, nbrs,
+        s.x_bar, s.cov_bar, m.target, m.target_valid, delta_i + (t * t * p.accel_gain) * s.u_prev, have_di, nbrs,
         period_s=t, std_q=p.std_target, std_delta=p.std_delta, consensus_gain=p.consensus_gain,
     )
 
@@ -332,19 +367,27 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     theta_all[:, 1:] = nb.theta + age * dth
     p_star, v_star, u_star = pattern.desired(theta_all, radius_m=p.radius_m, phase_step_rad=dth, period_s=t)
     v_i = x_hat[:, VI]
+    a_ij = usable * p.nbr_weight
+    if p.range_gate is not None:
+        # An edge steers the vehicle only once its estimate agrees with the measured range.
+        a_ij = a_ij * (np.abs(np.hypot(p_ij[..., 0], p_ij[..., 1]) - d_plane) <= p.range_gate * d_plane)
     u_trac = controller.tracking_term(
-        p_ij, p_star[:, :1] - p_star[:, 1:], v_i, v_j, v_star[:, :1] - v_star[:, 1:], usable * p.nbr_weight,
+        p_ij, p_star[:, :1] - p_star[:, 1:], v_i, v_j, v_star[:, :1] - v_star[:, 1:], a_ij,
         x_hat[:, P], p_star[:, 0], x_hat[:, V0], v_star[:, 0], p.target_weight, kp=p.kp, kv=p.kv,
     )
     accel = controller.saturate(u_trac, p.u_trac) + u_star[:, 0]
     if p.collision is not None and m.proximity is not None:
-        accel = accel + controller.saturate(controller.collision_term(m.proximity, p.collision), p.collision.u_max)
+        col = p.collision
+        if col.priority:
+            accel = controller.yield_to(m.proximity, s.proximity, accel, col.d_safe, t)
+        accel = accel + controller.saturate(controller.collision_term(m.proximity, col), col.u_max)
     accel = controller.saturate(accel, p.max_accel)
     velocity = controller.saturate(v_i + t * accel, p.max_speed)
 
     state = AgentState(
         k=k + 1, rlse=rlse, x=x_hat, cov=cov, x_bar=s.x_bar, cov_bar=s.cov_bar,
         initialised=s.initialised, theta=theta_next, theta_fallback=s.theta_fallback,
-        phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=accel, seq=s.seq,
+        phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=accel, seq=s.seq, ind_var=ind_var,
+        proximity=m.proximity,
     )
     return state, Command(accel=accel, velocity=velocity, u_trac=u_trac)

@@ -26,6 +26,8 @@ class CollisionParams:
     k2: float
     d_safe: float
     u_max: float
+    priority: bool = True
+    """Also cancel every command component that closes on a point within d_safe (see :func:`yield_to`)."""
 
 
 def saturate(u: FloatArray, bound: float) -> FloatArray:
@@ -85,3 +87,34 @@ def collision_term(points: FloatArray, c: CollisionParams) -> FloatArray:
     mag = np.where(near, c.k1 * np.exp(-(safe_dist**2) / c.k2), 0.0)
     unit = np.where(near[..., None], points / safe_dist[..., None], 0.0)
     return -np.einsum("bm,bmk->bk", mag, unit)
+
+
+def yield_to(points: FloatArray, previous: FloatArray | None, accel: FloatArray, d_safe: float, period_s: float
+             ) -> FloatArray:
+    """Remove from ``accel`` (B, 2) what would close on a sensed point that is, or within two periods will
+    be, inside ``d_safe``.
+
+    The paper adds the bounded repulsion to the bounded tracking term, and with U_safe < U_trac the
+    tracking term can still push two vehicles together while the relative estimates are wrong
+    (the first seconds, before the RLSE converges). Here the closing speed c of each point comes from
+    two consecutive proximity readings (``previous``, same slots), and for every point with
+    |r| - 2 T c <= d_safe the command loses its closing part max(0, a.e + c / T) e, so that the vehicle
+    stops closing within a period. Points are handled one after another (exact for one point,
+    conservative for several).
+    """
+    dist = np.hypot(points[..., 0], points[..., 1])
+    safe = np.where(np.isfinite(dist) & (dist > 0.0), dist, np.inf)
+    unit = np.where(np.isfinite(safe)[..., None], points / np.where(np.isfinite(safe), safe, 1.0)[..., None], 0.0)
+    closing = np.zeros_like(dist)
+    if previous is not None:
+        rate = ((previous - points) * unit).sum(axis=-1) / period_s        # > 0 while approaching
+        closing = np.where(np.isfinite(rate), np.maximum(rate, 0.0), 0.0)
+    near = safe - 2.0 * period_s * closing <= d_safe
+    if not near.any():
+        return accel
+    a = accel.copy()
+    for m in np.flatnonzero(near.any(axis=0)):
+        e = unit[:, m] * near[:, m, None]
+        cut = np.maximum(0.0, (a * e).sum(axis=1) + closing[:, m] / period_s)
+        a -= cut[:, None] * e
+    return a

@@ -112,6 +112,10 @@ class GainCheck:
     the gains satisfy it. ``spectral_radius`` is max |s| over the roots of the paper's characteristic
     polynomial p(s, lambda_i) with no saturation (s_i = 1): below 1 means the linear error dynamics
     (eq. ``error_dynamic``) are stable.
+
+    The paper's upper bound is not sufficient: the third Routh condition of its own proof,
+    k_p T^2 lambda - 2 k_v T lambda + 4 > 0, gives k_v < 2 / (lambda T) + k_p T / 2, about half of
+    4 / (lambda T). ``kv_exact_high`` reports it (docs/algorithm.md).
     """
 
     kv_low: float
@@ -119,6 +123,8 @@ class GainCheck:
     lambda_max: float
     ok: bool
     spectral_radius: float
+    kv_exact_high: float
+    """The exact upper bound 2 / (lambda_n T) + k_p T / 2 from the same Routh conditions (s_i = 1)."""
 
 
 def theorem2(kp: float, kv: float, period_s: float, u_trac: float, eigenvalues: FloatArray) -> GainCheck:
@@ -131,4 +137,5 @@ def theorem2(kp: float, kv: float, period_s: float, u_trac: float, eigenvalues: 
         b = kv * period_s * lam - 2.0
         c = kp * period_s**2 * lam - kv * period_s * lam + 1.0
         radius = max(radius, float(np.max(np.abs(np.roots([1.0, b, c])))))
-    return GainCheck(kv_low=low, kv_high=high, lambda_max=lam_n, ok=bool(low < kv < high), spectral_radius=radius)
+    return GainCheck(kv_low=low, kv_high=high, lambda_max=lam_n, ok=bool(low < kv < high), spectral_radius=radius,
+                     kv_exact_high=2.0 / (lam_n * period_s) + 0.5 * kp * period_s)

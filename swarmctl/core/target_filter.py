@@ -82,6 +82,8 @@ class Neighbours:
         q_j0 + p_hat_ij: the indirect measurement of p_i0, m (0 where not valid).
     q_valid : (B, D) bool
         Neighbour j saw the target (and its message is usable).
+    q_precision : (B, D) float
+        1 / variance of each indirect measurement, m^-2 (the paper: 1 / sigma_q^2, as a direct one).
     target_aligned : (B, D, 4) float
         [p_bar_j0 + p_hat_ij, v_bar_0^j]: j's prediction of the target part of x_i0 (0 where not usable).
     usable : (B, D) bool
@@ -90,6 +92,7 @@ class Neighbours:
 
     q_aligned: FloatArray
     q_valid: BoolArray
+    q_precision: FloatArray
     target_aligned: FloatArray
     usable: BoolArray
 
@@ -110,8 +113,8 @@ def correct(
 ) -> tuple[FloatArray, FloatArray]:
     """Eq. ``correctDKF``.
 
-    Every source s in N_i ∪ {i} adds H^T R^-1 H to the information and H^T R^-1 (z_s - H x_bar) to the
-    correction. A source that did not see the target drops its position part; its delta part (which
+    Every source s in N_i ∪ {i} adds H^T R_s^-1 H to the information and H^T R_s^-1 (z_s - H x_bar) to
+    the correction. A source that did not see the target drops its position part; its delta part (which
     is agent i's own delta_i, eq. ``z_x_change``) stays while its message is usable. With no
     position source at all the target part is only predicted (plus consensus). A NaN delta_own
     (odometry dropout) removes every delta part.
@@ -138,9 +141,10 @@ def correct(
     x_hat : (B, 6), cov : (B, 3, 3)
     """
     t = period_s
-    n_q = q_own_valid + nbrs.q_valid.sum(axis=1)
+    w_own = q_own_valid / (std_q * std_q)
+    w_nbr = nbrs.q_valid * nbrs.q_precision
+    lam_q = w_own + w_nbr.sum(axis=1)
     n_d = np.where(have_delta, 1.0 + nbrs.usable.sum(axis=1), 0.0)
-    lam_q = n_q / (std_q * std_q)
     lam_d = n_d / (std_delta * std_delta)
 
     # M = Lambda H P H^T + I (2 x 2) and its inverse in closed form.
@@ -159,9 +163,9 @@ def correct(
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
     x3 = x_bar.reshape(-1, 3, 2)
-    q_sum = np.where(q_own_valid[:, None], q_own, 0.0) + nbrs.q_aligned.sum(axis=1)
+    q_sum = np.where(q_own_valid[:, None], q_own, 0.0) * w_own[:, None] + (nbrs.q_aligned * w_nbr[..., None]).sum(1)
     resid = np.empty((x_bar.shape[0], 2, 2))
-    resid[:, 0] = q_sum / np.maximum(n_q, 1)[:, None] - x3[:, 0]
+    resid[:, 0] = q_sum / np.where(lam_q > 0, lam_q, 1.0)[:, None] - x3[:, 0]
     resid[:, 1] = delta_own - t * x3[:, 2]
     diff = nbrs.target_aligned.sum(axis=1) - nbrs.usable.sum(axis=1)[:, None] * x_bar[:, :4]
     x_hat = x_bar + np.matmul(gain, resid).reshape(-1, 6)

@@ -57,8 +57,13 @@ def agent_params(mission: Mission, profile: VehicleProfile) -> AgentParams:
         kp=c.kp,
         kv=c.kv,
         u_trac=c.u_max,
-        collision=None if col is None else CollisionParams(k1=col.k1, k2=col.k2, d_safe=col.d_safe, u_max=col.u_max),
+        collision=None if col is None else CollisionParams(k1=col.k1, k2=col.k2, d_safe=col.d_safe, u_max=col.u_max,
+                                                        priority=col.priority),
         max_speed=profile.max_speed,
         max_accel=profile.max_accel,
+        accel_gain=1.0 if (c.setpoint or profile.setpoint) == "acceleration"
+        else float(1.0 - np.exp(-t / profile.velocity_time_constant)),
+        adaptive_indirect=est.dkf.indirect_weighting == "adaptive",
+        range_gate=c.range_gate,
         dz2=None if np.all(alt == alt[0]) else np.where(used, (alt[:, None] - alt[nbr]) ** 2, 0.0),
     )

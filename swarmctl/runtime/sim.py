@@ -35,10 +35,10 @@ class RunResult:
     run_dir: Path | None
 
 
-def seeds(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
-    """Independent generators for the world, the comms model and the agents, all from the mission seed."""
+def seeds(seed: int) -> tuple[np.random.Generator, np.random.Generator, int]:
+    """Independent generators for the world and the comms model, and the agents' seed, from the mission seed."""
     world, comms, agents = np.random.SeedSequence(seed).spawn(3)
-    return np.random.default_rng(world), np.random.default_rng(comms), np.random.default_rng(agents)
+    return np.random.default_rng(world), np.random.default_rng(comms), int(agents.generate_state(1)[0])
 
 
 def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, overrides: dict[str, Any] | None = None,
@@ -49,10 +49,10 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
     events.jsonl; None writes nothing.
     """
     m, prof = loaded.mission, loaded.profile
-    rng_world, rng_comms, rng_agents = seeds(m.seed)
+    rng_world, rng_comms, agent_seed = seeds(m.seed)
     world = World(m, prof, rng_world)
     params = agent_params(m, prof)
-    state = agent.init(params, rng_agents)
+    state = agent.init(params, agent_seed)
     bus = Bus(params.nbr, params.nbr_used, m.vehicles.count, drop=m.comms.drop,
               latency_steps=m.comms.latency_steps, rng=rng_comms)
     steps = m.steps

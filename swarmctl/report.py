@@ -1,0 +1,87 @@
+"""Plain-text renderings of a mission check and of a run's metrics for the terminal."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .config.loader import LoadedMission
+from .core import graph, pattern
+from .runtime.metrics import SERIES
+from sitl.target import max_speed
+
+LABELS = {
+    "tracking": "tracking |e_t| (m)",
+    "relative_localization": "relative localization max|p~_ij| (m)",
+    "target_position": "target position max|p~_i0| (m)",
+    "target_velocity": "target velocity max|v~_0| (m/s)",
+    "formation": "formation max|e_pi| (m)",
+}
+
+
+def _fmt(x: float | None, unit: str = "") -> str:
+    return "never" if x is None else f"{x:.4g}{unit}"
+
+
+def check_lines(lm: LoadedMission) -> list[str]:
+    """The derived quantities of a valid mission, one fact per line."""
+    m, prof = lm.mission, lm.profile
+    n, t = m.vehicles.count, m.period
+    adj = m.adjacency()
+    eig = graph.eigenvalues_f(adj, m.target_weights())
+    c = m.controller
+    chk = graph.theorem2(c.kp, c.kv, t, c.u_max, eig)
+    vc = pattern.circling_speed(m.formation.radius, m.formation.phase_step, t)
+    v0 = max_speed(m.target, t, m.steps)
+    need = v0 + vc
+    gains = np.array(m.formation.coupling) if m.formation.coupling else pattern.default_coupling(n)
+    lines = [
+        f"{lm.path}: valid ({m.name}: {n} x {prof.name} [{lm.profile_path}], {m.duration:g} s at T = {t:g} s, "
+        f"seed {m.seed})",
+        f"graph: {m.topology.kind}, a_ij = {m.topology.weight:.4g}, a_i0 = {m.topology.target_weight:.4g}, "
+        f"connected, {'undirected' if graph.is_symmetric(adj) else 'directed'}, "
+        f"{'circulant' if graph.is_circulant(adj) else 'not circulant'}",
+        "eigenvalues of L_f (with the target links): " + " ".join(f"{x:.4g}" for x in eig),
+        f"Theorem 2: k_p T = {chk.kv_low:.4g} < k_v < 4/(lambda_n T U_trac) = {chk.kv_high:.4g}; "
+        f"k_v = {c.kv:g}: {'satisfied' if chk.ok else 'VIOLATED'}",
+        f"  exact bound from the same Routh conditions: k_v < 2/(lambda_n T) + k_p T/2 = {chk.kv_exact_high:.4g}",
+        f"  spectral radius of the unsaturated error dynamics: {chk.spectral_radius:.5f}"
+        + (f" (time constant {t / max(1e-12, 1 - chk.spectral_radius):.3g} s)" if chk.spectral_radius < 1 else
+           " (unstable)"),
+        f"circling speed v_c = 2 rho sin(dtheta/2) / T = {vc:.4g} m/s "
+        f"({'counter-clockwise' if m.formation.phase_step > 0 else 'clockwise'})",
+        f"needed speed v_max0 + v_c = {v0:.4g} + {vc:.4g} = {need:.4g} m/s; profile max_speed {prof.max_speed:g} m/s: "
+        + ("OK" if need < prof.max_speed else "NOT ENOUGH"),
+        f"phase graph: {m.formation.phase_graph}; coupling K = [{', '.join(f'{k:g}' for k in gains)}]"
+        + (" (paper's rule)" if m.formation.coupling is None else ""),
+        f"setpoint: {c.setpoint or prof.setpoint}; U_trac = {c.u_max:g} m/s^2; collision term: "
+        + ("off" if c.collision is None else
+           f"k1 = {c.collision.k1:g}, k2 = {c.collision.k2:g}, d_safe = {c.collision.d_safe:g} m, "
+           f"U_safe = {c.collision.u_max:g} m/s^2"),
+    ]
+    warnings = [f"warning: {key}: {msg}" for key, msg in lm.warnings]
+    if need >= prof.max_speed:
+        warnings.append(f"warning: formation: the vehicles need {need:.3g} m/s but {prof.name} flies at most "
+                        f"{prof.max_speed:g} m/s (the paper assumes v_max_i > v_max0 + v_c)")
+    return lines + warnings
+
+
+def metrics_lines(metrics: dict[str, Any]) -> list[str]:
+    """A one-screen summary of metrics.json."""
+    m = metrics
+    lines = [
+        f"{m['mission']}: {m['vehicles']} vehicles, {m['duration_s']:g} s simulated in {m['wall_s']:.3g} s "
+        f"({m['realtime_factor']:.4g}x real time), {m['transport']}, seed {m['seed']}",
+        f"{'':40s}{'final':>10s}{'tail mean':>11s}{'tail max':>10s}{'settle':>10s}",
+    ]
+    for name in SERIES:
+        e = m["errors"][name]
+        lines.append(f"{LABELS[name]:40s}{e['final']:10.4f}{e['tail_mean']:11.4f}{e['tail_max']:10.4f}"
+                     f"{_fmt(e['settle_s'], ' s'):>10s}")
+    lines.append(f"min separation {m['min_separation_m']:.3f} m (tail {m['tail_min_separation_m']:.3f} m), "
+                 f"phase spread error {m['phase_spread_error_rad']:.2e} rad, occluded steps {m['occluded_steps']}")
+    if m.get("desired_separation_warnings"):
+        lines.append(f"warning: desired positions came closer than the safe distance "
+                     f"{m['desired_separation_warnings']} time(s); see events.jsonl")
+    return lines

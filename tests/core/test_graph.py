@@ -1,0 +1,74 @@
+import numpy as np
+import pytest
+
+from swarmctl.core import graph
+
+
+def test_ring_of_four_is_the_papers_matrix():
+    a = graph.ring(4, 1.0)
+    assert np.array_equal(a, [[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]])
+
+
+def test_eigenvalues_of_the_papers_graph():
+    # L_f = (2a + a0) I - A for the ring: eigenvalues a0 + a (2 - 2 cos(2 pi m / 4))
+    eig = graph.eigenvalues_f(graph.ring(4, 1 / 3), np.full(4, 1 / 3))
+    assert eig == pytest.approx([1 / 3, 1, 1, 5 / 3])
+
+
+@pytest.mark.parametrize("n,offsets", [(5, [1]), (8, [1, 2]), (9, [1, 3]), (12, [1, 2, 4])])
+def test_circulant_graphs_are_symmetric_connected_circulant(n, offsets):
+    a = graph.circulant(n, offsets, 0.5)
+    assert graph.is_symmetric(a) and graph.is_connected(a) and graph.is_circulant(a) and graph.is_uniform(a)
+
+
+def test_disconnected_and_directed_graphs_are_detected():
+    a = np.zeros((4, 4))
+    a[0, 1] = a[1, 0] = a[2, 3] = a[3, 2] = 1
+    assert not graph.is_connected(a)
+    b = graph.ring(4, 1.0)
+    b[0, 1] = 0
+    assert not graph.is_symmetric(b)
+    c = graph.ring(4, 1.0)
+    c[0, 2] = c[2, 0] = 1
+    assert not graph.is_circulant(c)
+
+
+def test_neighbour_table_pads_unused_slots():
+    a = np.zeros((3, 3))
+    a[0, 1] = a[1, 0] = a[1, 2] = a[2, 1] = 0.5
+    ids, w, used = graph.neighbour_table(a)
+    assert ids.shape == (3, 2)
+    assert used.tolist() == [[True, False], [True, True], [True, False]]
+    assert ids[1].tolist() == [0, 2] and w[1].tolist() == [0.5, 0.5]
+
+
+def _routh_stable(kp, kv, t, lam):
+    # bilinear transform of p(s, lambda) (proof of Theorem 2, s_i = 1): all coefficients positive
+    c2, c1, c0 = kp * t * t * lam, 2 * (kv * t * lam - kp * t * t * lam), kp * t * t * lam - 2 * kv * t * lam + 4
+    return c2 > 0 and c1 > 0 and c0 > 0
+
+
+@pytest.mark.parametrize("u_trac", [0.7, 1.0])
+def test_gain_check_agrees_with_theorem_2_on_a_grid(u_trac):
+    eig = graph.eigenvalues_f(graph.ring(4, 1 / 3), np.full(4, 1 / 3))
+    t = 0.1
+    for kp in np.linspace(0.1, 40, 25):
+        for kv in np.linspace(0.05, 60, 41):
+            chk = graph.theorem2(kp, kv, t, u_trac, eig)
+            assert chk.ok == (kp * t < kv < 4 / (eig.max() * t * u_trac))
+            # the spectral radius is an independent, exact test of the unsaturated error dynamics
+            stable = all(_routh_stable(kp, kv, t, lam) for lam in eig)
+            if abs(chk.spectral_radius - 1) > 1e-9:
+                assert (chk.spectral_radius < 1) == stable, (kp, kv)
+            exact = kp * t < kv < 2 / (eig.max() * t) + kp * t / 2
+            assert stable == exact
+            assert chk.kv_exact_high == 2 / (eig.max() * t) + kp * t / 2
+
+
+def test_the_papers_interval_is_not_sufficient():
+    """Theorem 2's k_v < 4/(lambda_n T U_trac) admits unstable gains: the bilinear-transformed constant
+    coefficient k_p T^2 lambda - 2 k_v T lambda + 4 > 0 gives k_v < 2/(lambda T) + k_p T/2."""
+    eig = graph.eigenvalues_f(graph.ring(4, 1 / 3), np.full(4, 1 / 3))
+    chk = graph.theorem2(0.1, 20.0, 0.1, 1.0, eig)
+    assert chk.ok                      # inside the paper's interval (k_v < 24)
+    assert chk.spectral_radius > 1     # yet the error dynamics diverge (k_v > 12.005)

@@ -1,0 +1,92 @@
+"""The paper's six scenarios, headless, with their error series asserted against bounds."""
+
+import json
+
+import numpy as np
+import pytest
+
+from swarmctl.runtime.sim import run_headless
+from tests.conftest import mission
+
+NOISE_FREE = {"sensors": {"odometry_noise": 0.0, "range_noise": 0.0, "target_noise": 0.0, "camera_fov_deg": 90},
+              "world": {"process_noise": 0.0}}
+
+
+def _errors(result, name):
+    return result.metrics["errors"][name]
+
+
+def test_noise_free_track_is_exact():
+    r = run_headless(mission("track", duration=200, **NOISE_FREE))
+    rel = r.series["relative_localization"]
+    assert rel[-1000:].max() < 1e-6                      # the RLSE is exact once excited
+    assert _errors(r, "tracking")["final"] < 0.05
+    assert _errors(r, "target_position")["final"] < 1e-6
+    assert r.metrics["phase_spread_error_rad"] < 1e-6
+
+
+def test_track_with_noise_meets_the_bounds():
+    r = run_headless(mission("track"))
+    e = r.metrics["errors"]
+    msg = json.dumps(e)
+    assert e["tracking"]["tail_mean"] < 0.1, msg
+    assert e["formation"]["tail_mean"] < 0.35, msg
+    assert e["relative_localization"]["tail_mean"] < 0.4, msg
+    assert e["target_position"]["tail_mean"] < 0.25, msg
+    assert r.metrics["tail_min_separation_m"] > 4.0      # the even spread gives rho sqrt(2) = 5.66 m
+    assert r.metrics["phase_spread_error_rad"] < 1e-3
+    assert e["tracking"]["settle_s"] is not None and e["tracking"]["settle_s"] < 90
+
+
+def test_track_varying_stays_bounded():
+    r = run_headless(mission("track_varying"))
+    assert _errors(r, "tracking")["tail_max"] < 1.0
+    assert r.metrics["duration_s"] == 200
+
+
+def test_track_occlusion_keeps_tracking_through_the_window():
+    r = run_headless(mission("track_occlusion"))
+    t = np.arange(r.series["tracking"].shape[0]) * 0.1
+    inside = (t >= 27.3) & (t < 34.2)
+    assert r.metrics["occluded_steps"] == int(inside.sum()) == 69
+    visible = r.arrays["visible"]
+    assert not visible[inside][:, 2:].any() and visible[inside][:, :2].all()
+    err = r.series["target_position"]
+    assert err[inside].max() < 1.0
+    after = (t >= 40) & (t < 60)
+    assert err[after].mean() < 0.25                       # recovered after the window
+    assert _errors(r, "target_position")["tail_mean"] < 0.25
+
+
+@pytest.mark.parametrize("name", ["lab_constant", "lab_varying", "lab_occlusion"])
+def test_lab_missions_converge_with_the_collision_term(name):
+    r = run_headless(mission(name))
+    e = r.metrics["errors"]
+    msg = json.dumps(e)
+    assert e["tracking"]["tail_mean"] < 0.1, msg          # a quarter of rho = 0.4 m
+    assert e["formation"]["tail_mean"] < 0.25, msg
+    assert e["relative_localization"]["tail_mean"] < 0.1, msg
+    assert e["target_position"]["tail_mean"] < 0.05, msg
+    assert r.metrics["min_separation_m"] > 0.3
+
+
+def test_lab_occlusion_hides_the_target_from_vehicle_2_at_the_start():
+    r = run_headless(mission("lab_occlusion", duration=20))
+    visible = r.arrays["visible"]
+    assert not visible[0, 1] and visible[0, [0, 2, 3]].all()
+    assert r.metrics["occluded_steps"] > 0
+
+
+def _without_wall(metrics):
+    return {k: v for k, v in metrics.items() if k not in ("wall_s", "realtime_factor")}
+
+
+def test_same_seed_same_metrics_and_different_seed_differs(tmp_path):
+    a = run_headless(mission("track", duration=40), tmp_path / "a")
+    b = run_headless(mission("track", duration=40), tmp_path / "b")
+    c = run_headless(mission("track", duration=40, seed=2), tmp_path / "c")
+    ja, jb, jc = (json.loads((tmp_path / x / "metrics.json").read_text()) for x in "abc")
+    assert _without_wall(ja) == _without_wall(jb)
+    assert _without_wall(ja) != _without_wall(jc)
+    assert (tmp_path / "a" / "timeseries.csv").read_bytes() == (tmp_path / "b" / "timeseries.csv").read_bytes()
+    assert a.metrics["seed"] == 1 and c.metrics["seed"] == 2
