@@ -1,0 +1,257 @@
+"""MAVLink 2 framing for the emulator: batch encoding with numpy and a small datagram parser.
+
+pymavlink builds one Python object per message, which costs tens of microseconds each; the
+emulator sends hundreds of messages per vehicle and second, so it encodes a whole stream (one
+message type for many vehicles) at once: the payloads are a numpy structured array in wire order,
+headers are filled column-wise, and only the CRC is computed per message (in C, by fastcrc).
+Message layouts and CRC extras come from the generated swarmctl dialect, so the wire format is
+exactly pymavlink's.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+MAGIC_V2 = 0xFD
+MAGIC_V1 = 0xFE
+HEADER_LEN = 10  # magic .. msgid
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+
+_NUMPY_TYPES = {
+    "B": "u1",
+    "b": "i1",
+    "H": "<u2",
+    "h": "<i2",
+    "I": "<u4",
+    "i": "<i4",
+    "Q": "<u8",
+    "q": "<i8",
+    "f": "<f4",
+    "d": "<f8",
+}
+
+
+def _crc_function(dialect: ModuleType) -> Callable[[Any], int]:
+    try:
+        from fastcrc import crc16  # pymavlink's own dependency; C implementation of CRC-16/MCRF4XX
+
+        return crc16.mcrf4xx  # type: ignore[no-any-return]
+    except ImportError:  # pragma: no cover - pymavlink falls back the same way
+        return lambda data: int(dialect.x25crc(bytes(data)).crc)
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    """Wire layout of one message type (payload fields in wire order)."""
+
+    msgid: int
+    name: str
+    crc_extra: int
+    length: int
+    """Full (untruncated) payload length in bytes."""
+    dtype: np.dtype[Any]
+    """Packed numpy structured dtype of the payload, field names as in the XML."""
+    unpacker: struct.Struct
+    plan: tuple[tuple[str, int, bool], ...]
+    """(field name, number of struct values, is a char array) in wire order, for decoding."""
+
+
+def _spec_from_class(cls: Any) -> MessageSpec:
+    fmt = bytes(cls.native_format).decode()[1:]
+    fields: list[tuple[str, Any] | tuple[str, Any, tuple[int, ...]]] = []
+    plan: list[tuple[str, int, bool]] = []
+    for name, code, alen in zip(cls.ordered_fieldnames, fmt, cls.array_lengths, strict=True):
+        if code == "c":
+            fields.append((name, f"S{max(alen, 1)}"))
+            plan.append((name, 1, True))
+        elif alen:
+            fields.append((name, _NUMPY_TYPES[code], (alen,)))
+            plan.append((name, alen, False))
+        else:
+            fields.append((name, _NUMPY_TYPES[code]))
+            plan.append((name, 1, False))
+    dtype = np.dtype(fields)
+    if dtype.itemsize != cls.unpacker.size:
+        raise ValueError(f"layout mismatch for {cls.msgname}: {dtype.itemsize} != {cls.unpacker.size}")
+    return MessageSpec(
+        msgid=int(cls.id),
+        name=str(cls.msgname),
+        crc_extra=int(cls.crc_extra),
+        length=int(cls.unpacker.size),
+        dtype=dtype,
+        unpacker=cls.unpacker,
+        plan=tuple(plan),
+    )
+
+
+@dataclass(slots=True)
+class Inbound:
+    """One decoded incoming message."""
+
+    msgid: int
+    name: str
+    sysid: int
+    compid: int
+    fields: dict[str, Any]
+
+
+class Codec:
+    """Encoder/decoder bound to a generated pymavlink dialect module."""
+
+    def __init__(self, dialect: ModuleType) -> None:
+        self.dialect = dialect
+        self._crc = _crc_function(dialect)
+        self._specs: dict[int, MessageSpec] = {}
+        self._by_name: dict[str, int] = {}
+        for msgid, cls in dialect.mavlink_map.items():
+            self._by_name[str(cls.msgname)] = int(msgid)
+
+    def spec(self, key: int | str) -> MessageSpec:
+        """Layout of a message, by id or name."""
+        msgid = self._by_name[key] if isinstance(key, str) else key
+        spec = self._specs.get(msgid)
+        if spec is None:
+            spec = _spec_from_class(self.dialect.mavlink_map[msgid])
+            self._specs[msgid] = spec
+        return spec
+
+    def known(self, msgid: int) -> bool:
+        return msgid in self.dialect.mavlink_map
+
+    # ------------------------------------------------------------------ encoding
+
+    def frame_batch(
+        self,
+        spec: MessageSpec,
+        payload: np.ndarray,
+        seq: np.ndarray,
+        sysid: np.ndarray,
+        compid: int | np.ndarray,
+    ) -> list[bytes]:
+        """Frame ``m`` payloads (structured array of ``spec.dtype``) as MAVLink 2 packets.
+
+        Trailing zero bytes are truncated as MAVLink 2 requires; ``seq``/``sysid`` are per row.
+        """
+        m = payload.shape[0]
+        if m == 0:
+            return []
+        plen = spec.length
+        body = payload.view(np.uint8).reshape(m, plen)
+        nonzero = body != 0
+        last = plen - np.argmax(nonzero[:, ::-1], axis=1)
+        lens = np.where(nonzero.any(axis=1), last, 1)
+        width = HEADER_LEN + plen + 1
+        buf = np.zeros((m, width), dtype=np.uint8)
+        buf[:, 0] = MAGIC_V2
+        buf[:, 1] = lens
+        buf[:, 4] = seq
+        buf[:, 5] = sysid
+        buf[:, 6] = compid
+        buf[:, 7] = spec.msgid & 0xFF
+        buf[:, 8] = (spec.msgid >> 8) & 0xFF
+        buf[:, 9] = spec.msgid >> 16
+        buf[:, HEADER_LEN : HEADER_LEN + plen] = body
+        # The CRC covers header (without magic), payload and the CRC extra byte: put the extra right
+        # after each truncated payload so one contiguous slice feeds the CRC.
+        buf[np.arange(m), HEADER_LEN + lens] = spec.crc_extra
+        raw = buf.tobytes()
+        view = memoryview(raw)
+        crc = self._crc
+        out: list[bytes] = []
+        append = out.append
+        offset = 0
+        for length in lens.tolist():
+            end = offset + HEADER_LEN + length
+            append(raw[offset:end] + crc(view[offset + 1 : end + 1]).to_bytes(2, "little"))
+            offset += width
+        return out
+
+    def payload(self, key: int | str, /, **values: Any) -> np.ndarray:
+        """A one-row payload array with the given fields set (others zero)."""
+        spec = self.spec(key)
+        row = np.zeros(1, dtype=spec.dtype)
+        for name, value in values.items():
+            row[name] = value
+        return row
+
+    def frame_one(self, key: int | str, seq: int, sysid: int, compid: int, /, **values: Any) -> bytes:
+        """Frame a single message given by field values."""
+        spec = self.spec(key)
+        row = self.payload(spec.msgid, **values)
+        return self.frame_batch(spec, row, np.array([seq]), np.array([sysid]), compid)[0]
+
+    # ------------------------------------------------------------------ decoding
+
+    def parse(self, data: bytes) -> list[Inbound]:
+        """Decode every valid MAVLink 1/2 packet of a datagram; bad CRCs and unknown ids are skipped."""
+        out: list[Inbound] = []
+        n = len(data)
+        i = 0
+        crc = self._crc
+        mavmap = self.dialect.mavlink_map
+        while i < n:
+            magic = data[i]
+            if magic == MAGIC_V2:
+                if i + 12 > n:
+                    break
+                plen = data[i + 1]
+                end = i + HEADER_LEN + plen + 2
+                if data[i + 2] & IFLAG_SIGNED:
+                    end += SIGNATURE_LEN
+                if end > n:
+                    break
+                msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+                sysid = data[i + 5]
+                compid = data[i + 6]
+                body_start = i + HEADER_LEN
+                crc_pos = body_start + plen
+                header_span = (i + 1, crc_pos)
+            elif magic == MAGIC_V1:
+                if i + 8 > n:
+                    break
+                plen = data[i + 1]
+                end = i + 6 + plen + 2
+                if end > n:
+                    break
+                msgid = data[i + 5]
+                sysid = data[i + 3]
+                compid = data[i + 4]
+                body_start = i + 6
+                crc_pos = body_start + plen
+                header_span = (i + 1, crc_pos)
+            else:
+                i += 1
+                continue
+            if msgid not in mavmap:
+                i = end  # cannot check the CRC of an unknown id: trust the length and skip it
+                continue
+            spec = self.spec(msgid)
+            got = data[crc_pos] | data[crc_pos + 1] << 8
+            if crc(data[header_span[0] : header_span[1]] + bytes((spec.crc_extra,))) != got:
+                i += 1  # not a packet boundary after all: resynchronise on the next magic byte
+                continue
+            body = data[body_start:crc_pos]
+            if len(body) < spec.length:
+                body = body + bytes(spec.length - len(body))
+            elif len(body) > spec.length:
+                body = body[: spec.length]
+            values = spec.unpacker.unpack(body)
+            fields: dict[str, Any] = {}
+            k = 0
+            for name, count, is_str in spec.plan:
+                if count == 1:
+                    value = values[k]
+                    fields[name] = value.rstrip(b"\0").decode("ascii", "replace") if is_str else value
+                else:
+                    fields[name] = values[k : k + count]
+                k += count
+            out.append(Inbound(msgid, spec.name, sysid, compid, fields))
+            i = end
+        return out

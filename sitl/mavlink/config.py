@@ -1,0 +1,153 @@
+"""Configuration of the multi-vehicle emulator: ports, clock, spawn positions, per-vehicle profiles."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+
+class ClockMode(Enum):
+    """How simulated time advances."""
+
+    REALTIME = "realtime"
+    """The emulator's own loop follows the wall clock."""
+    LOCKSTEP = "lockstep"
+    """Time moves only in :meth:`Emulator.advance`; each step period ends with the SWARM_STEP handshake."""
+
+
+@dataclass(frozen=True)
+class PortLayout:
+    """UDP ports of vehicle i (0-based); the defaults are PX4 SITL's.
+
+    API link: the vehicle binds ``bind_host:api_bind_base+i`` and sends to
+    ``remote_host:api_remote_base+i`` (clients listen there, MAVSDK ``udpin://``). GCS link (only if
+    ``gcs``): binds ``gcs_bind_base+i`` and sends to ``remote_host:gcs_remote_port`` (shared by all).
+    Every link also answers whoever sends to it.
+    """
+
+    bind_host: str = "127.0.0.1"
+    remote_host: str = "127.0.0.1"
+    api_bind_base: int = 14580
+    api_remote_base: int = 14540
+    gcs: bool = False
+    gcs_bind_base: int = 18570
+    gcs_remote_port: int = 14550
+
+    def api_bind(self, i: int) -> int:
+        return self.api_bind_base + i
+
+    def api_remote(self, i: int) -> int:
+        return self.api_remote_base + i
+
+    def gcs_bind(self, i: int) -> int:
+        return self.gcs_bind_base + i
+
+    @staticmethod
+    def from_base(base_port: int, gcs: bool = False) -> PortLayout:
+        """Clients listen on ``base_port + i``, the emulator binds ``base_port + 40 + i`` (PX4's spacing)."""
+        return PortLayout(api_remote_base=base_port, api_bind_base=base_port + 40, gcs=gcs)
+
+
+@dataclass(frozen=True)
+class VehicleProfile:
+    """Airframe limits of one vehicle that cap the PX4 parameters (None: the parameter alone applies).
+
+    The effective limit is ``min(parameter, profile)``: a profile models a weaker airframe, the
+    parameter the controller setting a client can change.
+    """
+
+    max_speed_xy: float | None = None  # m/s
+    max_acc_xy: float | None = None  # m/s^2
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """Everything needed to build an :class:`~sitl.mavlink.Emulator`.
+
+    ``spawn_world`` gives each vehicle's home in the common world frame (x north, y east, metres;
+    rows of 2 or 3 values, z must be 0: everyone starts on the ground). Vehicle i's local NED frame
+    has its origin there, and its home latitude/longitude is derived from ``ref_lat_deg``/
+    ``ref_lon_deg`` (the world origin) with a local tangent-plane approximation.
+    """
+
+    spawn_world: tuple[tuple[float, float], ...]
+    spawn_yaw_deg: tuple[float, ...] | None = None
+    sysid_start: int = 1
+    ports: PortLayout = field(default_factory=PortLayout)
+    clock: ClockMode = ClockMode.REALTIME
+    physics_rate_hz: float = 100.0
+    step_period_s: float = 0.1
+    ack_timeout_s: float = 3.0
+    ref_lat_deg: float = 47.397742  # PX4 SITL default home (Zurich)
+    ref_lon_deg: float = 8.545594
+    ref_alt_m: float = 488.0
+    params: Mapping[str, float] = field(default_factory=dict)
+    vehicle_params: tuple[Mapping[str, float] | None, ...] = ()
+    profiles: tuple[VehicleProfile | None, ...] = ()
+    api_rates_hz: Mapping[str, float] = field(default_factory=dict)
+    """Overrides of default API-link stream rates by message name (0 disables)."""
+    gcs_rates_hz: Mapping[str, float] = field(default_factory=dict)
+    allowed_client_sysids: frozenset[int] | None = None
+    """If set, traffic from any other sysid is ignored."""
+
+    def __post_init__(self) -> None:
+        spawn = np.asarray(self.spawn_world, dtype=np.float64)
+        if spawn.ndim != 2 or spawn.shape[0] < 1 or spawn.shape[1] not in (2, 3):
+            raise ValueError("spawn_world must be a non-empty sequence of (x, y) or (x, y, 0) rows")
+        if spawn.shape[1] == 3 and np.any(spawn[:, 2] != 0.0):
+            raise ValueError("vehicles spawn on the ground: spawn z must be 0")
+        if not np.all(np.isfinite(spawn)):
+            raise ValueError("spawn_world must be finite")
+        object.__setattr__(self, "spawn_world", tuple((float(r[0]), float(r[1])) for r in spawn))
+        n = spawn.shape[0]
+        if self.spawn_yaw_deg is not None and len(self.spawn_yaw_deg) != n:
+            raise ValueError("spawn_yaw_deg needs one value per vehicle")
+        if not 1 <= self.sysid_start <= 255 - n:
+            raise ValueError("sysids must stay within 1..254")
+        if self.physics_rate_hz < 50.0:
+            raise ValueError("physics_rate_hz must be at least 50")
+        if not (self.step_period_s > 0.0 and math.isfinite(self.step_period_s)):
+            raise ValueError("step_period_s must be positive")
+        if self.ack_timeout_s <= 0.0:
+            raise ValueError("ack_timeout_s must be positive")
+        for name, seq in (("vehicle_params", self.vehicle_params), ("profiles", self.profiles)):
+            if len(seq) not in (0, n):
+                raise ValueError(f"{name} needs zero or one entry per vehicle")
+
+    @property
+    def n_vehicles(self) -> int:
+        return len(self.spawn_world)
+
+    @staticmethod
+    def grid(n: int, spacing: float = 3.0, **kwargs: object) -> EmulatorConfig:
+        """n vehicles on a square grid with ``spacing`` metres between neighbours, first at the origin."""
+        cols = max(1, math.ceil(math.sqrt(n)))
+        spawn = tuple((float((i // cols) * spacing), float((i % cols) * spacing)) for i in range(n))
+        return EmulatorConfig(spawn_world=spawn, **kwargs)  # type: ignore[arg-type]
+
+    def sysids(self) -> list[int]:
+        return [self.sysid_start + i for i in range(self.n_vehicles)]
+
+
+def spawn_array(config: EmulatorConfig) -> np.ndarray:
+    """Spawn positions as an (n, 3) world array (z = 0)."""
+    xy = np.asarray(config.spawn_world, dtype=np.float64)
+    return np.column_stack([xy, np.zeros(len(xy))])
+
+
+def profile_limits(config: EmulatorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vehicle (max_speed_xy, max_acc_xy) caps from the profiles, +inf where none."""
+    n = config.n_vehicles
+    speed = np.full(n, np.inf)
+    acc = np.full(n, np.inf)
+    for i, prof in enumerate(config.profiles):
+        if prof is not None:
+            if prof.max_speed_xy is not None:
+                speed[i] = prof.max_speed_xy
+            if prof.max_acc_xy is not None:
+                acc[i] = prof.max_acc_xy
+    return speed, acc

@@ -1,0 +1,1662 @@
+"""PX4-compatible multi-vehicle MAVLink 2 emulator: one process, one event loop, N vehicles.
+
+Each vehicle looks like one PX4 SITL instance on the wire (see docs/sitl.md): its own sysid, UDP
+ports, HEARTBEAT/telemetry streams, command/parameter/offboard protocols and flight-mode state
+machine. Physics and mode logic are vectorised over the vehicle axis; telemetry of one message type
+is encoded for all due vehicles at once and the packets of one link are sent together in few
+datagrams, as PX4 does.
+
+Frames: each vehicle's local NED frame has its origin at its own home (spawn point); the common
+world frame (x north, y east, z down, m) is only seen by the owner (``positions_world``) and the
+sensor hook. Times: one simulated clock in integer microseconds since start; every timestamp on
+the wire comes from it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import selectors
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sitl.mavlink import px4
+from sitl.mavlink.codec import Codec, Inbound, MessageSpec
+from sitl.mavlink.config import ClockMode, EmulatorConfig, profile_limits, spawn_array
+from sitl.mavlink.params import PARAM_DEFS, ParamTable
+from sitl.mavlink.physics import Limits, PointMassSwarm, _zero_nan, wrap_pi
+from sitl.mavlink.px4 import MODE_INDEX, Mode, SystemStatus
+from sitl.mavlink.sensing import SwarmSensorFrame, SwarmSensorProvider
+from swarmctl.mavlink import dialect as swarm_dialect
+
+_log = logging.getLogger(__name__)
+
+EARTH_RADIUS = 6378137.0  # m, WGS84 equatorial radius (tangent-plane approximation)
+API, GCS = 0, 1
+MAX_DATAGRAM = 1400  # bytes; keeps datagrams under a typical MTU and MAVSDK's receive buffer
+PEER_TIMEOUT_S = 10.0  # wall s after which a silent peer address stops receiving telemetry
+LAND_DETECT_S = 0.5  # sim s of ground contact before "landed"
+TAKEOFF_DETECT_M = 0.1  # m above ground before "airborne"
+TAKEOFF_DONE_M = 0.1  # m from the takeoff altitude at which Takeoff hands over to Hold
+HEARTBEAT_KEEPALIVE_S = 1.0  # wall s; heartbeats keep flowing while lockstep time stands still
+PARAM_BURST = 5  # PARAM_VALUEs per 20 ms while answering PARAM_REQUEST_LIST
+STATUSTEXT_REPEAT_S = 1.0  # identical STATUSTEXTs of one vehicle are not repeated faster than this
+RESEND_STEP_S = 0.5  # wall s between repeated SWARM_STEP while waiting for acks (UDP may drop one)
+
+# Plausibility bounds of offboard setpoints: anything beyond is a bug in the client, not a command.
+SP_MAX_POS = 1.0e5  # m
+SP_MAX_VEL = 100.0  # m/s
+SP_MAX_ACC = 100.0  # m/s^2
+SP_MAX_YAW_RATE = 20.0  # rad/s
+
+# type_mask bits of SET_POSITION_TARGET_LOCAL_NED.
+TM_X, TM_Y, TM_Z = 1, 2, 4
+TM_VX, TM_VY, TM_VZ = 8, 16, 32
+TM_AX, TM_AY, TM_AZ = 64, 128, 256
+TM_FORCE, TM_YAW, TM_YAW_RATE = 512, 1024, 2048
+
+MAV_AUTOPILOT_INVALID = 8
+MAV_TYPE_GCS = 6
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_NED = 8
+
+RESULT_ACCEPTED, RESULT_TEMP_REJECTED, RESULT_DENIED, RESULT_UNSUPPORTED, RESULT_FAILED = 0, 1, 2, 3, 4
+
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+
+# Streams: (message name, PX4 onboard-mode rate on the API link, PX4 SITL rate on the GCS link), Hz.
+STREAMS: tuple[tuple[str, float, float], ...] = (
+    ("HEARTBEAT", 1.0, 1.0),
+    ("SYS_STATUS", 5.0, 1.0),
+    ("EXTENDED_SYS_STATE", 5.0, 1.0),
+    ("LOCAL_POSITION_NED", 30.0, 50.0),
+    ("GLOBAL_POSITION_INT", 50.0, 50.0),
+    ("ATTITUDE", 100.0, 50.0),
+    ("ATTITUDE_QUATERNION", 50.0, 50.0),
+    ("ODOMETRY", 30.0, 0.0),
+    ("ALTITUDE", 10.0, 1.0),
+    ("GPS_RAW_INT", 10.0, 5.0),
+    ("GPS_GLOBAL_ORIGIN", 1.0, 1.0),
+    ("HOME_POSITION", 0.5, 0.5),
+    ("BATTERY_STATUS", 0.5, 0.5),
+    ("VFR_HUD", 10.0, 4.0),
+    ("POSITION_TARGET_LOCAL_NED", 10.0, 50.0),
+    ("SYSTEM_TIME", 1.0, 0.0),
+)
+STREAM_NAMES = tuple(s[0] for s in STREAMS)
+_STREAM_INDEX = {name: i for i, name in enumerate(STREAM_NAMES)}
+_ARMED_ONLY_STREAMS = frozenset({"POSITION_TARGET_LOCAL_NED"})  # PX4 echoes a setpoint only while flying
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Snapshot of one vehicle, for the emulator's owner and tests (not sent anywhere)."""
+
+    index: int
+    sysid: int
+    armed: bool
+    landed: bool
+    mode: Mode
+    failsafe: bool
+    landed_state: px4.LandedState
+    position_local: tuple[float, float, float]  # m, NED from the vehicle's home
+    velocity: tuple[float, float, float]  # m/s, NED
+    position_world: tuple[float, float, float]  # m, common world frame
+    yaw_deg: float
+
+
+@dataclass
+class _Link:
+    index: int
+    vehicle: int
+    kind: int
+    sock: socket.socket
+    remote: tuple[str, int] | None
+    peers: dict[tuple[str, int], float] = field(default_factory=dict)
+    outbox: list[bytes] = field(default_factory=list)
+    last_heartbeat_wall: float = 0.0
+
+
+@dataclass
+class _Client:
+    """A lockstep client of one vehicle, identified by (vehicle, sysid, compid)."""
+
+    vehicle: int
+    sysid: int
+    compid: int
+    last_step: int
+    waiting_since_wall: float
+
+
+@dataclass
+class _ParamListJob:
+    link: int
+    addr: tuple[str, int]
+    next_index: int
+
+
+@dataclass
+class Stats:
+    """Counters for monitoring and benchmarks."""
+
+    ticks: int = 0
+    overruns: int = 0
+    packets_out: int = 0
+    datagrams_out: int = 0
+    bytes_out: int = 0
+    packets_in: int = 0
+    dropped_clients: int = 0
+    handler_errors: int = 0
+
+
+class Emulator:
+    """N PX4-like vehicles behind N (or 2N) UDP sockets, driven by one loop.
+
+    Real-time mode: call :meth:`run` (blocking) or :meth:`start`/:meth:`stop` (background thread).
+    Lockstep mode: call :meth:`advance` / :meth:`step`; :meth:`poll` answers traffic while time
+    stands still. ``sensors`` is the optional swarm sensor hook (see :mod:`sitl.mavlink.sensing`).
+    """
+
+    def __init__(self, config: EmulatorConfig, sensors: SwarmSensorProvider | None = None) -> None:
+        self.config = config
+        self.sensors = sensors
+        self.n = n = config.n_vehicles
+        self.codec = Codec(swarm_dialect.load())
+        self.sysids = np.array(config.sysids(), dtype=np.int64)
+        self._sysid_to_vehicle = {int(s): i for i, s in enumerate(self.sysids)}
+        self.params = ParamTable(n, config.sysids(), config.params, config.vehicle_params or None)
+        self._profile_speed, self._profile_acc = profile_limits(config)
+        self.stats = Stats()
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._closed = False
+
+        # Clock: step k ends at k * period; each step has `substeps` physics ticks.
+        self.period_us = int(round(config.step_period_s * 1e6))
+        self.substeps = max(1, math.ceil(config.step_period_s * config.physics_rate_hz - 1e-9))
+        self._t_us = 0
+        self._tick = 0  # physics ticks since start
+        self._step = 0  # completed step periods
+        self._epoch_unix_us = int(time.time() * 1e6)  # SYSTEM_TIME = this + sim time
+
+        # Geometry: local frame of vehicle i = world frame shifted to its spawn point.
+        self.spawn = spawn_array(config)
+        lat0 = math.radians(config.ref_lat_deg)
+        self._m_per_deg_lat = math.radians(1.0) * EARTH_RADIUS
+        self._m_per_deg_lon = math.radians(1.0) * EARTH_RADIUS * math.cos(lat0)
+        self.home_lat = config.ref_lat_deg + self.spawn[:, 0] / self._m_per_deg_lat
+        self.home_lon = config.ref_lon_deg + self.spawn[:, 1] / self._m_per_deg_lon
+        self.home_alt = np.full(n, config.ref_alt_m)
+
+        yaw0 = None if config.spawn_yaw_deg is None else np.radians(np.asarray(config.spawn_yaw_deg))
+        self.phys = PointMassSwarm(n, yaw0)
+        self._vel_cmd = np.zeros((n, 3))
+        self._ctl_pos = np.full((n, 3), np.nan)  # controller setpoints of the last tick (for the echo)
+        self._ctl_vel = np.full((n, 3), np.nan)
+        self._ctl_acc = np.full((n, 3), np.nan)
+        self._ctl_yaw = np.full(n, np.nan)
+        self._ctl_yaw_rate = np.full(n, np.nan)
+
+        # Vehicle state machine.
+        hold = MODE_INDEX[Mode.HOLD]
+        self.mode = np.full(n, hold, dtype=np.int64)
+        self.user_mode = np.full(n, hold, dtype=np.int64)
+        self.armed = np.zeros(n, dtype=bool)
+        self.landed = np.ones(n, dtype=bool)
+        self.failsafe = np.zeros(n, dtype=bool)
+        self.terminated = np.zeros(n, dtype=bool)
+        self.airborne_since_arm = np.zeros(n, dtype=bool)
+        self.arm_time_us = np.zeros(n, dtype=np.int64)
+        self.landed_since_us = np.zeros(n, dtype=np.int64)
+        self.contact_since_us = np.zeros(n, dtype=np.int64)
+        self.hold_pt = np.zeros((n, 3))
+        self.takeoff_target = np.zeros((n, 3))
+        self.land_xy = np.zeros((n, 2))
+        self.rtl_phase = np.zeros(n, dtype=np.int64)
+        self.rtl_z = np.zeros(n)
+        # Offboard setpoint (NED, NaN = unset) and the time it arrived (proof of life).
+        self.sp_pos = np.full((n, 3), np.nan)
+        self.sp_vel = np.full((n, 3), np.nan)
+        self.sp_acc = np.full((n, 3), np.nan)
+        self.sp_yaw = np.full(n, np.nan)
+        self.sp_yaw_rate = np.full(n, np.nan)
+        self.sp_time_us = np.full(n, -(1 << 60), dtype=np.int64)
+        self._statustext_last: dict[tuple[int, str], float] = {}
+        self._pending_after_ack: list[Callable[[], None]] = []
+
+        # Links and stream scheduler.
+        self._links: list[_Link] = []
+        self._selector = selectors.DefaultSelector()
+        self._foreign_sysids: set[int] = set()
+        self._clients: dict[tuple[int, int, int], _Client] = {}
+        self._param_jobs: list[_ParamListJob] = []
+        self._last_param_burst = 0.0
+        self._last_peer_sweep = 0.0
+        try:
+            self._open_links()
+        except BaseException:
+            self.close()
+            raise
+        n_links = len(self._links)
+        self._link_vehicle = np.array([lk.vehicle for lk in self._links], dtype=np.int64)
+        self._link_kind = np.array([lk.kind for lk in self._links], dtype=np.int64)
+        self._seq = np.zeros(n_links, dtype=np.int64)
+        self._default_interval = np.full((len(STREAMS), n_links), -1, dtype=np.int64)
+        for s, (name, api_hz, gcs_hz) in enumerate(STREAMS):
+            api_hz = float(config.api_rates_hz.get(name, api_hz))
+            gcs_hz = float(config.gcs_rates_hz.get(name, gcs_hz))
+            for kind, hz in ((API, api_hz), (GCS, gcs_hz)):
+                if hz > 0.0:
+                    self._default_interval[s, self._link_kind == kind] = int(round(1e6 / hz))
+        self._interval = self._default_interval.copy()
+        # Stagger first messages over one interval so N vehicles do not burst in the same tick.
+        phase = (np.arange(n_links) * 0.6180339887) % 1.0
+        self._next_due = (np.maximum(self._interval, 0) * phase[None, :]).astype(np.int64)
+        self._stream_specs: list[MessageSpec] = [self.codec.spec(name) for name in STREAM_NAMES]
+        self._encoders: list[Callable[[np.ndarray], np.ndarray]] = [
+            getattr(self, "_enc_" + name.lower()) for name in STREAM_NAMES
+        ]
+        self._handlers: dict[int, Callable[[_Link, tuple[str, int], Inbound], None]] = {
+            0: self._on_heartbeat,
+            4: self._on_ping,
+            11: self._on_set_mode,
+            20: self._on_param_request_read,
+            21: self._on_param_request_list,
+            23: self._on_param_set,
+            43: self._on_mission_request_list,
+            75: self._on_command,
+            76: self._on_command,
+            84: self._on_set_position_target_local_ned,
+            111: self._on_timesync,
+            swarm_dialect.MSG_ID_SWARM_STEP_ACK: self._on_swarm_step_ack,
+        }
+        self._refresh_derived()
+
+    # ================================================================== public API
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since start, s."""
+        return self._t_us / 1e6
+
+    @property
+    def time_us(self) -> int:
+        return self._t_us
+
+    @property
+    def step_index(self) -> int:
+        """Number of completed step periods (the last SWARM_STEP sent carries this number)."""
+        return self._step
+
+    @property
+    def physics_dt(self) -> float:
+        """Physics tick, s."""
+        return self.config.step_period_s / self.substeps
+
+    def urls(self) -> list[dict[str, str]]:
+        """Connection URLs per vehicle: MAVSDK, mavutil, and the ports involved."""
+        out = []
+        ports = self.config.ports
+        for i in range(self.n):
+            port = ports.api_remote(i)
+            entry = {
+                "sysid": str(int(self.sysids[i])),
+                "mavsdk": f"udpin://{ports.remote_host}:{port}",
+                "mavutil": f"udpin:{ports.remote_host}:{port}",
+                "vehicle_port": f"{ports.bind_host}:{ports.api_bind(i)}",
+            }
+            if ports.gcs:
+                entry["gcs_vehicle_port"] = f"{ports.bind_host}:{ports.gcs_bind(i)}"
+            out.append(entry)
+        return out
+
+    def positions_world(self) -> np.ndarray:
+        """True positions in the common world frame, (n,3) m (a copy)."""
+        with self._lock:
+            return self.phys.p + self.spawn
+
+    def positions_local(self) -> np.ndarray:
+        """Positions in each vehicle's own local NED frame, (n,3) m (a copy)."""
+        with self._lock:
+            return self.phys.p.copy()
+
+    def velocities(self) -> np.ndarray:
+        """NED velocities, (n,3) m/s (a copy)."""
+        with self._lock:
+            return self.phys.v.copy()
+
+    def vehicle(self, i: int) -> VehicleState:
+        """Snapshot of vehicle i."""
+        with self._lock:
+            p = self.phys.p[i]
+            w = p + self.spawn[i]
+            v = self.phys.v[i]
+            return VehicleState(
+                index=i,
+                sysid=int(self.sysids[i]),
+                armed=bool(self.armed[i]),
+                landed=bool(self.landed[i]),
+                mode=px4.MODES[int(self.mode[i])],
+                failsafe=bool(self.failsafe[i]),
+                landed_state=px4.LandedState(int(self._landed_state()[i])),
+                position_local=(float(p[0]), float(p[1]), float(p[2])),
+                velocity=(float(v[0]), float(v[1]), float(v[2])),
+                position_world=(float(w[0]), float(w[1]), float(w[2])),
+                yaw_deg=math.degrees(float(self.phys.yaw[i])),
+            )
+
+    def registered_clients(self) -> list[tuple[int, int, int]]:
+        """Lockstep clients as (vehicle index, sysid, compid)."""
+        with self._lock:
+            return sorted(self._clients)
+
+    def set_param(self, i: int, name: str, value: float) -> float:
+        """Set a parameter of vehicle i locally (as PARAM_SET would); returns the stored value."""
+        with self._lock:
+            return self.params.set(i, name, value)
+
+    # ------------------------------------------------------------------ real-time mode
+
+    def run(self, duration_s: float | None = None, stop_event: threading.Event | None = None) -> None:
+        """Run in real time until ``duration_s`` of wall time passed, ``stop_event`` or :meth:`stop`."""
+        if self.config.clock is not ClockMode.REALTIME:
+            raise RuntimeError("run() is for ClockMode.REALTIME; use advance() in lockstep mode")
+        start_wall = time.monotonic()
+        end_wall = math.inf if duration_s is None else start_wall + duration_s
+        base_wall = start_wall - self._t_us / 1e6  # wall time at which sim time would have been 0
+        while not self._stop.is_set() and not (stop_event is not None and stop_event.is_set()):
+            now = time.monotonic()
+            if now >= end_wall:
+                break
+            next_tick_us = self._tick_time_us(self._tick + 1)
+            due_wall = base_wall + next_tick_us / 1e6
+            if now >= due_wall:
+                with self._lock:
+                    self._do_tick()
+                if now - due_wall > 0.25:
+                    # Far behind (machine overloaded or paused): drop the backlog, keep real time.
+                    self.stats.overruns += 1
+                    base_wall = now - self._t_us / 1e6
+                continue
+            self._service_io(min(due_wall, end_wall) - now)
+
+    def start(self) -> None:
+        """Run :meth:`run` in a background thread."""
+        if self._thread is not None:
+            raise RuntimeError("already started")
+        self._stop.clear()
+        self._thread = threading.Thread(target=self.run, name="sitl-mavlink", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the background loop (if any)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    # ------------------------------------------------------------------ lockstep mode
+
+    def advance(self, dt: float) -> None:
+        """Advance simulated time by ``dt`` seconds (a whole number of physics ticks; lockstep mode).
+
+        At each step boundary the step's telemetry and sensor messages are sent, then SWARM_STEP(k),
+        and the call blocks until every registered client acknowledged k (or was dropped).
+        """
+        if self.config.clock is not ClockMode.LOCKSTEP:
+            raise RuntimeError("advance() is for ClockMode.LOCKSTEP")
+        ticks = dt / self.physics_dt
+        n_ticks = int(round(ticks))
+        if n_ticks < 0 or abs(ticks - n_ticks) > 1e-6 * max(1.0, ticks):
+            raise ValueError(f"dt must be a non-negative multiple of the physics tick {self.physics_dt} s")
+        for _ in range(n_ticks):
+            self._service_io(0.0)
+            with self._lock:
+                boundary = self._do_tick()
+            if boundary and self._clients:
+                self._lockstep_wait(self._step)
+        self._service_io(0.0)
+
+    def step(self) -> None:
+        """Advance by one step period."""
+        self.advance(self.config.step_period_s)
+
+    def poll(self, timeout_s: float = 0.0) -> None:
+        """Answer incoming traffic for up to ``timeout_s`` wall seconds without advancing time."""
+        end = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            remaining = end - time.monotonic()
+            self._service_io(max(0.0, remaining))
+            if remaining <= 0.0:
+                return
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        """Stop and release every socket."""
+        self.stop()
+        if self._closed:
+            return
+        self._closed = True
+        for link in self._links:
+            try:
+                self._selector.unregister(link.sock)
+            except (KeyError, ValueError):
+                pass
+            link.sock.close()
+        self._selector.close()
+
+    def __enter__(self) -> Emulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ================================================================== sockets and I/O
+
+    def _open_links(self) -> None:
+        ports = self.config.ports
+        kinds = [API] + ([GCS] if ports.gcs else [])
+        for kind in kinds:
+            for i in range(self.n):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sock.setblocking(False)
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+                except OSError:  # pragma: no cover - the default buffer still works
+                    pass
+                if kind == API:
+                    bind_port, remote = ports.api_bind(i), (ports.remote_host, ports.api_remote(i))
+                else:
+                    bind_port, remote = ports.gcs_bind(i), (ports.remote_host, ports.gcs_remote_port)
+                try:
+                    sock.bind((ports.bind_host, bind_port))
+                except OSError as exc:
+                    sock.close()
+                    raise OSError(f"vehicle {i}: cannot bind {ports.bind_host}:{bind_port}: {exc}") from exc
+                link = _Link(index=len(self._links), vehicle=i, kind=kind, sock=sock, remote=remote)
+                self._links.append(link)
+                self._selector.register(sock, selectors.EVENT_READ, link)
+
+    def _service_io(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for datagrams, handle them and flush queued output."""
+        try:
+            events = self._selector.select(max(0.0, timeout_s))
+        except OSError:  # pragma: no cover - interrupted
+            events = []
+        with self._lock:
+            for key, _ in events:
+                link: _Link = key.data
+                for _ in range(256):  # bounded so one flooded socket cannot starve the others
+                    try:
+                        data, addr = link.sock.recvfrom(65535)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:  # e.g. ICMP port unreachable reported on some platforms
+                        break
+                    self._on_datagram(link, addr, data)
+            now = time.monotonic()
+            if self.config.clock is ClockMode.LOCKSTEP:
+                self._heartbeat_keepalive(now)
+            self._service_param_jobs(now)
+            if now - self._last_peer_sweep > 1.0:
+                self._last_peer_sweep = now
+                for link in self._links:
+                    stale = [a for a, t in link.peers.items() if now - t > PEER_TIMEOUT_S]
+                    for a in stale:
+                        del link.peers[a]
+            self._flush()
+
+    def _destinations(self, link: _Link) -> list[tuple[str, int]]:
+        dests = list(link.peers)
+        if link.remote is not None and link.remote not in link.peers:
+            dests.append(link.remote)
+        return dests
+
+    def _sendto(self, link: _Link, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            link.sock.sendto(data, addr)
+            self.stats.datagrams_out += 1
+            self.stats.bytes_out += len(data)
+        except (BlockingIOError, InterruptedError):
+            pass  # socket buffer full: drop, like a lossy radio link
+        except OSError:
+            pass  # nobody listening (ECONNREFUSED) or unreachable: UDP semantics
+
+    def _flush(self) -> None:
+        """Send each link's queued packets to its destinations, packed into few datagrams."""
+        for link in self._links:
+            if not link.outbox:
+                continue
+            packets = link.outbox
+            link.outbox = []
+            self.stats.packets_out += len(packets)
+            datagrams: list[bytes] = []
+            chunk: list[bytes] = []
+            size = 0
+            for pkt in packets:
+                if size + len(pkt) > MAX_DATAGRAM and chunk:
+                    datagrams.append(b"".join(chunk))
+                    chunk, size = [], 0
+                chunk.append(pkt)
+                size += len(pkt)
+            if chunk:
+                datagrams.append(b"".join(chunk))
+            for addr in self._destinations(link):
+                for dg in datagrams:
+                    self._sendto(link, dg, addr)
+
+    def _next_seq(self, link: int) -> int:
+        seq = int(self._seq[link]) & 0xFF
+        self._seq[link] += 1
+        return seq
+
+    def _frame(self, link: _Link, name: str, /, **values: Any) -> bytes:
+        """One packet from vehicle ``link.vehicle`` (compid 1) on ``link``."""
+        return self.codec.frame_one(
+            name, self._next_seq(link.index), int(self.sysids[link.vehicle]), 1, **values
+        )
+
+    def _queue(self, link: _Link, name: str, /, **values: Any) -> None:
+        link.outbox.append(self._frame(link, name, **values))
+
+    def _reply(self, link: _Link, addr: tuple[str, int], name: str, /, **values: Any) -> None:
+        """Send one message straight to ``addr`` (answers addressed to one client)."""
+        pkt = self._frame(link, name, **values)
+        self.stats.packets_out += 1
+        self._sendto(link, pkt, addr)
+
+    def _vehicle_links(self, i: int) -> list[_Link]:
+        return [lk for lk in self._links if lk.vehicle == i]
+
+    def _statustext(self, i: int, text: str, severity: int = 6) -> None:
+        """STATUSTEXT on every link of vehicle i (severity: MAV_SEVERITY, 6 INFO, 2 CRITICAL)."""
+        now = time.monotonic()
+        key = (i, text)
+        if now - self._statustext_last.get(key, -math.inf) < STATUSTEXT_REPEAT_S:
+            return
+        self._statustext_last[key] = now
+        raw = text.encode("ascii", "replace")[:50]
+        for link in self._vehicle_links(i):
+            self._queue(link, "STATUSTEXT", severity=severity, text=raw)
+
+    # ================================================================== incoming traffic
+
+    def _on_datagram(self, link: _Link, addr: tuple[str, int], data: bytes) -> None:
+        allowed = self.config.allowed_client_sysids
+        known_peer = False
+        for msg in self.codec.parse(data):
+            self.stats.packets_in += 1
+            if msg.sysid in self._foreign_sysids:
+                continue
+            if (
+                msg.msgid == 0
+                and msg.fields["autopilot"] != MAV_AUTOPILOT_INVALID
+                and msg.fields["type"] != MAV_TYPE_GCS
+            ):
+                # Another autopilot (e.g. a different simulator sending to our port, or one of our own
+                # vehicles looped back): never a client of ours.
+                self._foreign_sysids.add(msg.sysid)
+                continue
+            if msg.compid == 1 and msg.sysid in self._sysid_to_vehicle:
+                continue  # an autopilot of this emulator heard back; not a client
+            if allowed is not None and msg.sysid not in allowed:
+                continue
+            if not known_peer:
+                link.peers[addr] = time.monotonic()
+                known_peer = True
+            handler = self._handlers.get(msg.msgid)
+            if handler is not None:
+                try:
+                    handler(link, addr, msg)
+                except Exception:  # a malformed message must never stop the other vehicles
+                    self.stats.handler_errors += 1
+                    _log.exception(
+                        "vehicle %d: error handling %s from %d:%d",
+                        link.vehicle,
+                        msg.name,
+                        msg.sysid,
+                        msg.compid,
+                    )
+
+    def _targets_me(self, link: _Link, fields: dict[str, Any], component: bool = True) -> bool:
+        """PX4's filter: target_system ∈ {own, 0} and target_component ∈ {1, 0}."""
+        ts = fields.get("target_system", 0)
+        if ts not in (0, int(self.sysids[link.vehicle])):
+            return False
+        return not component or fields.get("target_component", 0) in (0, 1)
+
+    def _on_heartbeat(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        pass  # only refreshes the peer (done in _on_datagram)
+
+    def _on_ping(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        f = msg.fields
+        if f["target_system"] == 0 and f["target_component"] == 0:  # a request, not a reply
+            self._reply(
+                link,
+                addr,
+                "PING",
+                time_usec=f["time_usec"],
+                seq=f["seq"],
+                target_system=msg.sysid,
+                target_component=msg.compid,
+            )
+
+    def _on_timesync(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        if msg.fields["tc1"] == 0:
+            self._reply(link, addr, "TIMESYNC", tc1=self._t_us * 1000, ts1=msg.fields["ts1"])
+
+    def _on_mission_request_list(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        if self._targets_me(link, msg.fields):
+            self._reply(
+                link,
+                addr,
+                "MISSION_COUNT",
+                count=0,
+                target_system=msg.sysid,
+                target_component=msg.compid,
+                mission_type=msg.fields["mission_type"],
+            )
+
+    # ------------------------------------------------------------------ parameters
+
+    def _param_value(self, link: _Link, index: int) -> dict[str, Any]:
+        p = PARAM_DEFS[index]
+        return {
+            "param_id": p.name.encode(),
+            "param_value": self.params.wire_value(link.vehicle, index),
+            "param_type": p.type,
+            "param_count": self.params.count,
+            "param_index": index,
+        }
+
+    def _on_param_request_read(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        f = msg.fields
+        if not self._targets_me(link, f):
+            return
+        index = int(f["param_index"])
+        if index < 0:
+            try:
+                index = self.params.index(f["param_id"])
+            except KeyError:
+                return  # PX4 stays silent for unknown names; the client times out
+        if 0 <= index < self.params.count:
+            self._reply(link, addr, "PARAM_VALUE", **self._param_value(link, index))
+
+    def _on_param_request_list(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        if not self._targets_me(link, msg.fields):
+            return
+        self._param_jobs = [j for j in self._param_jobs if not (j.link == link.index and j.addr == addr)]
+        self._param_jobs.append(_ParamListJob(link.index, addr, 0))
+
+    def _service_param_jobs(self, now: float) -> None:
+        if not self._param_jobs or now - self._last_param_burst < 0.02:
+            return
+        self._last_param_burst = now
+        for job in list(self._param_jobs):
+            link = self._links[job.link]
+            for _ in range(PARAM_BURST):
+                if job.next_index >= self.params.count:
+                    break
+                self._reply(link, job.addr, "PARAM_VALUE", **self._param_value(link, job.next_index))
+                job.next_index += 1
+            if job.next_index >= self.params.count:
+                self._param_jobs.remove(job)
+
+    def _on_param_set(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        f = msg.fields
+        if not self._targets_me(link, f):
+            return
+        name = f["param_id"]
+        try:
+            index = self.params.index(name)
+        except KeyError:
+            return  # unknown name: no answer, as PX4
+        if name != "MAV_SYS_ID":  # the system id changes only after a reboot in PX4: keep it
+            self.params.set_from_wire(link.vehicle, name, float(f["param_value"]))
+        # The echo is the acknowledgement; every listener of the link (the sender included) sees it.
+        self._queue(link, "PARAM_VALUE", **self._param_value(link, index))
+
+    # ------------------------------------------------------------------ lockstep acks
+
+    def _on_swarm_step_ack(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        f = msg.fields
+        if not self._targets_me(link, f):
+            return
+        key = (link.vehicle, msg.sysid, msg.compid)
+        client = self._clients.get(key)
+        if client is None:
+            self._clients[key] = _Client(
+                link.vehicle, msg.sysid, msg.compid, int(f["step"]), time.monotonic()
+            )
+        else:
+            client.last_step = max(client.last_step, int(f["step"]))
+
+    def _lockstep_wait(self, k: int) -> None:
+        """Block until every registered client acked step k; drop the ones silent for ack_timeout_s."""
+        start = time.monotonic()
+        for client in self._clients.values():
+            client.waiting_since_wall = start
+        last_send = start
+        while True:
+            with self._lock:
+                pending = [c for c in self._clients.values() if c.last_step < k]
+                now = time.monotonic()
+                for c in pending:
+                    if now - c.waiting_since_wall >= self.config.ack_timeout_s:
+                        del self._clients[(c.vehicle, c.sysid, c.compid)]
+                        self.stats.dropped_clients += 1
+                        self._statustext(c.vehicle, f"Lockstep client {c.sysid}:{c.compid} dropped", 4)
+                pending = [c for c in self._clients.values() if c.last_step < k]
+                if not pending:
+                    self._flush()
+                    return
+                if now - last_send >= RESEND_STEP_S:
+                    last_send = now
+                    self._emit_swarm_step(np.array(sorted({c.vehicle for c in pending}), dtype=np.int64))
+            deadline = min(c.waiting_since_wall for c in pending) + self.config.ack_timeout_s
+            self._service_io(min(deadline, last_send + RESEND_STEP_S) - time.monotonic())
+
+    def _heartbeat_keepalive(self, now: float) -> None:
+        """While lockstep time stands still, keep 1 Hz heartbeats going so clients stay connected."""
+        s = _STREAM_INDEX["HEARTBEAT"]
+        due = [
+            lk.index
+            for lk in self._links
+            if now - lk.last_heartbeat_wall >= HEARTBEAT_KEEPALIVE_S and self._interval[s, lk.index] > 0
+        ]
+        if due:
+            self._emit_stream(s, np.array(due, dtype=np.int64))
+
+    # ------------------------------------------------------------------ commands
+
+    def _on_command(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        f = msg.fields
+        if not self._targets_me(link, f):
+            return  # not for this vehicle: PX4 drops it silently (no ACK)
+        command = int(f["command"])
+        if msg.msgid == 76:
+            params = [float(f[f"param{k}"]) for k in range(1, 8)]
+            frame = None
+        else:
+            frame = int(f["frame"])
+            # COMMAND_INT carries x/y as degE7 integers; 0 and INT32_MAX mean "not set".
+            x, y = int(f["x"]), int(f["y"])
+            lat = math.nan if x in (0, 0x7FFFFFFF) else x / 1e7
+            lon = math.nan if y in (0, 0x7FFFFFFF) else y / 1e7
+            params = [
+                float(f["param1"]),
+                float(f["param2"]),
+                float(f["param3"]),
+                float(f["param4"]),
+                lat,
+                lon,
+            ]
+            params.append(float(f["z"]))
+        try:
+            result = self._execute(link, addr, command, params, frame)
+        except Exception:  # still answer exactly once, then report the bug
+            _log.exception("vehicle %d: command %d failed", link.vehicle, command)
+            self.stats.handler_errors += 1
+            result = RESULT_FAILED
+        self._reply(
+            link,
+            addr,
+            "COMMAND_ACK",
+            command=command,
+            result=result,
+            progress=0,
+            result_param2=0,
+            target_system=msg.sysid,
+            target_component=msg.compid,
+        )
+        # Requested messages go out after their ACK, as PX4 does.
+        pending, self._pending_after_ack = self._pending_after_ack, []
+        for fn in pending:
+            fn()
+
+    def _execute(
+        self, link: _Link, addr: tuple[str, int], cmd: int, p: list[float], frame: int | None
+    ) -> int:
+        i = link.vehicle
+        if cmd == CMD_COMPONENT_ARM_DISARM:
+            if not math.isfinite(p[0]):
+                return RESULT_DENIED
+            force = math.isfinite(p[1]) and int(round(p[1])) == px4.FORCE_MAGIC
+            if int(round(p[0])) == 1:
+                return RESULT_ACCEPTED if self._arm(i, force) else RESULT_TEMP_REJECTED
+            return RESULT_ACCEPTED if self._disarm_command(i, force) else RESULT_TEMP_REJECTED
+        if cmd == CMD_DO_SET_MODE:
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+                return RESULT_DENIED
+            if not int(p[0]) & px4.MODE_FLAG_CUSTOM_MODE_ENABLED:
+                # PX4 would map plain base_mode flags to manual/auto modes; none is available here.
+                self._statustext(i, "Mode change without custom mode not supported", 4)
+                return RESULT_TEMP_REJECTED
+            sub = int(round(p[2])) if math.isfinite(p[2]) else 0
+            mode = px4.mode_from_main_sub(int(round(p[1])), sub)
+            if mode is None:
+                self._statustext(i, "Unsupported mode", 4)
+                return RESULT_TEMP_REJECTED
+            return RESULT_ACCEPTED if self._set_mode(i, mode, user=True) else RESULT_TEMP_REJECTED
+        if cmd == CMD_NAV_TAKEOFF:
+            return self._cmd_takeoff(i, p, frame)
+        if cmd == CMD_NAV_LAND:
+            target = self._latlon_to_local(i, p[4], p[5])
+            ok = self._set_mode(i, Mode.LAND, user=True, land_xy=target)
+            return RESULT_ACCEPTED if ok else RESULT_TEMP_REJECTED
+        if cmd == CMD_NAV_RETURN_TO_LAUNCH:
+            return RESULT_ACCEPTED if self._set_mode(i, Mode.RTL, user=True) else RESULT_TEMP_REJECTED
+        if cmd == CMD_REQUEST_MESSAGE:
+            if not math.isfinite(p[0]):
+                return RESULT_DENIED
+            msgid = int(round(p[0]))
+            if not self._can_send_once(msgid):
+                return RESULT_UNSUPPORTED
+            self._pending_after_ack.append(lambda: self._send_once(link, msgid))
+            return RESULT_ACCEPTED
+        if cmd == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._pending_after_ack.append(lambda: self._send_once(link, 148))
+            return RESULT_ACCEPTED
+        if cmd == CMD_SET_MESSAGE_INTERVAL:
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+                return RESULT_DENIED
+            s = _STREAM_INDEX.get(self.codec.spec(int(p[0])).name) if self.codec.known(int(p[0])) else None
+            if s is None:
+                return RESULT_UNSUPPORTED
+            interval = int(round(p[1]))
+            if interval == 0:
+                new = int(self._default_interval[s, link.index])
+            elif interval < 0:
+                new = -1
+            else:
+                new = max(interval, 1)
+            self._interval[s, link.index] = new
+            self._next_due[s, link.index] = self._t_us + max(new, 0)
+            return RESULT_ACCEPTED
+        return RESULT_UNSUPPORTED
+
+    def _latlon_to_local(self, i: int, lat: float, lon: float) -> tuple[float, float] | None:
+        """Local NED (north, east) of a lat/lon (deg) for vehicle i; None if unset (NaN or 0,0)."""
+        if not (math.isfinite(lat) and math.isfinite(lon)) or (lat == 0.0 and lon == 0.0):
+            return None
+        north = (lat - self.config.ref_lat_deg) * self._m_per_deg_lat - self.spawn[i, 0]
+        east = (lon - self.config.ref_lon_deg) * self._m_per_deg_lon - self.spawn[i, 1]
+        return (north, east)
+
+    def _cmd_takeoff(self, i: int, p: list[float], frame: int | None) -> int:
+        home_alt = float(self.home_alt[i])
+        alt = p[6]
+        if math.isfinite(alt) and frame in (3, 6):  # COMMAND_INT with a relative-altitude frame
+            alt += home_alt
+        if not math.isfinite(alt):
+            alt = home_alt + self.params.get(i, "MIS_TAKEOFF_ALT")
+        target_z = home_alt - alt  # NED, local frame origin at home altitude
+        current_z = float(self.phys.p[i, 2])
+        if target_z > current_z:
+            self._statustext(i, "Already higher than takeoff altitude", 4)
+            target_z = current_z
+        xy = self._latlon_to_local(i, p[4], p[5])
+        if xy is None:
+            xy = (float(self.phys.p[i, 0]), float(self.phys.p[i, 1]))
+        ok = self._set_mode(i, Mode.TAKEOFF, user=True, takeoff=(xy[0], xy[1], target_z))
+        return RESULT_ACCEPTED if ok else RESULT_TEMP_REJECTED
+
+    def _can_send_once(self, msgid: int) -> bool:
+        if msgid in (148, 242, 49):
+            return True
+        return self.codec.known(msgid) and self.codec.spec(msgid).name in _STREAM_INDEX
+
+    def _send_once(self, link: _Link, msgid: int) -> None:
+        if msgid == 148:
+            i = link.vehicle
+            self._queue(
+                link,
+                "AUTOPILOT_VERSION",
+                capabilities=px4.CAPABILITIES,
+                uid=0x5357_524D_0000_0000 | int(self.sysids[i]),
+                flight_sw_version=px4.FLIGHT_SW_VERSION,
+                middleware_sw_version=px4.FLIGHT_SW_VERSION,
+                os_sw_version=0,
+                board_version=0,
+                vendor_id=0,
+                product_id=0,
+            )
+            return
+        name = self.codec.spec(msgid).name
+        self._emit_stream(_STREAM_INDEX[name], np.array([link.index], dtype=np.int64), force=True)
+
+    # ------------------------------------------------------------------ state machine
+
+    def _mode_of(self, i: int) -> Mode:
+        return px4.MODES[int(self.mode[i])]
+
+    def _stream_fresh(self, i: int) -> bool:
+        return bool(self._t_us - self.sp_time_us[i] <= self.params.get(i, "COM_OF_LOSS_T") * 1e6)
+
+    def _arm(self, i: int, force: bool) -> bool:
+        if self.armed[i]:
+            return True  # idempotent under retries
+        mode = self._mode_of(i)
+        if not force:
+            reason = None
+            if self.terminated[i]:
+                reason = "flight termination active"
+            elif not self.landed[i]:
+                reason = "vehicle not landed"
+            elif mode in px4.PREVENT_ARMING_MODES:
+                reason = f"mode {mode.name} prevents arming"
+            elif mode == Mode.OFFBOARD and not self._stream_fresh(i):
+                reason = "no offboard signal"
+            if reason is not None:
+                self._statustext(i, f"Arming denied: {reason}", 4)
+                return False
+        self.armed[i] = True
+        self.failsafe[i] = False
+        self.arm_time_us[i] = self._t_us
+        self.airborne_since_arm[i] = not self.landed[i]
+        if mode == Mode.HOLD:
+            self.hold_pt[i] = self.phys.p[i]
+        self._statustext(i, "Armed by external command")
+        return True
+
+    def _disarm_command(self, i: int, force: bool) -> bool:
+        if not self.armed[i]:
+            return True
+        if not force and not self.landed[i]:
+            self._statustext(i, "Disarming denied: not landed", 4)
+            return False
+        self._disarm(i, "Disarmed by external command")
+        return True
+
+    def _disarm(self, i: int, reason: str) -> None:
+        self.armed[i] = False
+        self.failsafe[i] = False
+        mode = self._mode_of(i)
+        if mode in px4.PREVENT_ARMING_MODES or mode == Mode.TAKEOFF:
+            # PX4 returns to the last user-selected mode that allows arming (normally Hold).
+            self._enter_mode(i, px4.MODES[int(self.user_mode[i])])
+        self._statustext(i, reason)
+
+    def _set_mode(
+        self,
+        i: int,
+        mode: Mode,
+        user: bool,
+        takeoff: tuple[float, float, float] | None = None,
+        land_xy: tuple[float, float] | None = None,
+    ) -> bool:
+        """Mode change as requested by a client; False (with STATUSTEXT) when PX4 would refuse it."""
+        current = self._mode_of(i)
+        if mode not in px4.SELECTABLE_MODES:
+            self._statustext(i, f"Switching to {mode.name} is not available", 4)
+            return False
+        if self.terminated[i]:
+            self._statustext(i, "Flight termination active", 4)
+            return False
+        if mode == Mode.OFFBOARD and not self._stream_fresh(i):
+            self._statustext(i, "Switching to Offboard denied: no setpoints", 4)
+            return False
+        if user:
+            self.failsafe[i] = False
+            if mode not in px4.PREVENT_ARMING_MODES and mode != Mode.TAKEOFF:
+                self.user_mode[i] = MODE_INDEX[mode]
+        if mode == current and takeoff is None and land_xy is None:
+            return True  # re-selecting the active mode changes nothing (MAVSDK retries)
+        self._enter_mode(i, mode, takeoff=takeoff, land_xy=land_xy)
+        return True
+
+    def _enter_mode(
+        self,
+        i: int,
+        mode: Mode,
+        takeoff: tuple[float, float, float] | None = None,
+        land_xy: tuple[float, float] | None = None,
+    ) -> None:
+        p = self.phys.p[i]
+        v = self.phys.v[i]
+        self.mode[i] = MODE_INDEX[mode]
+        if mode == Mode.HOLD:
+            # Hold at the braking point, as PX4 does, rather than snapping back.
+            acc = max(float(min(self.params.get(i, "MPC_ACC_HOR_MAX"), self._profile_acc[i])), 0.5)
+            speed = math.hypot(v[0], v[1])
+            brake = speed / (2.0 * acc)
+            self.hold_pt[i] = (p[0] + v[0] * brake, p[1] + v[1] * brake, min(p[2], 0.0))
+        elif mode == Mode.TAKEOFF:
+            if takeoff is None:
+                takeoff = (float(p[0]), float(p[1]), -self.params.get(i, "MIS_TAKEOFF_ALT"))
+            self.takeoff_target[i] = takeoff
+        elif mode == Mode.LAND:
+            self.land_xy[i] = land_xy if land_xy is not None else (p[0], p[1])
+        elif mode == Mode.RTL:
+            self.rtl_z[i] = min(float(p[2]), -self.params.get(i, "RTL_RETURN_ALT"))
+            self.rtl_phase[i] = 2 if self.landed[i] else 0
+            self.land_xy[i] = (0.0, 0.0)
+
+    def _offboard_lost(self, i: int) -> None:
+        action = int(self.params.get(i, "COM_OBL_RC_ACT"))
+        self.failsafe[i] = True
+        if action == 3:
+            self._enter_mode(i, Mode.RTL)
+            what = "Return"
+        elif action == 4:
+            self._enter_mode(i, Mode.LAND)
+            what = "Land"
+        elif action == 6:
+            self.terminated[i] = True
+            self.armed[i] = False
+            self.mode[i] = MODE_INDEX[Mode.TERMINATION]
+            what = "Terminate"
+        elif action == 7:
+            self.armed[i] = False
+            self.failsafe[i] = False
+            self._enter_mode(i, Mode.HOLD)
+            what = "Disarm"
+        else:
+            # 0-2 (Position/Altitude/Stabilized) need RC, which the emulator has not: Hold.
+            self._enter_mode(i, Mode.HOLD)
+            what = "Hold"
+        self._statustext(i, f"Failsafe: offboard signal lost, {what}", 2)
+
+    def _on_set_mode(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        f = msg.fields
+        if f["target_system"] not in (0, int(self.sysids[link.vehicle])):
+            return
+        if not int(f["base_mode"]) & px4.MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return
+        cm = int(f["custom_mode"])
+        mode = px4.mode_from_main_sub((cm >> 16) & 0xFF, (cm >> 24) & 0xFF)
+        if mode is not None:
+            self._set_mode(link.vehicle, mode, user=True)
+
+    # ------------------------------------------------------------------ offboard setpoints
+
+    def _on_set_position_target_local_ned(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        f = msg.fields
+        if not self._targets_me(link, f):
+            return
+        i = link.vehicle
+        frame = int(f["coordinate_frame"])
+        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
+            self._statustext(i, "Offboard: coordinate frame unsupported", 4)
+            return
+        mask = int(f["type_mask"])
+
+        def axes(names: tuple[str, str, str], bits: tuple[int, int, int]) -> np.ndarray:
+            return np.array([math.nan if mask & b else float(f[k]) for k, b in zip(names, bits, strict=True)])
+
+        pos = axes(("x", "y", "z"), (TM_X, TM_Y, TM_Z))
+        vel = axes(("vx", "vy", "vz"), (TM_VX, TM_VY, TM_VZ))
+        acc = axes(("afx", "afy", "afz"), (TM_AX, TM_AY, TM_AZ))
+        yaw = math.nan if mask & TM_YAW else float(f["yaw"])
+        yaw_rate = math.nan if mask & TM_YAW_RATE else float(f["yaw_rate"])
+        used = {
+            "position": [float(f[k]) for k, b in (("x", TM_X), ("y", TM_Y), ("z", TM_Z)) if not mask & b],
+            "velocity": [
+                float(f[k]) for k, b in (("vx", TM_VX), ("vy", TM_VY), ("vz", TM_VZ)) if not mask & b
+            ],
+            "acceleration": [
+                float(f[k]) for k, b in (("afx", TM_AX), ("afy", TM_AY), ("afz", TM_AZ)) if not mask & b
+            ],
+            "yaw": [] if mask & TM_YAW else [yaw],
+            "yaw rate": [] if mask & TM_YAW_RATE else [yaw_rate],
+        }
+        if any(not math.isfinite(x) for vals in used.values() for x in vals):
+            self._statustext(i, "Offboard: non-finite setpoint rejected", 4)
+            return
+        bounds = {"position": SP_MAX_POS, "velocity": SP_MAX_VEL, "acceleration": SP_MAX_ACC}
+        bounds["yaw rate"] = SP_MAX_YAW_RATE
+        for what, limit in bounds.items():
+            if any(abs(x) > limit for x in used[what]):
+                self._statustext(i, f"Offboard: absurd {what} setpoint rejected", 4)
+                return
+        if np.isfinite(acc).any() and mask & TM_FORCE:
+            self._statustext(i, "Offboard: force setpoint not supported", 4)
+            return
+        if frame == MAV_FRAME_BODY_NED:
+            pos[:] = math.nan  # PX4 ignores body-frame positions
+            # Velocity turns with the heading only; a complete acceleration vector with the full
+            # attitude. Axes mixed with an unset one stay unset (NaN propagates).
+            c, s = math.cos(self.phys.yaw[i]), math.sin(self.phys.yaw[i])
+            vel = np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1], vel[2]])
+            if np.isfinite(acc).all():
+                acc = self._body_to_ned(i) @ acc
+            else:
+                acc = np.array([c * acc[0] - s * acc[1], s * acc[0] + c * acc[1], acc[2]])
+            if math.isfinite(yaw):
+                yaw = float(wrap_pi(np.array(self.phys.yaw[i] + yaw)))  # body yaw is relative to the heading
+        if not (np.isfinite(pos).any() or np.isfinite(vel).any() or np.isfinite(acc).any()):
+            self._statustext(i, "Offboard: invalid setpoint (all ignored)", 4)
+            return
+        self.sp_pos[i] = pos
+        self.sp_vel[i] = vel
+        self.sp_acc[i] = acc
+        self.sp_yaw[i] = yaw
+        self.sp_yaw_rate[i] = yaw_rate
+        self.sp_time_us[i] = self._t_us
+
+    def _body_to_ned(self, i: int) -> np.ndarray:
+        """Rotation body FRD -> NED of vehicle i (ZYX Euler: yaw, pitch, roll)."""
+        roll, pitch = self._roll[i], self._pitch[i]
+        yaw = self.phys.yaw[i]
+        cr, sr, cp, sp, cy, sy = (
+            math.cos(roll),
+            math.sin(roll),
+            math.cos(pitch),
+            math.sin(pitch),
+            math.cos(yaw),
+            math.sin(yaw),
+        )
+        return np.array(
+            [
+                [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                [-sp, cp * sr, cp * cr],
+            ]
+        )
+
+    # ================================================================== simulation tick
+
+    def _tick_time_us(self, tick: int) -> int:
+        step, sub = divmod(tick, self.substeps)
+        return step * self.period_us + (sub * self.period_us) // self.substeps
+
+    def _limits(self) -> Limits:
+        prm = self.params
+        vel_xy = np.minimum(prm.column("MPC_XY_VEL_MAX"), self._profile_speed)
+        acc_xy = np.minimum(prm.column("MPC_ACC_HOR_MAX"), self._profile_acc)
+        return Limits(
+            vel_xy=vel_xy,
+            vel_up=prm.column("MPC_Z_VEL_MAX_UP").copy(),
+            vel_down=prm.column("MPC_Z_VEL_MAX_DN").copy(),
+            acc_xy=acc_xy,
+            acc_up=prm.column("MPC_ACC_UP_MAX").copy(),
+            acc_down=prm.column("MPC_ACC_DOWN_MAX").copy(),
+            pos_gain_xy=prm.column("MPC_XY_P").copy(),
+            pos_gain_z=prm.column("MPC_Z_P").copy(),
+            yaw_rate=np.radians(prm.column("MPC_YAWRAUTO_MAX")),
+        )
+
+    def _mode_setpoints(self, limits: Limits) -> tuple[np.ndarray, ...]:
+        """Controller setpoints of every vehicle for its current mode (NaN = axis not commanded)."""
+        n = self.n
+        pos = np.full((n, 3), np.nan)
+        vel = np.full((n, 3), np.nan)
+        acc = np.full((n, 3), np.nan)
+        yaw = np.full(n, np.nan)
+        yaw_rate = np.zeros(n)
+        mode = self.mode
+        prm = self.params
+
+        m = mode == MODE_INDEX[Mode.HOLD]
+        pos[m] = self.hold_pt[m]
+        vel[m] = 0.0
+
+        m = mode == MODE_INDEX[Mode.TAKEOFF]
+        pos[m] = self.takeoff_target[m]
+        limits.vel_up[m] = np.minimum(limits.vel_up[m], prm.column("MPC_TKO_SPEED")[m])
+
+        land = (mode == MODE_INDEX[Mode.LAND]) | ((mode == MODE_INDEX[Mode.RTL]) & (self.rtl_phase == 2))
+        pos[land, :2] = self.land_xy[land]
+        vel[land, 2] = prm.column("MPC_LAND_SPEED")[land]
+
+        rtl = mode == MODE_INDEX[Mode.RTL]
+        climb = rtl & (self.rtl_phase == 0)
+        pos[climb, :2] = self.phys.p[climb, :2]
+        pos[climb, 2] = self.rtl_z[climb]
+        ret = rtl & (self.rtl_phase == 1)
+        pos[ret, :2] = 0.0
+        pos[ret, 2] = self.rtl_z[ret]
+        limits.vel_xy[rtl] = np.minimum(limits.vel_xy[rtl], prm.column("MPC_XY_CRUISE")[rtl])
+
+        m = mode == MODE_INDEX[Mode.OFFBOARD]
+        pos[m] = self.sp_pos[m]
+        vel[m] = self.sp_vel[m]
+        acc[m] = self.sp_acc[m]
+        yaw[m] = self.sp_yaw[m]
+        yaw_rate[m] = self.sp_yaw_rate[m]
+        return pos, vel, acc, yaw, yaw_rate
+
+    def _do_tick(self) -> bool:
+        """One physics tick plus mode logic and due output; True at a step boundary."""
+        t_prev = self._t_us
+        self._tick += 1
+        self._t_us = now = self._tick_time_us(self._tick)
+        dt = (now - t_prev) / 1e6
+        self.stats.ticks += 1
+
+        limits = self._limits()
+        pos, vel, acc, yaw, yaw_rate = self._mode_setpoints(limits)
+        controlled = self.armed & ~self.terminated
+        frozen = ~controlled | self.landed
+        self._vel_cmd = self.phys.step(dt, controlled, frozen, pos, vel, acc, yaw, yaw_rate, limits)
+        self._ctl_pos, self._ctl_vel, self._ctl_acc, self._ctl_yaw, self._ctl_yaw_rate = (
+            pos,
+            vel,
+            acc,
+            yaw,
+            yaw_rate,
+        )
+        self._update_state_machine(now)
+        self._refresh_derived()
+        self._emit_due_streams(now)
+        boundary = self._tick % self.substeps == 0
+        if boundary:
+            self._step += 1
+            if self.sensors is not None:
+                self._emit_sensors(self.sensors.sense(self._step, self.phys.p + self.spawn))
+            if self.config.clock is ClockMode.LOCKSTEP:
+                self._emit_swarm_step(np.arange(self.n, dtype=np.int64))  # API links are 0..n-1
+        self._flush()
+        return boundary
+
+    def _update_state_machine(self, now: int) -> None:
+        p = self.phys.p
+        prm = self.params
+        contact = self.phys.on_ground
+        self.contact_since_us = np.where(contact, np.minimum(self.contact_since_us, now), now)
+        # A vehicle that left the ground restarts its contact timer.
+        self.contact_since_us[~contact] = now
+
+        for i in np.nonzero(self.armed & self.landed & (p[:, 2] < -TAKEOFF_DETECT_M))[0]:
+            self.landed[i] = False
+            self.airborne_since_arm[i] = True
+            self._statustext(int(i), "Takeoff detected")
+        touchdown = self.armed & ~self.landed & contact & (now - self.contact_since_us >= LAND_DETECT_S * 1e6)
+        for i in np.nonzero(touchdown)[0]:
+            self.landed[i] = True
+            self.landed_since_us[i] = now
+            self._statustext(int(i), "Landing detected")
+        # Without motors the vehicle is landed exactly when it rests on the ground.
+        idle = ~self.armed
+        self.landed[idle] = contact[idle]
+
+        done = (self.mode == MODE_INDEX[Mode.TAKEOFF]) & self.armed & ~self.landed
+        done &= np.abs(p[:, 2] - self.takeoff_target[:, 2]) < TAKEOFF_DONE_M
+        for i in np.nonzero(done)[0]:
+            self._enter_mode(int(i), Mode.HOLD)
+            self.hold_pt[i, 2] = self.takeoff_target[i, 2]
+
+        rtl = (self.mode == MODE_INDEX[Mode.RTL]) & self.armed
+        to_return = rtl & (self.rtl_phase == 0) & (np.abs(p[:, 2] - self.rtl_z) < 0.3)
+        self.rtl_phase[to_return] = 1
+        to_land = rtl & (self.rtl_phase == 1) & (np.hypot(p[:, 0], p[:, 1]) < 0.5)
+        self.rtl_phase[to_land] = 2
+
+        loss_t = prm.column("COM_OF_LOSS_T") * 1e6
+        lost = (self.mode == MODE_INDEX[Mode.OFFBOARD]) & self.armed & (now - self.sp_time_us > loss_t)
+        for i in np.nonzero(lost)[0]:
+            self._offboard_lost(int(i))
+
+        t_land = prm.column("COM_DISARM_LAND")
+        t_prflt = prm.column("COM_DISARM_PRFLT")
+        after_landing = self.armed & self.landed & self.airborne_since_arm & (t_land > 0)
+        after_landing &= now - self.landed_since_us >= t_land * 1e6
+        for i in np.nonzero(after_landing)[0]:
+            self._disarm(int(i), "Disarmed by landing")
+        preflight = self.armed & self.landed & ~self.airborne_since_arm & (t_prflt > 0)
+        preflight &= now - self.arm_time_us >= t_prflt * 1e6
+        for i in np.nonzero(preflight)[0]:
+            self._disarm(int(i), "Disarmed by auto preflight disarming")
+
+    def _landed_state(self) -> np.ndarray:
+        ls = np.full(self.n, int(px4.LandedState.IN_AIR), dtype=np.uint8)
+        mode = self.mode
+        landing = (mode == MODE_INDEX[Mode.LAND]) | ((mode == MODE_INDEX[Mode.RTL]) & (self.rtl_phase == 2))
+        ls[(mode == MODE_INDEX[Mode.TAKEOFF]) & self.armed] = px4.LandedState.TAKEOFF
+        ls[landing & self.armed] = px4.LandedState.LANDING
+        ls[self.landed] = px4.LandedState.ON_GROUND
+        return ls
+
+    def _refresh_derived(self) -> None:
+        """Per-tick quantities shared by several encoders (all vehicles at once)."""
+        p = self.phys.p
+        world = p + self.spawn
+        self._lat = self.config.ref_lat_deg + world[:, 0] / self._m_per_deg_lat
+        self._lon = self.config.ref_lon_deg + world[:, 1] / self._m_per_deg_lon
+        self._alt = self.home_alt - p[:, 2]
+        self._roll, self._pitch = self.phys.attitude()
+        grounded = self.landed & ~self.armed
+        self._roll[grounded] = 0.0
+        self._pitch[grounded] = 0.0
+        cr, sr = np.cos(self._roll / 2), np.sin(self._roll / 2)
+        cp, sp = np.cos(self._pitch / 2), np.sin(self._pitch / 2)
+        cy, sy = np.cos(self.phys.yaw / 2), np.sin(self.phys.yaw / 2)
+        self._quat = np.stack(
+            [
+                cr * cp * cy + sr * sp * sy,
+                sr * cp * cy - cr * sp * sy,
+                cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy,
+            ],
+            axis=1,
+        )
+        self._ls = self._landed_state()
+        status = np.full(self.n, int(SystemStatus.STANDBY), dtype=np.uint8)
+        status[self.armed] = SystemStatus.ACTIVE
+        status[self.armed & self.failsafe] = SystemStatus.CRITICAL
+        status[self.terminated] = SystemStatus.FLIGHT_TERMINATION
+        self._status = status
+
+    # ================================================================== output
+
+    def _emit_due_streams(self, now: int) -> None:
+        due = (self._next_due <= now) & (self._interval > 0)
+        if not due.any():
+            return
+        s_idx, l_idx = np.nonzero(due)
+        nxt = self._next_due[s_idx, l_idx] + self._interval[s_idx, l_idx]
+        # Behind by more than one interval (rate above the tick rate, or a new interval): no burst.
+        nxt = np.where(nxt <= now, now + self._interval[s_idx, l_idx], nxt)
+        self._next_due[s_idx, l_idx] = nxt
+        for s in np.unique(s_idx).tolist():
+            self._emit_stream(s, l_idx[s_idx == s])
+
+    def _emit_stream(self, s: int, links: np.ndarray, force: bool = False) -> None:
+        """Encode stream s for the given link indices and queue the packets."""
+        vehicles = self._link_vehicle[links]
+        if STREAM_NAMES[s] in _ARMED_ONLY_STREAMS and not force:
+            keep = self.armed[vehicles]
+            links, vehicles = links[keep], vehicles[keep]
+        if len(links) == 0:
+            return
+        rows = self._encoders[s](vehicles)
+        seq = self._seq[links] & 0xFF
+        self._seq[links] += 1
+        packets = self.codec.frame_batch(self._stream_specs[s], rows, seq, self.sysids[vehicles], 1)
+        is_hb = STREAM_NAMES[s] == "HEARTBEAT"
+        now_wall = time.monotonic() if is_hb else 0.0
+        for li, pkt in zip(links.tolist(), packets, strict=True):
+            link = self._links[li]
+            link.outbox.append(pkt)
+            if is_hb:
+                link.last_heartbeat_wall = now_wall
+
+    def _emit_swarm_step(self, links: np.ndarray) -> None:
+        """Queue SWARM_STEP(current step) on the given links."""
+        spec = self.codec.spec("SWARM_STEP")
+        rows = np.zeros(len(links), dtype=spec.dtype)
+        rows["step"] = self._step
+        rows["time_usec"] = self._t_us
+        seq = self._seq[links] & 0xFF
+        self._seq[links] += 1
+        packets = self.codec.frame_batch(spec, rows, seq, self.sysids[self._link_vehicle[links]], 1)
+        for li, pkt in zip(links.tolist(), packets, strict=True):
+            self._links[li].outbox.append(pkt)
+
+    def _emit_sensors(self, frame: SwarmSensorFrame) -> None:
+        if len(frame.ranges) != self.n:
+            raise ValueError(f"sensor frame has {len(frame.ranges)} vehicles, emulator {self.n}")
+        api = [lk for lk in self._links if lk.kind == API]
+        src: list[int] = []
+        peers: list[int] = []
+        values: list[tuple[float, float]] = []
+        for i, meas in enumerate(frame.ranges):
+            for peer, rng, std in meas:
+                src.append(i)
+                peers.append(int(peer))
+                values.append((float(rng), float(std)))
+        if src:
+            spec = self.codec.spec("UWB_RANGE")
+            src_a = np.array(src, dtype=np.int64)
+            peer_a = np.array(peers, dtype=np.int64)
+            rows = np.zeros(len(src), dtype=spec.dtype)
+            rows["time_usec"] = self._t_us
+            rows["peer_sysid"] = self.sysids[peer_a]
+            rows["peer_node_id"] = peer_a
+            vals = np.array(values, dtype=np.float64)
+            rows["range"] = vals[:, 0]
+            rows["range_std"] = vals[:, 1]
+            rows["rssi"] = 127  # INT8_MAX: unknown
+            rows["flags"] = 1
+            self._queue_rows(spec, rows, src_a, api)
+        valid = np.nonzero(np.asarray(frame.target_valid, dtype=bool))[0]
+        if len(valid):
+            spec = self.codec.spec("TARGET_DETECTION")
+            rows = np.zeros(len(valid), dtype=spec.dtype)
+            rows["time_usec"] = self._t_us
+            rel = np.asarray(frame.target_ned, dtype=np.float64)[valid]
+            rows["x"], rows["y"], rows["z"] = rel[:, 0], rel[:, 1], rel[:, 2]
+            rows["position_std"] = np.asarray(frame.target_std, dtype=np.float64)[valid]
+            rows["flags"] = 1
+            self._queue_rows(spec, rows, valid.astype(np.int64), api)
+
+    def _queue_rows(
+        self, spec: MessageSpec, rows: np.ndarray, vehicles: np.ndarray, links: list[_Link]
+    ) -> None:
+        """Queue rows that may hold several messages per vehicle (sequence numbers in row order)."""
+        link_idx = np.array([links[v].index for v in vehicles.tolist()], dtype=np.int64)
+        order = np.argsort(link_idx, kind="stable")
+        link_idx, rows, vehicles = link_idx[order], rows[order], vehicles[order]
+        starts = np.searchsorted(link_idx, link_idx, side="left")
+        rank = np.arange(len(link_idx)) - starts
+        seq = (self._seq[link_idx] + rank) & 0xFF
+        counts = np.bincount(link_idx, minlength=len(self._seq))
+        self._seq += counts
+        packets = self.codec.frame_batch(spec, rows, seq, self.sysids[vehicles], 1)
+        for li, pkt in zip(link_idx.tolist(), packets, strict=True):
+            self._links[li].outbox.append(pkt)
+
+    # ------------------------------------------------------------------ encoders (vehicles -> rows)
+
+    def _rows(self, name: str, m: int) -> np.ndarray:
+        return np.zeros(m, dtype=self._stream_specs[_STREAM_INDEX[name]].dtype)
+
+    def _time_boot_ms(self) -> int:
+        return (self._t_us // 1000) & 0xFFFFFFFF
+
+    def _enc_heartbeat(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("HEARTBEAT", len(v))
+        mode = self.mode[v]
+        r["custom_mode"] = px4.CUSTOM_MODE_TABLE[mode]
+        r["type"] = 2
+        r["autopilot"] = 12
+        r["base_mode"] = px4.BASE_MODE_TABLE[mode, self.armed[v].astype(np.int64)]
+        r["system_status"] = self._status[v]
+        r["mavlink_version"] = 3
+        return r
+
+    def _enc_sys_status(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("SYS_STATUS", len(v))
+        r["onboard_control_sensors_present"] = px4.SENSORS_PRESENT
+        r["onboard_control_sensors_enabled"] = px4.SENSORS_PRESENT
+        health = np.full(len(v), px4.SENSORS_HEALTH_OK, dtype=np.uint32)
+        armable = self._armable(v)
+        health[~armable] &= ~np.uint32(px4.SENSOR_PREARM_CHECK)
+        r["onboard_control_sensors_health"] = health
+        r["load"] = 200  # 20 %
+        r["voltage_battery"] = 16200
+        r["current_battery"] = -1
+        r["battery_remaining"] = 100
+        return r
+
+    def _armable(self, v: np.ndarray) -> np.ndarray:
+        return ~px4.PREVENT_ARMING_TABLE[self.mode[v]] & ~self.terminated[v]
+
+    def _enc_extended_sys_state(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("EXTENDED_SYS_STATE", len(v))
+        r["vtol_state"] = 0
+        r["landed_state"] = self._ls[v]
+        return r
+
+    def _enc_local_position_ned(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("LOCAL_POSITION_NED", len(v))
+        p, vel = self.phys.p[v], self.phys.v[v]
+        r["time_boot_ms"] = self._time_boot_ms()
+        r["x"], r["y"], r["z"] = p[:, 0], p[:, 1], p[:, 2]
+        r["vx"], r["vy"], r["vz"] = vel[:, 0], vel[:, 1], vel[:, 2]
+        return r
+
+    def _heading_cdeg(self, v: np.ndarray) -> np.ndarray:
+        return (np.round(np.degrees(self.phys.yaw[v]) * 100.0).astype(np.int64) % 36000).astype(np.uint16)
+
+    def _enc_global_position_int(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("GLOBAL_POSITION_INT", len(v))
+        vel = self.phys.v[v]
+        r["time_boot_ms"] = self._time_boot_ms()
+        r["lat"] = np.round(self._lat[v] * 1e7)
+        r["lon"] = np.round(self._lon[v] * 1e7)
+        r["alt"] = np.round(self._alt[v] * 1000.0)
+        r["relative_alt"] = np.round(-self.phys.p[v, 2] * 1000.0)
+        cms = np.clip(np.round(vel * 100.0), -32767, 32767)
+        r["vx"], r["vy"], r["vz"] = cms[:, 0], cms[:, 1], cms[:, 2]
+        r["hdg"] = self._heading_cdeg(v)
+        return r
+
+    def _enc_attitude(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("ATTITUDE", len(v))
+        r["time_boot_ms"] = self._time_boot_ms()
+        r["roll"] = self._roll[v]
+        r["pitch"] = self._pitch[v]
+        r["yaw"] = self.phys.yaw[v]
+        r["yawspeed"] = self.phys.yaw_rate[v]
+        return r
+
+    def _enc_attitude_quaternion(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("ATTITUDE_QUATERNION", len(v))
+        q = self._quat[v]
+        r["time_boot_ms"] = self._time_boot_ms()
+        r["q1"], r["q2"], r["q3"], r["q4"] = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+        r["yawspeed"] = self.phys.yaw_rate[v]
+        return r
+
+    _POSE_DIAG = (0, 6, 11, 15, 18, 20)  # diagonal of a row-major upper-triangular 6x6 matrix
+
+    def _enc_odometry(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("ODOMETRY", len(v))
+        p, vel = self.phys.p[v], self.phys.v[v]
+        r["time_usec"] = self._t_us
+        r["frame_id"] = 1  # MAV_FRAME_LOCAL_NED
+        r["child_frame_id"] = 1  # velocity in NED, as PX4 copies from EKF2
+        r["x"], r["y"], r["z"] = p[:, 0], p[:, 1], p[:, 2]
+        r["q"] = self._quat[v]
+        r["vx"], r["vy"], r["vz"] = vel[:, 0], vel[:, 1], vel[:, 2]
+        r["yawspeed"] = self.phys.yaw_rate[v]
+        pose = np.full(21, np.nan, dtype=np.float32)
+        pose[list(self._POSE_DIAG)] = (0.01, 0.01, 0.01, 1e-4, 1e-4, 1e-4)
+        twist = np.full(21, np.nan, dtype=np.float32)
+        twist[list(self._POSE_DIAG)] = (0.0025, 0.0025, 0.0025, 1e-4, 1e-4, 1e-4)
+        r["pose_covariance"] = pose
+        r["velocity_covariance"] = twist
+        r["estimator_type"] = 8  # MAV_ESTIMATOR_TYPE_AUTOPILOT
+        r["quality"] = 100
+        return r
+
+    def _enc_altitude(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("ALTITUDE", len(v))
+        r["time_usec"] = self._t_us
+        r["altitude_monotonic"] = self._alt[v]
+        r["altitude_amsl"] = self._alt[v]
+        r["altitude_local"] = -self.phys.p[v, 2]
+        r["altitude_relative"] = -self.phys.p[v, 2]
+        r["altitude_terrain"] = np.nan
+        r["bottom_clearance"] = np.nan
+        return r
+
+    def _enc_gps_raw_int(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("GPS_RAW_INT", len(v))
+        vel = self.phys.v[v]
+        r["time_usec"] = self._t_us
+        r["fix_type"] = 3
+        r["lat"] = np.round(self._lat[v] * 1e7)
+        r["lon"] = np.round(self._lon[v] * 1e7)
+        r["alt"] = np.round(self._alt[v] * 1000.0)
+        r["eph"] = 80
+        r["epv"] = 120
+        r["vel"] = np.minimum(np.round(np.hypot(vel[:, 0], vel[:, 1]) * 100.0), 65534)
+        cog = np.degrees(np.arctan2(vel[:, 1], vel[:, 0])) % 360.0
+        r["cog"] = np.round(cog * 100.0).astype(np.int64) % 36000
+        r["satellites_visible"] = 10
+        r["alt_ellipsoid"] = r["alt"]
+        r["h_acc"] = 500
+        r["v_acc"] = 800
+        r["vel_acc"] = 200
+        r["hdg_acc"] = 0
+        return r
+
+    def _enc_gps_global_origin(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("GPS_GLOBAL_ORIGIN", len(v))
+        r["latitude"] = np.round(self.home_lat[v] * 1e7)
+        r["longitude"] = np.round(self.home_lon[v] * 1e7)
+        r["altitude"] = np.round(self.home_alt[v] * 1000.0)
+        r["time_usec"] = self._t_us
+        return r
+
+    def _enc_home_position(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("HOME_POSITION", len(v))
+        r["latitude"] = np.round(self.home_lat[v] * 1e7)
+        r["longitude"] = np.round(self.home_lon[v] * 1e7)
+        r["altitude"] = np.round(self.home_alt[v] * 1000.0)
+        r["q"] = (1.0, 0.0, 0.0, 0.0)
+        r["time_usec"] = self._t_us
+        return r
+
+    def _enc_battery_status(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("BATTERY_STATUS", len(v))
+        r["current_consumed"] = -1
+        r["energy_consumed"] = -1
+        r["temperature"] = 32767  # INT16_MAX: unknown
+        volts = np.full(10, 65535, dtype=np.uint16)
+        volts[0] = 16200
+        r["voltages"] = volts
+        r["current_battery"] = -1
+        r["battery_function"] = 1  # MAV_BATTERY_FUNCTION_ALL
+        r["type"] = 1  # MAV_BATTERY_TYPE_LIPO
+        r["battery_remaining"] = 100
+        r["charge_state"] = 1  # MAV_BATTERY_CHARGE_STATE_OK
+        return r
+
+    def _enc_vfr_hud(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("VFR_HUD", len(v))
+        vel = self.phys.v[v]
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        r["airspeed"] = speed
+        r["groundspeed"] = speed
+        r["alt"] = self._alt[v]
+        r["climb"] = -vel[:, 2]
+        r["heading"] = (self._heading_cdeg(v) // 100).astype(np.int16)
+        r["throttle"] = np.where(self.armed[v] & ~self.landed[v], 50, 0)
+        return r
+
+    def _enc_position_target_local_ned(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("POSITION_TARGET_LOCAL_NED", len(v))
+        pos, vel, acc = self._ctl_pos[v], self._vel_cmd[v], self._ctl_acc[v]
+        yaw, yaw_rate = self._ctl_yaw[v], self._ctl_yaw_rate[v]
+        r["time_boot_ms"] = self._time_boot_ms()
+        mask = np.zeros(len(v), dtype=np.int64)
+        for k, (field_name, bit) in enumerate((("x", TM_X), ("y", TM_Y), ("z", TM_Z))):
+            r[field_name] = _zero_nan(pos[:, k])
+            mask |= np.where(np.isfinite(pos[:, k]), 0, bit)
+        for k, (field_name, bit) in enumerate((("vx", TM_VX), ("vy", TM_VY), ("vz", TM_VZ))):
+            r[field_name] = _zero_nan(vel[:, k])
+            mask |= np.where(np.isfinite(vel[:, k]), 0, bit)
+        for k, (field_name, bit) in enumerate((("afx", TM_AX), ("afy", TM_AY), ("afz", TM_AZ))):
+            r[field_name] = _zero_nan(acc[:, k])
+            mask |= np.where(np.isfinite(acc[:, k]), 0, bit)
+        r["yaw"] = _zero_nan(yaw)
+        mask |= np.where(np.isfinite(yaw), 0, TM_YAW)
+        r["yaw_rate"] = _zero_nan(yaw_rate)
+        mask |= np.where(np.isfinite(yaw_rate), 0, TM_YAW_RATE)
+        r["type_mask"] = mask
+        r["coordinate_frame"] = MAV_FRAME_LOCAL_NED
+        return r
+
+    def _enc_system_time(self, v: np.ndarray) -> np.ndarray:
+        r = self._rows("SYSTEM_TIME", len(v))
+        r["time_unix_usec"] = self._epoch_unix_us + self._t_us
+        r["time_boot_ms"] = self._time_boot_ms()
+        return r

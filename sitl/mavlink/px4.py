@@ -1,0 +1,176 @@
+"""PX4 encodings the emulator reproduces: flight modes, HEARTBEAT fields, SYS_STATUS sensor bits.
+
+Values follow PX4's px4_custom_mode.h and its HEARTBEAT stream (see docs/sitl.md).
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+
+
+def custom_mode(main: int, sub: int = 0) -> int:
+    """PX4 ``custom_mode`` of HEARTBEAT: ``main << 16 | sub << 24``."""
+    return (main & 0xFF) << 16 | (sub & 0xFF) << 24
+
+
+class Mode(IntEnum):
+    """PX4 flight modes, valued by their HEARTBEAT ``custom_mode``."""
+
+    MANUAL = custom_mode(1)
+    ALTCTL = custom_mode(2)
+    POSCTL = custom_mode(3)
+    READY = custom_mode(4, 1)
+    TAKEOFF = custom_mode(4, 2)
+    HOLD = custom_mode(4, 3)  # pymavlink calls it LOITER
+    MISSION = custom_mode(4, 4)
+    RTL = custom_mode(4, 5)
+    LAND = custom_mode(4, 6)
+    FOLLOW_TARGET = custom_mode(4, 8)
+    PRECLAND = custom_mode(4, 9)
+    ACRO = custom_mode(5)
+    OFFBOARD = custom_mode(6)
+    STABILIZED = custom_mode(7)
+    TERMINATION = custom_mode(10)
+
+    @property
+    def main(self) -> int:
+        return (self.value >> 16) & 0xFF
+
+    @property
+    def sub(self) -> int:
+        return (self.value >> 24) & 0xFF
+
+
+def mode_from_main_sub(main: int, sub: int) -> Mode | None:
+    """Map DO_SET_MODE (main, sub) to a mode the way PX4 does; None if PX4 would refuse it."""
+    if main == 4 and sub == 0:
+        return Mode.MISSION  # PX4 maps plain AUTO to Mission
+    if main != 4:
+        sub = 0  # PX4 ignores the sub mode outside AUTO (POSCTL orbit/slow are not emulated)
+    try:
+        return Mode(custom_mode(main, sub))
+    except ValueError:
+        return None
+
+
+# Modes the emulator flies. The manual ones need RC input, which the emulator does not have, so PX4
+# refuses to switch to them; Mission/Follow/PrecLand need a mission or a target.
+SELECTABLE_MODES = frozenset({Mode.TAKEOFF, Mode.HOLD, Mode.RTL, Mode.LAND, Mode.OFFBOARD})
+
+# Modes in which PX4 refuses to arm (Commander's arming checks).
+PREVENT_ARMING_MODES = frozenset({Mode.LAND, Mode.RTL, Mode.FOLLOW_TARGET, Mode.PRECLAND, Mode.TERMINATION})
+
+# MAV_MODE_FLAG bits.
+MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MODE_FLAG_AUTO_ENABLED = 4
+MODE_FLAG_GUIDED_ENABLED = 8
+MODE_FLAG_STABILIZE_ENABLED = 16
+MODE_FLAG_MANUAL_INPUT_ENABLED = 64
+MODE_FLAG_SAFETY_ARMED = 128
+
+
+def base_mode(mode: Mode, armed: bool) -> int:
+    """HEARTBEAT ``base_mode`` PX4 reports for a mode (without/with SAFETY_ARMED)."""
+    flags = MODE_FLAG_CUSTOM_MODE_ENABLED
+    if mode.main == 4:
+        flags |= MODE_FLAG_AUTO_ENABLED | MODE_FLAG_GUIDED_ENABLED | MODE_FLAG_STABILIZE_ENABLED
+    elif mode == Mode.OFFBOARD:
+        flags |= MODE_FLAG_STABILIZE_ENABLED
+    elif mode in (Mode.MANUAL, Mode.STABILIZED, Mode.ALTCTL, Mode.POSCTL):
+        flags |= MODE_FLAG_MANUAL_INPUT_ENABLED | MODE_FLAG_STABILIZE_ENABLED
+    if armed:
+        flags |= MODE_FLAG_SAFETY_ARMED
+    return flags
+
+
+# Lookup tables indexed by a compact mode index, so per-tick code stays vectorised.
+MODES: tuple[Mode, ...] = tuple(Mode)
+MODE_INDEX: dict[Mode, int] = {m: i for i, m in enumerate(MODES)}
+CUSTOM_MODE_TABLE = np.array([m.value for m in MODES], dtype=np.uint32)
+PREVENT_ARMING_TABLE = np.array([m in PREVENT_ARMING_MODES for m in MODES], dtype=bool)
+BASE_MODE_TABLE = np.array([[base_mode(m, False), base_mode(m, True)] for m in MODES], dtype=np.uint8)
+
+
+class SystemStatus(IntEnum):
+    """MAV_STATE values used in HEARTBEAT.system_status."""
+
+    BOOT = 1
+    CALIBRATING = 2
+    STANDBY = 3
+    ACTIVE = 4
+    CRITICAL = 5
+    EMERGENCY = 6
+    FLIGHT_TERMINATION = 8
+
+
+class LandedState(IntEnum):
+    """MAV_LANDED_STATE values of EXTENDED_SYS_STATE."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+# MAV_SYS_STATUS_SENSOR bits PX4 reports as present/enabled/healthy for a healthy simulated quad.
+SENSOR_GYRO = 0x1
+SENSOR_ACCEL = 0x2
+SENSOR_MAG = 0x4
+SENSOR_ABS_PRESSURE = 0x8
+SENSOR_GPS = 0x20
+SENSOR_ANGULAR_RATE = 0x400
+SENSOR_ATTITUDE = 0x800
+SENSOR_Z_ALT = 0x2000
+SENSOR_XY_POS = 0x4000
+SENSOR_MOTORS = 0x8000
+SENSOR_GEOFENCE = 0x100000
+SENSOR_AHRS = 0x200000
+SENSOR_BATTERY = 0x2000000
+SENSOR_PREARM_CHECK = 0x10000000
+
+SENSORS_PRESENT = (
+    SENSOR_GYRO
+    | SENSOR_ACCEL
+    | SENSOR_MAG
+    | SENSOR_ABS_PRESSURE
+    | SENSOR_GPS
+    | SENSOR_ANGULAR_RATE
+    | SENSOR_ATTITUDE
+    | SENSOR_Z_ALT
+    | SENSOR_XY_POS
+    | SENSOR_MOTORS
+    | SENSOR_AHRS
+    | SENSOR_BATTERY
+    | SENSOR_PREARM_CHECK
+)
+# GEOFENCE is reported healthy (not present): MAVProxy prints "fence breach" otherwise.
+SENSORS_HEALTH_OK = SENSORS_PRESENT | SENSOR_GEOFENCE
+
+FORCE_MAGIC = 21196
+"""COMPONENT_ARM_DISARM param2 that skips arming checks / allows disarming in the air."""
+
+# MAV_PROTOCOL_CAPABILITY bits advertised in AUTOPILOT_VERSION.
+CAP_MISSION_FLOAT = 1
+CAP_PARAM_FLOAT = 2
+CAP_PARAM_ENCODE_BYTEWISE = 16
+CAP_MISSION_INT = 4
+CAP_COMMAND_INT = 8
+CAP_SET_POSITION_TARGET_LOCAL_NED = 128
+CAP_SET_ATTITUDE_TARGET = 64
+CAP_MAVLINK2 = 8192
+CAPABILITIES = (
+    CAP_MISSION_FLOAT
+    | CAP_PARAM_FLOAT
+    | CAP_PARAM_ENCODE_BYTEWISE
+    | CAP_MISSION_INT
+    | CAP_COMMAND_INT
+    | CAP_SET_POSITION_TARGET_LOCAL_NED
+    | CAP_SET_ATTITUDE_TARGET
+    | CAP_MAVLINK2
+)
+
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
+"""Reported PX4 version v1.15.0, type 255 (official release), as QGC parses it."""
