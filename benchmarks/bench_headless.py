@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 
 from sitl.world import World  # noqa: E402
 from swarmctl.config import load_mission  # noqa: E402
-from swarmctl.core import agent  # noqa: E402
+from swarmctl.fast import engine  # noqa: E402
 from swarmctl.runtime.bus import Bus  # noqa: E402
 from swarmctl.runtime.params import agent_params  # noqa: E402
 from swarmctl.runtime.sim import run_headless, seeds  # noqa: E402
@@ -46,8 +46,9 @@ def scaled_mission(n: int, tmp: Path) -> Path:
     return path
 
 
-def agent_cost_us(path: Path, steps: int) -> float:
+def agent_cost_us(path: Path, steps: int, name: str) -> float:
     """Mean time of prepare + update for the whole swarm per step, µs (world and bus excluded)."""
+    agent = engine(name)
     lm = load_mission(path, {"duration": steps * 0.1})
     rng_w, rng_c, seed = seeds(lm.mission.seed)
     world = World(lm.mission, lm.profile, rng_w)
@@ -55,8 +56,11 @@ def agent_cost_us(path: Path, steps: int) -> float:
     s = agent.init(p, seed)
     bus = Bus(p.nbr, p.nbr_used, lm.mission.vehicles.count, drop=0.0, latency_steps=0, rng=rng_c)
     spent = 0.0
-    for _ in range(steps):
+    for k in range(steps + 1):
         meas = world.sense()
+        if k == 0:  # load the compiled engine outside the measurement
+            agent.update(p, agent.prepare(p, s, meas)[0], meas, bus.inbox)
+            continue
         t0 = time.perf_counter()
         s, msg = agent.prepare(p, s, meas)
         t1 = time.perf_counter()
@@ -71,26 +75,46 @@ def agent_cost_us(path: Path, steps: int) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 16, 64])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--engines", nargs="+", default=["compiled", "numpy"], choices=["compiled", "numpy"])
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "headless.json")
     args = ap.parse_args()
     tmp = ROOT / "benchmarks" / "results"
     tmp.mkdir(parents=True, exist_ok=True)
     rows = []
-    print(f"{'n':>5} {'steps':>6} {'wall s':>8} {'RTF':>9} {'agents us/step':>15} {'us/agent/step':>14}")
+    print(
+        f"{'n':>5} {'engine':>9} {'steps':>6} {'wall s':>8} {'RTF':>9} {'agents us/step':>15} {'us/agent/step':>14}"
+    )
     for n in args.sizes:
         path = scaled_mission(n, tmp)
         lm = load_mission(path)
-        best = min((run_headless(lm).metrics for _ in range(args.repeat)), key=lambda m: m["wall_s"])
-        cost = agent_cost_us(path, 500)
-        row = {"n": n, "steps": lm.mission.steps, "wall_s": best["wall_s"], "realtime_factor": best["realtime_factor"],
-               "agents_us_per_step": round(cost, 1), "us_per_agent_step": round(cost / n, 1)}
-        rows.append(row)
-        print(f"{n:5d} {row['steps']:6d} {row['wall_s']:8.3f} {row['realtime_factor']:9.1f} "
-              f"{row['agents_us_per_step']:15.1f} {row['us_per_agent_step']:14.1f}")
-    doc = {"benchmark": "headless", "machine": {"cpu": platform.processor() or platform.machine(),
-                                                "python": platform.python_version(), "numpy": np.__version__},
-           "rows": rows}
+        for name in args.engines:
+            runs = [run_headless(lm, engine=name).metrics for _ in range(args.repeat)]
+            best = min(runs, key=lambda m: m["wall_s"])
+            cost = agent_cost_us(path, 500, name)
+            row = {
+                "n": n,
+                "engine": name,
+                "steps": lm.mission.steps,
+                "wall_s": best["wall_s"],
+                "realtime_factor": best["realtime_factor"],
+                "agents_us_per_step": round(cost, 1),
+                "us_per_agent_step": round(cost / n, 1),
+            }
+            rows.append(row)
+            print(
+                f"{n:5d} {name:>9} {row['steps']:6d} {row['wall_s']:8.3f} {row['realtime_factor']:9.1f} "
+                f"{row['agents_us_per_step']:15.1f} {row['us_per_agent_step']:14.1f}"
+            )
+    doc = {
+        "benchmark": "headless",
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+        },
+        "rows": rows,
+    }
     args.json.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"wrote {args.json}")
     return 0

@@ -3,6 +3,8 @@ in the horizontal plane of the world frame (m, m/s, m/s^2)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -26,21 +28,21 @@ def step(
     max_speed: float,
     max_accel: float,
     time_constant_s: float,
-    accel_noise: FloatArray,
+    accel_noise: FloatArray | None,
 ) -> tuple[FloatArray, FloatArray]:
     """Advance every vehicle by one period T.
 
     With ``substeps == 1`` and an acceleration setpoint this is exactly eq. ``dynamic``:
     p += T v, v += T (u + w). A velocity setpoint is tracked first-order with time constant tau
     (exact for a held setpoint while the acceleration limit is not reached), like a PX4 velocity loop.
-    ``accel_noise`` (n, 2) is w, m/s^2, held over the period.
+    ``accel_noise`` (n, 2) is w, m/s^2, held over the period (None: no noise).
     """
     dt = period_s / substeps
-    gain = (1.0 - np.exp(-dt / time_constant_s)) / dt
+    gain = (1.0 - math.exp(-dt / time_constant_s)) / dt
     p, v = position, velocity
     for _ in range(substeps):
         a = setpoint if kind == "acceleration" else gain * (setpoint - v)
         a = clamp_norm(a, max_accel)
         p = p + dt * v
-        v = clamp_norm(v + dt * (a + accel_noise), max_speed)
+        v = clamp_norm(v + dt * (a if accel_noise is None else a + accel_noise), max_speed)
     return p, v

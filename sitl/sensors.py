@@ -38,12 +38,32 @@ def blocked_by(position: FloatArray, target: FloatArray, centers: FloatArray, ra
     return np.any(gap < radii[None, :], axis=1)
 
 
-def visible(position: FloatArray, altitude_m: FloatArray, target: FloatArray, fov_deg: float,
-            centers: FloatArray, radii: FloatArray, occluded: BoolArray | None) -> BoolArray:
+def visible(
+    position: FloatArray,
+    altitude_m: FloatArray,
+    target: FloatArray,
+    fov_deg: float,
+    centers: FloatArray,
+    radii: FloatArray,
+    occluded: BoolArray | None,
+) -> BoolArray:
     """Camera sees the target (n,): inside the footprint, line of sight clear, not in an occlusion window
     (``occluded`` None: no window)."""
-    rel = position - target[None, :]
-    seen = np.hypot(rel[:, 0], rel[:, 1]) <= footprint_radius(altitude_m, fov_deg)
+    footprint = footprint_radius(altitude_m, fov_deg)
+    return sees(position - target[None, :], footprint * footprint, position, target, centers, radii, occluded)
+
+
+def sees(
+    rel: FloatArray,
+    footprint2: FloatArray,
+    position: FloatArray,
+    target: FloatArray,
+    centers: FloatArray,
+    radii: FloatArray,
+    occluded: BoolArray | None,
+) -> BoolArray:
+    """:func:`visible` from the vehicle-to-target offsets ``rel`` (n, 2) and squared footprint radii (n,)."""
+    seen = (rel * rel).sum(axis=1) <= footprint2
     if centers.shape[0]:
         seen &= ~blocked_by(position, target, centers, radii)
     if occluded is not None:

@@ -46,11 +46,17 @@ class Target:
     def step(self) -> None:
         """Advance to k+1 with eq. ``dynamic`` (i = 0) or the path's kinematics."""
         t, motion = self._t, self._cfg.motion
-        noise = self._rng.normal(0.0, np.sqrt(self._cfg.process_noise), 2)
+        q = self._cfg.process_noise
+        if q == 0 and isinstance(motion, ConstantVelocity):
+            self.position = self.position + t * self.velocity
+            self.k += 1
+            return
+        noise = self._rng.normal(0.0, np.sqrt(q), 2) if q > 0 else 0.0
         if isinstance(motion, Circle):
             self._angle += motion.speed / motion.radius * t
             self.position = np.array(motion.center) + motion.radius * np.array(
-                [np.cos(self._angle), np.sin(self._angle)])
+                [np.cos(self._angle), np.sin(self._angle)]
+            )
             self.velocity = self._circle_velocity(motion)
         elif isinstance(motion, Waypoints):
             self._step_waypoints(motion)

@@ -43,9 +43,9 @@ class World:
         self.period_s = mission.period
         streams = rng.spawn(4)
         self._rng_dyn, self._rng_sense, self._rng_target, rng_setup = streams
-        self.position = np.array(mission.vehicles.initial_positions, dtype=float)
-        self.velocity = np.zeros((n, 2))
         self.altitude = mission.altitudes(profile.altitude)
+        self._p3 = np.column_stack([np.array(mission.vehicles.initial_positions, dtype=float), self.altitude])
+        self.velocity = np.zeros((n, 2))
         spread = mission.world.origin_spread
         self.origin = rng_setup.uniform(-spread, spread, (n, 2))
         self.target = Target(mission.target, mission.period, self._rng_target)
@@ -56,6 +56,13 @@ class World:
         self._occlusions = mission.world.occlusions
         self._odom_prev = self.odometry()
         self.visible = np.zeros(n, dtype=bool)
+        s = mission.sensors
+        d_slots = self.nbr.shape[1]
+        self._noise_shape = (n, 4 + d_slots)
+        self._noise_scale = np.array(
+            [s.odometry_noise] * 2 + [s.target_noise] * 2 + [s.range_noise] * d_slots
+        )
+        self._footprint2 = sensors.footprint_radius(self.altitude, s.camera_fov_deg) ** 2
         self.kind = mission.controller.setpoint or profile.setpoint
         # The proximity sensor sees twice as far as d_safe, so that closing speeds are known in time.
         col = mission.controller.collision
@@ -65,9 +72,14 @@ class World:
     def time_s(self) -> float:
         return self.k * self.period_s
 
+    @property
+    def position(self) -> FloatArray:
+        """(n, 2) true horizontal positions, world frame, m (a view)."""
+        return self._p3[:, :2]
+
     def position3(self) -> FloatArray:
-        """(n, 3) positions with altitude, world frame, m."""
-        return np.column_stack([self.position, self.altitude])
+        """(n, 3) positions with altitude, world frame, m (the world's own buffer: do not modify)."""
+        return self._p3
 
     def odometry(self) -> FloatArray:
         """Each vehicle's position in its own private odometry frame (n, 2), m."""
@@ -86,29 +98,41 @@ class World:
 
     def sense(self) -> Measurements:
         """What every agent measures at step k (eq. ``measurements``)."""
-        s = self.mission.sensors
         # One draw per step for every sensor keeps the stream reproducible whatever is visible.
-        noise = self._rng_sense.standard_normal((self.n, 4 + self.nbr.shape[1]))
+        noise = self._rng_sense.standard_normal(self._noise_shape) * self._noise_scale
         odom = self.odometry()
-        delta = odom - self._odom_prev + s.odometry_noise * noise[:, 0:2]
+        delta = odom - self._odom_prev + noise[:, 0:2]
         self._odom_prev = odom
-        p3 = self.position3()
-        d = sensors.ranges(p3, self.nbr, self.nbr_used, s.range_noise * noise[:, 4:])
+        p3 = self._p3
+        d = sensors.ranges(p3, self.nbr, self.nbr_used, noise[:, 4:])
         p0 = self.target.position
-        self.visible = sensors.visible(self.position, self.altitude, p0, s.camera_fov_deg,
-                                       self._centers, self._radii, self.occluded())
-        q = self.position - p0[None, :] + s.target_noise * noise[:, 2:4]
+        rel = self.position - p0[None, :]
+        self.visible = sensors.sees(
+            rel, self._footprint2, self.position, p0, self._centers, self._radii, self.occluded()
+        )
         prox = sensors.proximity(p3, self._collision_reach) if self._collision_reach else None
-        return Measurements(delta=delta, ranges=d, target=np.where(self.visible[:, None], q, np.nan),
-                            target_valid=self.visible.copy(), proximity=prox)
+        return Measurements(
+            delta=delta,
+            ranges=d,
+            target=np.where(self.visible[:, None], rel + noise[:, 2:4], np.nan),
+            target_valid=self.visible,
+            proximity=prox,
+        )
 
     def step(self, setpoint: FloatArray) -> None:
         """Apply the setpoints (n, 2) of ``self.kind`` for one period and advance the target."""
-        noise = self._rng_dyn.normal(0.0, np.sqrt(self.mission.world.process_noise), (self.n, 2))
-        self.position, self.velocity = dynamics.step(
-            self.position, self.velocity, setpoint, kind=self.kind, period_s=self.period_s,
-            substeps=self.mission.world.substeps, max_speed=self.profile.max_speed,
-            max_accel=self.profile.max_accel, time_constant_s=self.profile.velocity_time_constant,
+        q = self.mission.world.process_noise
+        noise = self._rng_dyn.normal(0.0, np.sqrt(q), (self.n, 2)) if q > 0 else None
+        self._p3[:, :2], self.velocity = dynamics.step(
+            self.position,
+            self.velocity,
+            setpoint,
+            kind=self.kind,
+            period_s=self.period_s,
+            substeps=self.mission.world.substeps,
+            max_speed=self.profile.max_speed,
+            max_accel=self.profile.max_accel,
+            time_constant_s=self.profile.velocity_time_constant,
             accel_noise=noise,
         )
         self.target.step()

@@ -60,7 +60,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     def progress(step: int, steps: int) -> None:
         print(f"\r  t = {step * lm.mission.period:7.1f} s / {lm.mission.duration:g} s", end="", file=sys.stderr)
 
-    result = run_headless(lm, run_dir, overrides=overrides, progress=progress if show else None)
+    result = run_headless(lm, run_dir, overrides=overrides, progress=progress if show else None,
+                          engine=args.engine)
     if show:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
     if args.json:
@@ -116,6 +117,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=_seed, help="override the mission's seed")
     s.add_argument("--duration", type=_positive_float, metavar="S", help="override the duration, s")
     s.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>/)")
+    s.add_argument("--engine", choices=["auto", "numpy", "compiled"], default="auto",
+                   help="agents' implementation: the numpy core, or its numba-compiled twin (auto: compiled "
+                        "when numba is installed); the numbers are the same")
     out = s.add_mutually_exclusive_group()
     out.add_argument("--quiet", action="store_true", help="print nothing on success")
     out.add_argument("--json", action="store_true", help="print metrics.json on stdout")

@@ -6,10 +6,11 @@ from typing import Any
 
 import numpy as np
 
+from sitl.target import max_speed
+
 from .config.loader import LoadedMission
 from .core import graph, pattern
 from .runtime.metrics import SERIES
-from sitl.target import max_speed
 
 LABELS = {
     "tracking": "tracking |e_t| (m)",
@@ -47,8 +48,11 @@ def check_lines(lm: LoadedMission) -> list[str]:
         f"k_v = {c.kv:g}: {'satisfied' if chk.ok else 'VIOLATED'}",
         f"  exact bound from the same Routh conditions: k_v < 2/(lambda_n T) + k_p T/2 = {chk.kv_exact_high:.4g}",
         f"  spectral radius of the unsaturated error dynamics: {chk.spectral_radius:.5f}"
-        + (f" (time constant {t / max(1e-12, 1 - chk.spectral_radius):.3g} s)" if chk.spectral_radius < 1 else
-           " (unstable)"),
+        + (
+            f" (time constant {t / max(1e-12, 1 - chk.spectral_radius):.3g} s)"
+            if chk.spectral_radius < 1
+            else " (unstable)"
+        ),
         f"circling speed v_c = 2 rho sin(dtheta/2) / T = {vc:.4g} m/s "
         f"({'counter-clockwise' if m.formation.phase_step > 0 else 'clockwise'})",
         f"needed speed v_max0 + v_c = {v0:.4g} + {vc:.4g} = {need:.4g} m/s; profile max_speed {prof.max_speed:g} m/s: "
@@ -56,14 +60,19 @@ def check_lines(lm: LoadedMission) -> list[str]:
         f"phase graph: {m.formation.phase_graph}; coupling K = [{', '.join(f'{k:g}' for k in gains)}]"
         + (" (paper's rule)" if m.formation.coupling is None else ""),
         f"setpoint: {c.setpoint or prof.setpoint}; U_trac = {c.u_max:g} m/s^2; collision term: "
-        + ("off" if c.collision is None else
-           f"k1 = {c.collision.k1:g}, k2 = {c.collision.k2:g}, d_safe = {c.collision.d_safe:g} m, "
-           f"U_safe = {c.collision.u_max:g} m/s^2"),
+        + (
+            "off"
+            if c.collision is None
+            else f"k1 = {c.collision.k1:g}, k2 = {c.collision.k2:g}, d_safe = {c.collision.d_safe:g} m, "
+            f"U_safe = {c.collision.u_max:g} m/s^2"
+        ),
     ]
     warnings = [f"warning: {key}: {msg}" for key, msg in lm.warnings]
     if need >= prof.max_speed:
-        warnings.append(f"warning: formation: the vehicles need {need:.3g} m/s but {prof.name} flies at most "
-                        f"{prof.max_speed:g} m/s (the paper assumes v_max_i > v_max0 + v_c)")
+        warnings.append(
+            f"warning: formation: the vehicles need {need:.3g} m/s but {prof.name} flies at most "
+            f"{prof.max_speed:g} m/s (the paper assumes v_max_i > v_max0 + v_c)"
+        )
     return lines + warnings
 
 
@@ -77,11 +86,17 @@ def metrics_lines(metrics: dict[str, Any]) -> list[str]:
     ]
     for name in SERIES:
         e = m["errors"][name]
-        lines.append(f"{LABELS[name]:40s}{e['final']:10.4f}{e['tail_mean']:11.4f}{e['tail_max']:10.4f}"
-                     f"{_fmt(e['settle_s'], ' s'):>10s}")
-    lines.append(f"min separation {m['min_separation_m']:.3f} m (tail {m['tail_min_separation_m']:.3f} m), "
-                 f"phase spread error {m['phase_spread_error_rad']:.2e} rad, occluded steps {m['occluded_steps']}")
+        lines.append(
+            f"{LABELS[name]:40s}{e['final']:10.4f}{e['tail_mean']:11.4f}{e['tail_max']:10.4f}"
+            f"{_fmt(e['settle_s'], ' s'):>10s}"
+        )
+    lines.append(
+        f"min separation {m['min_separation_m']:.3f} m (tail {m['tail_min_separation_m']:.3f} m), "
+        f"phase spread error {m['phase_spread_error_rad']:.2e} rad, occluded steps {m['occluded_steps']}"
+    )
     if m.get("desired_separation_warnings"):
-        lines.append(f"warning: desired positions came closer than the safe distance "
-                     f"{m['desired_separation_warnings']} time(s); see events.jsonl")
+        lines.append(
+            f"warning: desired positions came closer than the safe distance "
+            f"{m['desired_separation_warnings']} time(s); see events.jsonl"
+        )
     return lines

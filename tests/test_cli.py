@@ -32,7 +32,11 @@ def test_check_prints_the_derived_quantities(capsys):
 
 
 def test_check_warns_about_the_papers_phase_graph(tmp_path, capsys):
-    text = (MISSIONS / "track.yaml").read_text().replace("  phase_step: 0.05", "  phase_step: 0.05\n  phase_graph: topology")
+    text = (
+        (MISSIONS / "track.yaml")
+        .read_text()
+        .replace("  phase_step: 0.05", "  phase_step: 0.05\n  phase_graph: topology")
+    )
     path = tmp_path / "ring.yaml"
     path.write_text(text)
     assert main(["check", str(path)]) == 0
@@ -41,13 +45,20 @@ def test_check_warns_about_the_papers_phase_graph(tmp_path, capsys):
 
 def test_sim_writes_the_run_directory(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["sim", str(MISSIONS / "track.yaml"), "--duration", "20", "--seed", "3", "--out", str(out)]) == 0
+    assert (
+        main(["sim", str(MISSIONS / "track.yaml"), "--duration", "20", "--seed", "3", "--out", str(out)]) == 0
+    )
     text = capsys.readouterr().out
     assert "track-constant: 4 vehicles, 20 s simulated" in text and f"run directory: {out}" in text
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["seed"] == 3 and metrics["duration_s"] == 20 and metrics["transport"] == "headless"
-    assert set(metrics["errors"]) == {"tracking", "relative_localization", "target_position", "target_velocity",
-                                      "formation"}
+    assert set(metrics["errors"]) == {
+        "tracking",
+        "relative_localization",
+        "target_position",
+        "target_velocity",
+        "formation",
+    }
     assert {"final", "tail_mean", "tail_max", "settle_s"} == set(metrics["errors"]["tracking"])
     header = (out / "timeseries.csv").read_text().splitlines()[0].split(",")
     assert header[:3] == ["step", "t", "err_tracking"] and "v4_target_x" in header
@@ -57,7 +68,12 @@ def test_sim_writes_the_run_directory(tmp_path, capsys):
 
 
 def test_sim_json_mode(tmp_path, capsys):
-    assert main(["sim", str(MISSIONS / "lab_constant.yaml"), "--duration", "5", "--json", "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            ["sim", str(MISSIONS / "lab_constant.yaml"), "--duration", "5", "--json", "--out", str(tmp_path)]
+        )
+        == 0
+    )
     assert json.loads(capsys.readouterr().out)["mission"] == "lab-constant"
 
 
@@ -70,5 +86,7 @@ def test_bad_arguments_exit_2(capsys):
 
 
 def test_console_script_runs():
-    proc = subprocess.run([sys.executable, "-m", "swarmctl", "--version"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarmctl", "--version"], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0 and proc.stdout.strip() == f"swarmctl {__version__}"

@@ -44,8 +44,7 @@ def _mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
     for key_node, _ in node.value:
         key = loader.construct_object(key_node)
         if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r}", key_node.start_mark)
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
         seen.add(key)
     return loader.construct_mapping(node)
 
@@ -121,8 +120,10 @@ def _message(err: dict[str, Any]) -> str:
     if kind in ("tuple_type", "list_type"):
         return f"must be a list, got {type(got).__name__} {_shown(got)}"
     if kind in ("too_short", "too_long"):
-        return f"must have {'at least' if kind == 'too_short' else 'at most'} " \
-               f"{ctx.get('min_length', ctx.get('max_length'))} items, got {ctx.get('actual_length')}"
+        return (
+            f"must have {'at least' if kind == 'too_short' else 'at most'} "
+            f"{ctx.get('min_length', ctx.get('max_length'))} items, got {ctx.get('actual_length')}"
+        )
     if kind in ("model_type", "model_attributes_type", "dict_type"):
         return f"must be a mapping of keys, got {type(got).__name__} {_shown(got)}"
     if kind == "union_tag_invalid":
@@ -160,8 +161,11 @@ def resolve_profile(name: str, mission_path: Path) -> Path:
         if candidate.is_file():
             return candidate
     known = sorted(p.stem for p in BUILTIN_VEHICLES.glob("*.yaml"))
-    raise ConfigError(f"unknown vehicle profile {name!r} (shipped: {', '.join(known)})",
-                      source=str(mission_path), key="vehicles.profile")
+    raise ConfigError(
+        f"unknown vehicle profile {name!r} (shipped: {', '.join(known)})",
+        source=str(mission_path),
+        key="vehicles.profile",
+    )
 
 
 def load_mission(path: str | os.PathLike[str], overrides: dict[str, Any] | None = None) -> LoadedMission:
@@ -180,5 +184,6 @@ def load_mission(path: str | os.PathLike[str], overrides: dict[str, Any] | None 
     if errors:
         key, msg = errors[0]
         raise ConfigError(msg, source=str(p), key=key)
-    return LoadedMission(mission=mission, profile=profile, path=p, profile_path=profile_path,
-                         warnings=tuple(warnings))
+    return LoadedMission(
+        mission=mission, profile=profile, path=p, profile_path=profile_path, warnings=tuple(warnings)
+    )

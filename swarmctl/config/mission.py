@@ -15,6 +15,17 @@ from ..core import graph
 from .types import Bool, Int, NonNeg, NonNegInt, Num, Pos, PosInt, Section, Str, Vec2
 
 
+class VehicleLink(Section):
+    """How ``swarmctl fly`` reaches one vehicle over MAVLink (docs/flying.md)."""
+
+    id: PosInt
+    """Vehicle id, from 1 (the order of ``initial_positions``)."""
+    url: Str
+    """``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or ``serial:DEVICE[:BAUD]``."""
+    sysid: Annotated[Int, Field(ge=1, le=254)] | None = None
+    """MAVLink system id of the autopilot; None: the first autopilot heard on the link."""
+
+
 class VehiclesConfig(Section):
     profile: Str = "generic_quad"
     """Profile name (``vehicles/<name>.yaml``) or a path to a profile file."""
@@ -23,6 +34,10 @@ class VehiclesConfig(Section):
     """World-frame start positions, m (simulation only; never given to an agent)."""
     altitude: Pos | tuple[Pos, ...] | None = None
     """Flight altitude, m: one for all, one per vehicle, or the profile's default."""
+    links: tuple[VehicleLink, ...] | None = None
+    """MAVLink connection of each vehicle (``swarmctl fly``); None and no ``base_port``: the built-in SITL."""
+    base_port: Annotated[Int, Field(ge=1024, le=65535)] | None = None
+    """Vehicle i (from 0) listens on ``udpin:127.0.0.1:base_port + i``, sysid i + 1 (PX4 SITL: 14540)."""
 
 
 class TopologyConfig(Section):
@@ -242,17 +257,53 @@ Problem = tuple[str, str]
 """(key path, what is wrong)."""
 
 
+def _link_problems(v: VehiclesConfig) -> list[Problem]:
+    """Connection settings: one link per vehicle id, parseable URLs, distinct system ids."""
+    from ..link.url import parse_url  # the URL grammar lives with the links
+
+    n = v.count
+    if v.links is not None and v.base_port is not None:
+        return [("vehicles.base_port", "give either vehicles.links or vehicles.base_port, not both")]
+    if v.base_port is not None and v.base_port + n - 1 > 65535:
+        return [("vehicles.base_port", f"base_port + count - 1 must be <= 65535, got {v.base_port + n - 1}")]
+    if v.links is None:
+        return []
+    problems: list[Problem] = []
+    ids = [link.id for link in v.links]
+    if sorted(ids) != list(range(1, n + 1)):
+        missing = sorted(set(range(1, n + 1)) - set(ids))
+        extra = sorted({i for i in ids if ids.count(i) > 1 or not 1 <= i <= n})
+        why = f"missing id {missing[0]}" if missing else f"id {extra[0]} is repeated or out of range"
+        problems.append(("vehicles.links", f"needs one link per vehicle id 1..{n}: {why}"))
+    for k, link in enumerate(v.links):
+        try:
+            parse_url(link.url)
+        except ValueError as exc:
+            problems.append((f"vehicles.links[{k}].url", str(exc)))
+    sysids = [link.sysid for link in v.links if link.sysid is not None]
+    for s in sorted(set(sysids)):
+        if sysids.count(s) > 1:
+            problems.append(("vehicles.links", f"sysid {s} is given to more than one vehicle"))
+            break
+    return problems
+
+
 def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     """Relations between keys. Returns (errors, warnings), each a list of (key, message)."""
     errors: list[Problem] = []
     warnings: list[Problem] = []
     n = m.vehicles.count
     if len(m.vehicles.initial_positions) != n:
-        errors.append(("vehicles.initial_positions",
-                       f"has {len(m.vehicles.initial_positions)} positions but vehicles.count is {n}"))
+        errors.append(
+            (
+                "vehicles.initial_positions",
+                f"has {len(m.vehicles.initial_positions)} positions but vehicles.count is {n}",
+            )
+        )
     alt = m.vehicles.altitude
     if isinstance(alt, tuple) and len(alt) != n:
         errors.append(("vehicles.altitude", f"has {len(alt)} values but vehicles.count is {n}"))
+    errors.extend(_link_problems(m.vehicles))
     t = m.topology
     if t.kind == "circulant" and not t.offsets:
         errors.append(("topology.offsets", "required for kind: circulant"))
@@ -266,7 +317,9 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     if t.kind != "circulant" and t.offsets is not None:
         errors.append(("topology.offsets", f"only used with kind: circulant, not {t.kind}"))
     if m.formation.coupling is not None and len(m.formation.coupling) != n:
-        errors.append(("formation.coupling", f"has {len(m.formation.coupling)} gains but vehicles.count is {n}"))
+        errors.append(
+            ("formation.coupling", f"has {len(m.formation.coupling)} gains but vehicles.count is {n}")
+        )
     for i, occ in enumerate(m.world.occlusions):
         bad = [v for v in occ.vehicles if v > n]
         if bad:
@@ -277,8 +330,13 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     if motion.kind == "circle":
         r0 = float(np.hypot(*np.subtract(m.target.initial_position, motion.center)))
         if abs(r0 - motion.radius) > 0.01:
-            errors.append(("target.motion.radius", f"target.initial_position is {r0:.3f} m from the centre, "
-                           f"so the radius must be {r0:.3f}, got {motion.radius}"))
+            errors.append(
+                (
+                    "target.motion.radius",
+                    f"target.initial_position is {r0:.3f} m from the centre, "
+                    f"so the radius must be {r0:.3f}, got {motion.radius}",
+                )
+            )
     if errors:
         return errors, warnings
 
@@ -288,11 +346,20 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     elif np.any(np.diag(a) != 0):
         errors.append(("topology.adjacency", "must have a zero diagonal (no self-loops)"))
     elif n > 1 and not graph.is_connected(a):
-        errors.append(("topology.adjacency" if t.kind == "custom" else "topology",
-                       "the graph is not connected (Assumption 1)"))
+        errors.append(
+            (
+                "topology.adjacency" if t.kind == "custom" else "topology",
+                "the graph is not connected (Assumption 1)",
+            )
+        )
     elif not graph.is_circulant(a):
-        warnings.append(("topology", "the graph is not circulant: Assumption 1 and Lemma 1 do not hold, "
-                         "Theorem 2 is not proven for it"))
+        warnings.append(
+            (
+                "topology",
+                "the graph is not circulant: Assumption 1 and Lemma 1 do not hold, "
+                "Theorem 2 is not proven for it",
+            )
+        )
     if errors:
         return errors, warnings
 
@@ -300,21 +367,34 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     c = m.controller
     chk = graph.theorem2(c.kp, c.kv, m.period, c.u_max, eig)
     if not chk.ok:
-        msg = (f"violates Theorem 2: need k_p T = {chk.kv_low:.4g} < k_v < 4/(lambda_n T U_trac) = "
-               f"{chk.kv_high:.4g}, got {c.kv}")
+        msg = (
+            f"violates Theorem 2: need k_p T = {chk.kv_low:.4g} < k_v < 4/(lambda_n T U_trac) = "
+            f"{chk.kv_high:.4g}, got {c.kv}"
+        )
         if c.allow_unproven_gains:
             warnings.append(("controller.kv", msg))
         else:
-            errors.append(("controller.kv", msg + " (set controller.allow_unproven_gains: true to fly anyway)"))
+            errors.append(
+                ("controller.kv", msg + " (set controller.allow_unproven_gains: true to fly anyway)")
+            )
     elif chk.spectral_radius >= 1.0:
-        msg = (f"satisfies Theorem 2 but the unsaturated error dynamics are unstable (spectral radius "
-               f"{chk.spectral_radius:.4f}): the exact bound is k_v < 2/(lambda_n T) + k_p T/2 = "
-               f"{chk.kv_exact_high:.4g}, got {c.kv}")
+        msg = (
+            f"satisfies Theorem 2 but the unsaturated error dynamics are unstable (spectral radius "
+            f"{chk.spectral_radius:.4f}): the exact bound is k_v < 2/(lambda_n T) + k_p T/2 = "
+            f"{chk.kv_exact_high:.4g}, got {c.kv}"
+        )
         if c.allow_unproven_gains:
             warnings.append(("controller.kv", msg))
         else:
-            errors.append(("controller.kv", msg + " (set controller.allow_unproven_gains: true to fly anyway)"))
+            errors.append(
+                ("controller.kv", msg + " (set controller.allow_unproven_gains: true to fly anyway)")
+            )
     if m.formation.phase_graph == "topology" and t.kind != "complete":
-        warnings.append(("formation.phase_graph", "'topology' is the paper's literal choice; on a ring of 4 "
-                         "(or 6) it settles into two clusters and two vehicles share a point"))
+        warnings.append(
+            (
+                "formation.phase_graph",
+                "'topology' is the paper's literal choice; on a ring of 4 "
+                "(or 6) it settles into two clusters and two vehicles share a point",
+            )
+        )
     return errors, warnings

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from . import controller, pattern, relative_localization, target_filter
 from .controller import CollisionParams
 from .messages import AgentMessage, Inbox
-from .target_filter import P, V0, VI
+from .target_filter import V0, VI, P
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -128,8 +128,17 @@ class AgentParams:
 
     def select(self, rows: IntArray) -> AgentParams:
         """The parameters of a sub-batch (for example one agent: ``rows = [b]``)."""
-        per_row = {"index", "nbr", "nbr_weight", "nbr_used", "target_weight", "altitude_m",
-                   "nbr_altitude_m", "phase_weights", "dz2"}
+        per_row = {
+            "index",
+            "nbr",
+            "nbr_weight",
+            "nbr_used",
+            "target_weight",
+            "altitude_m",
+            "nbr_altitude_m",
+            "phase_weights",
+            "dz2",
+        }
         kw = {}
         for name in self.__dataclass_fields__:
             value = getattr(self, name)
@@ -164,7 +173,9 @@ class Measurements:
     def take(self, rows: IntArray) -> Measurements:
         """The measurements of agents ``rows`` only."""
         prox = None if self.proximity is None else self.proximity[rows]
-        return Measurements(self.delta[rows], self.ranges[rows], self.target[rows], self.target_valid[rows], prox)
+        return Measurements(
+            self.delta[rows], self.ranges[rows], self.target[rows], self.target_valid[rows], prox
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -261,7 +272,9 @@ def init(p: AgentParams, seed: int) -> AgentState:
 def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState, AgentMessage]:
     """First half of step k: DKF prediction (eq. ``predictDKF``) and the outgoing message."""
     k, t = s.k, p.period_s
-    x_bar, cov_bar = target_filter.predict(s.x, s.cov, p.accel_gain * s.u_prev, p.transition, p.process_noise, t)
+    x_bar, cov_bar = target_filter.predict(
+        s.x, s.cov, p.accel_gain * s.u_prev, p.transition, p.process_noise, t
+    )
     have_delta = np.all(np.isfinite(m.delta), axis=1)
     start = ~s.initialised & m.target_valid
     if start.any():
@@ -280,14 +293,33 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
     phase_stamp[rows, p.index] = k
     seq = s.seq + 1
     msg = AgentMessage.pack(
-        sender=p.index, seq=seq, stamp=np.full(p.batch, k), delta=m.delta,
-        q=np.where(m.target_valid[:, None], m.target, np.nan), q_valid=m.target_valid, x_bar=x_bar,
-        v_hat_prev=s.x[:, VI], theta=theta, phase_theta=phase_theta, phase_stamp=phase_stamp,
+        sender=p.index,
+        seq=seq,
+        stamp=np.full(p.batch, k),
+        delta=m.delta,
+        q=np.where(m.target_valid[:, None], m.target, np.nan),
+        q_valid=m.target_valid,
+        x_bar=x_bar,
+        v_hat_prev=s.x[:, VI],
+        theta=theta,
+        phase_theta=phase_theta,
+        phase_stamp=phase_stamp,
     )
     state = AgentState(
-        k=k, rlse=s.rlse, x=s.x, cov=s.cov, x_bar=x_bar, cov_bar=cov_bar,
-        initialised=s.initialised | m.target_valid, theta=theta, theta_fallback=s.theta_fallback,
-        phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=s.u_prev, seq=seq, ind_var=s.ind_var,
+        k=k,
+        rlse=s.rlse,
+        x=s.x,
+        cov=s.cov,
+        x_bar=x_bar,
+        cov_bar=cov_bar,
+        initialised=s.initialised | m.target_valid,
+        theta=theta,
+        theta_fallback=s.theta_fallback,
+        phase_theta=phase_theta,
+        phase_stamp=phase_stamp,
+        u_prev=s.u_prev,
+        seq=seq,
+        ind_var=s.ind_var,
         proximity=s.proximity,
     )
     return state, msg
@@ -317,8 +349,12 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     delta_j = np.where(have_dj[..., None], delta_nb, t * v_j)
     d_plane = m.ranges if p.dz2 is None else np.sqrt(np.maximum(m.ranges * m.ranges - p.dz2, 0.0))
     rlse = relative_localization.update(
-        s.rlse, delta_i[:, None, :] - delta_j, d_plane, have_dj & have_di[:, None],
-        forgetting=p.forgetting, gamma_max=p.gamma_max,
+        s.rlse,
+        delta_i[:, None, :] - delta_j,
+        d_plane,
+        have_dj & have_di[:, None],
+        forgetting=p.forgetting,
+        gamma_max=p.gamma_max,
     )
     p_ij = rlse.p_hat
 
@@ -337,15 +373,30 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
         err = q_aligned - np.where(m.target_valid[:, None], m.target, 0.0)[:, None, :]
         ind_var = np.where(np.isnan(ind_var), d_plane * d_plane, ind_var)
         ind_var = np.where(both, 0.95 * ind_var + 0.05 * (err * err).sum(axis=-1), ind_var)
-        precision = 1.0 / (p.std_target * p.std_target + ind_var)
+        # No range yet (NaN): the neighbour's measurement cannot be weighed, so it does not count.
+        precision = np.nan_to_num(1.0 / (p.std_target * p.std_target + ind_var), nan=0.0)
     else:
         precision = np.full(q_valid.shape, 1.0 / (p.std_target * p.std_target))
-    nbrs = target_filter.Neighbours(q_aligned=q_aligned, q_valid=q_valid, q_precision=precision,
-                                    target_aligned=target_aligned, usable=usable)
+    nbrs = target_filter.Neighbours(
+        q_aligned=q_aligned,
+        q_valid=q_valid,
+        q_precision=precision,
+        target_aligned=target_aligned,
+        usable=usable,
+    )
     # delta_i,k = T v_i,k-1 under eq. dynamic, while H x_k = T v_i,k = T v_i,k-1 + T^2 u_i,k-1.
     x_hat, cov = target_filter.correct(
-        s.x_bar, s.cov_bar, m.target, m.target_valid, delta_i + (t * t * p.accel_gain) * s.u_prev, have_di, nbrs,
-        period_s=t, std_q=p.std_target, std_delta=p.std_delta, consensus_gain=p.consensus_gain,
+        s.x_bar,
+        s.cov_bar,
+        m.target,
+        m.target_valid,
+        delta_i + (t * t * p.accel_gain) * s.u_prev,
+        have_di,
+        nbrs,
+        period_s=t,
+        std_q=p.std_target,
+        std_delta=p.std_delta,
+        consensus_gain=p.consensus_gain,
     )
 
     # eq. oscillator over the relayed phase table: keep, per vehicle, the freshest phase heard
@@ -359,7 +410,9 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     known = (phase_stamp >= 0) & (phase_age <= p.phase_max_age)
     gains = p.coupling if p.coupling is not None else p.gains_for(known.sum(axis=1))
     others = np.where(known, phase_theta + phase_age * dth, 0.0)
-    theta_next = pattern.advance(s.theta, others, known * p.phase_weights, gains, phase_step_rad=dth, period_s=t)
+    theta_next = pattern.advance(
+        s.theta, others, known * p.phase_weights, gains, phase_step_rad=dth, period_s=t
+    )
 
     # eqs. desired_* and formationtrackingcontrol
     theta_all = np.empty((p.batch, 1 + p.nbr.shape[1]))
@@ -372,8 +425,19 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
         # An edge steers the vehicle only once its estimate agrees with the measured range.
         a_ij = a_ij * (np.abs(np.hypot(p_ij[..., 0], p_ij[..., 1]) - d_plane) <= p.range_gate * d_plane)
     u_trac = controller.tracking_term(
-        p_ij, p_star[:, :1] - p_star[:, 1:], v_i, v_j, v_star[:, :1] - v_star[:, 1:], a_ij,
-        x_hat[:, P], p_star[:, 0], x_hat[:, V0], v_star[:, 0], p.target_weight, kp=p.kp, kv=p.kv,
+        p_ij,
+        p_star[:, :1] - p_star[:, 1:],
+        v_i,
+        v_j,
+        v_star[:, :1] - v_star[:, 1:],
+        a_ij,
+        x_hat[:, P],
+        p_star[:, 0],
+        x_hat[:, V0],
+        v_star[:, 0],
+        p.target_weight,
+        kp=p.kp,
+        kv=p.kv,
     )
     accel = controller.saturate(u_trac, p.u_trac) + u_star[:, 0]
     if p.collision is not None and m.proximity is not None:
@@ -385,9 +449,20 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     velocity = controller.saturate(v_i + t * accel, p.max_speed)
 
     state = AgentState(
-        k=k + 1, rlse=rlse, x=x_hat, cov=cov, x_bar=s.x_bar, cov_bar=s.cov_bar,
-        initialised=s.initialised, theta=theta_next, theta_fallback=s.theta_fallback,
-        phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=accel, seq=s.seq, ind_var=ind_var,
+        k=k + 1,
+        rlse=rlse,
+        x=x_hat,
+        cov=cov,
+        x_bar=s.x_bar,
+        cov_bar=s.cov_bar,
+        initialised=s.initialised,
+        theta=theta_next,
+        theta_fallback=s.theta_fallback,
+        phase_theta=phase_theta,
+        phase_stamp=phase_stamp,
+        u_prev=accel,
+        seq=s.seq,
+        ind_var=ind_var,
         proximity=m.proximity,
     )
     return state, Command(accel=accel, velocity=velocity, u_trac=u_trac)

@@ -71,7 +71,9 @@ def tracking_term(
         Target weights.
     """
     e_p = np.einsum("bd,bdk->bk", a_ij, p_ij - p_star_ij) + a_i0[:, None] * (p_i0 - p_star_i0)
-    e_v = np.einsum("bd,bdk->bk", a_ij, v_i[:, None, :] - v_j - v_star_ij) + a_i0[:, None] * (v_i - v_0 - v_star_i0)
+    e_v = np.einsum("bd,bdk->bk", a_ij, v_i[:, None, :] - v_j - v_star_ij) + a_i0[:, None] * (
+        v_i - v_0 - v_star_i0
+    )
     return -kp * e_p - kv * e_v
 
 
@@ -89,8 +91,9 @@ def collision_term(points: FloatArray, c: CollisionParams) -> FloatArray:
     return -np.einsum("bm,bmk->bk", mag, unit)
 
 
-def yield_to(points: FloatArray, previous: FloatArray | None, accel: FloatArray, d_safe: float, period_s: float
-             ) -> FloatArray:
+def yield_to(
+    points: FloatArray, previous: FloatArray | None, accel: FloatArray, d_safe: float, period_s: float
+) -> FloatArray:
     """Remove from ``accel`` (B, 2) what would close on a sensed point that is, or within two periods will
     be, inside ``d_safe``.
 
@@ -104,10 +107,12 @@ def yield_to(points: FloatArray, previous: FloatArray | None, accel: FloatArray,
     """
     dist = np.hypot(points[..., 0], points[..., 1])
     safe = np.where(np.isfinite(dist) & (dist > 0.0), dist, np.inf)
-    unit = np.where(np.isfinite(safe)[..., None], points / np.where(np.isfinite(safe), safe, 1.0)[..., None], 0.0)
+    unit = np.where(
+        np.isfinite(safe)[..., None], points / np.where(np.isfinite(safe), safe, 1.0)[..., None], 0.0
+    )
     closing = np.zeros_like(dist)
     if previous is not None:
-        rate = ((previous - points) * unit).sum(axis=-1) / period_s        # > 0 while approaching
+        rate = ((previous - points) * unit).sum(axis=-1) / period_s  # > 0 while approaching
         closing = np.where(np.isfinite(rate), np.maximum(rate, 0.0), 0.0)
     near = safe - 2.0 * period_s * closing <= d_safe
     if not near.any():

@@ -137,5 +137,11 @@ def theorem2(kp: float, kv: float, period_s: float, u_trac: float, eigenvalues: 
         b = kv * period_s * lam - 2.0
         c = kp * period_s**2 * lam - kv * period_s * lam + 1.0
         radius = max(radius, float(np.max(np.abs(np.roots([1.0, b, c])))))
-    return GainCheck(kv_low=low, kv_high=high, lambda_max=lam_n, ok=bool(low < kv < high), spectral_radius=radius,
-                     kv_exact_high=2.0 / (lam_n * period_s) + 0.5 * kp * period_s)
+    return GainCheck(
+        kv_low=low,
+        kv_high=high,
+        lambda_max=lam_n,
+        ok=bool(low < kv < high),
+        spectral_radius=radius,
+        kv_exact_high=2.0 / (lam_n * period_s) + 0.5 * kp * period_s,
+    )

@@ -54,16 +54,28 @@ class AgentMessage:
         self.n_total = n_total
 
     @classmethod
-    def pack(cls, *, sender: FloatArray, seq: FloatArray, stamp: FloatArray, delta: FloatArray, q: FloatArray,
-             q_valid: BoolArray, x_bar: FloatArray, v_hat_prev: FloatArray, theta: FloatArray,
-             phase_theta: FloatArray, phase_stamp: FloatArray) -> AgentMessage:
+    def pack(
+        cls,
+        *,
+        sender: FloatArray,
+        seq: FloatArray,
+        stamp: FloatArray,
+        delta: FloatArray,
+        q: FloatArray,
+        q_valid: BoolArray,
+        x_bar: FloatArray,
+        v_hat_prev: FloatArray,
+        theta: FloatArray,
+        phase_theta: FloatArray,
+        phase_stamp: FloatArray,
+    ) -> AgentMessage:
         """Pack a batch (B,) of messages."""
         n = phase_theta.shape[-1]
         d = np.empty((sender.shape[0], width(n)))
         d[:, SENDER], d[:, SEQ], d[:, STAMP] = sender, seq, stamp
         d[:, DELTA], d[:, Q], d[:, Q_VALID] = delta, q, q_valid
         d[:, X_BAR], d[:, V_HAT_PREV], d[:, THETA] = x_bar, v_hat_prev, theta
-        d[:, HEADER:HEADER + n], d[:, HEADER + n:] = phase_theta, phase_stamp
+        d[:, HEADER : HEADER + n], d[:, HEADER + n :] = phase_theta, phase_stamp
         return cls(d, n)
 
     @property
@@ -104,11 +116,11 @@ class AgentMessage:
 
     @property
     def phase_theta(self) -> FloatArray:
-        return self.data[..., HEADER:HEADER + self.n_total]
+        return self.data[..., HEADER : HEADER + self.n_total]
 
     @property
     def phase_stamp(self) -> FloatArray:
-        return self.data[..., HEADER + self.n_total:]
+        return self.data[..., HEADER + self.n_total :]
 
     def take(self, index: NDArray[np.int64]) -> AgentMessage:
         """Messages of senders ``index`` (any shape S): data becomes (*S, F)."""
@@ -124,7 +136,7 @@ def empty_messages(shape: tuple[int, ...], n_total: int) -> AgentMessage:
     d = np.full((*shape, width(n_total)), np.nan)
     d[..., STAMP] = -1.0
     d[..., Q_VALID] = 0.0
-    d[..., HEADER + n_total:] = -1.0
+    d[..., HEADER + n_total :] = -1.0
     return AgentMessage(d, n_total)
 
 

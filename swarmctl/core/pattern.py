@@ -40,10 +40,10 @@ def coupling_rows(active: NDArray[np.int64], n_max: int) -> FloatArray:
     K_l = 1 for l < n_b, K_{n_b} = -1 (0 when n_b = 2), 0 beyond: the rule of the paper applied to
     the n it sees, so that the pattern re-spreads when vehicles leave or join.
     """
-    l = np.arange(1, n_max + 1)[None, :]
+    harmonic = np.arange(1, n_max + 1)[None, :]
     nb = active[:, None]
     last = np.where(nb > 2, -1.0, 0.0)
-    return np.where(l < nb, 1.0, np.where(l == nb, last, 0.0))
+    return np.where(harmonic < nb, 1.0, np.where(harmonic == nb, last, 0.0))
 
 
 def advance(
@@ -81,8 +81,9 @@ def advance(
     return np.mod(theta + phase_step_rad + period_s * coupling, 2.0 * np.pi)
 
 
-def desired(theta: FloatArray, *, radius_m: float, phase_step_rad: float, period_s: float
-            ) -> tuple[FloatArray, FloatArray, FloatArray]:
+def desired(
+    theta: FloatArray, *, radius_m: float, phase_step_rad: float, period_s: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Desired state of vehicles relative to the target for phases theta (...,).
 
     Returns p* = rho [cos, sin] (eq. ``desired_pos``, m), v* = (p*_k+1 - p*_k) / T with

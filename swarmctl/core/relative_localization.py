@@ -94,8 +94,9 @@ def update(
     new_gamma = gamma - g_delta[..., :, None] * (g_delta / denom[..., None])[..., None, :]
     trace = new_gamma[..., 0, 0] + new_gamma[..., 1, 1]
     # Forgetting multiplies any rounding asymmetry by 1/beta each step: keep Gamma exactly symmetric.
-    new_gamma = (new_gamma + np.swapaxes(new_gamma, -1, -2)) * (0.5 * np.minimum(1.0 / forgetting, gamma_max / trace))[
-        ..., None, None]
+    new_gamma = (new_gamma + np.swapaxes(new_gamma, -1, -2)) * (
+        0.5 * np.minimum(1.0 / forgetting, gamma_max / trace)
+    )[..., None, None]
     y = regressand(d, state.d_prev, delta_ij)
     innovation = np.where(ok, y - (delta_ij * p_prev).sum(axis=-1), 0.0)
     p_new = p_prev + delta_ij + (new_gamma @ delta_ij[..., None])[..., 0] * innovation[..., None]

@@ -60,8 +60,9 @@ def full_covariance(cov3: FloatArray) -> FloatArray:
     return np.einsum("bij,kl->bikjl", cov3, np.eye(2)).reshape(cov3.shape[0], 6, 6)
 
 
-def predict(x: FloatArray, cov: FloatArray, u_prev: FloatArray, a: FloatArray, q: FloatArray, period_s: float
-            ) -> tuple[FloatArray, FloatArray]:
+def predict(
+    x: FloatArray, cov: FloatArray, u_prev: FloatArray, a: FloatArray, q: FloatArray, period_s: float
+) -> tuple[FloatArray, FloatArray]:
     """Eq. ``predictDKF``: x_bar = A x_hat + B u_{k-1}, P^- = A P^+ A^T + Q.
 
     x (B, 6) flat, cov (B, 3, 3), u_prev (B, 2) m/s^2 -> (x_bar (B, 6), P^- (B, 3, 3)).
@@ -163,7 +164,9 @@ def correct(
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
     x3 = x_bar.reshape(-1, 3, 2)
-    q_sum = np.where(q_own_valid[:, None], q_own, 0.0) * w_own[:, None] + (nbrs.q_aligned * w_nbr[..., None]).sum(1)
+    q_sum = np.where(q_own_valid[:, None], q_own, 0.0) * w_own[:, None] + (
+        nbrs.q_aligned * w_nbr[..., None]
+    ).sum(1)
     resid = np.empty((x_bar.shape[0], 2, 2))
     resid[:, 0] = q_sum / np.where(lam_q > 0, lam_q, 1.0)[:, None] - x3[:, 0]
     resid[:, 1] = delta_own - t * x3[:, 2]

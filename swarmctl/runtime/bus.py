@@ -33,12 +33,21 @@ class Bus:
         self._nbr, self._used = nbr, used
         self._drop, self._latency, self._rng = drop, latency_steps, rng
         self._history: deque[AgentMessage] = deque(maxlen=latency_steps + 1)
+        self._perfect = drop == 0 and latency_steps == 0
+        self._all_used = bool(used.all())
+        self._slots = int(used.sum())
         self.inbox: Inbox = empty_messages(nbr.shape, n_total)
         self.sent = 0
         self.delivered = 0
 
     def exchange(self, outbox: AgentMessage) -> Inbox:
         """Send this step's messages; return every receiver's inbox (n, D)."""
+        if self._perfect:
+            self.sent += self._slots
+            self.delivered += self._slots
+            arriving = outbox.take(self._nbr)
+            self.inbox = arriving if self._all_used else arriving.where(self._used, self.inbox)
+            return self.inbox
         self._history.append(outbox)
         lost = self._rng.random(self._nbr.shape) < self._drop if self._drop > 0 else None
         self.sent += int(self._used.sum())

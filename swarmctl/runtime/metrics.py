@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from scipy.spatial.distance import pdist
 
 from ..core.pattern import spread_error
-from ..core.target_filter import P, V0
+from ..core.target_filter import V0, P
 
 FloatArray = NDArray[np.float64]
 
@@ -29,6 +29,30 @@ def desired_min_separation(theta: FloatArray, radius_m: float) -> float:
     t = np.sort(np.mod(theta, 2.0 * np.pi))
     gaps = np.diff(np.concatenate([t, t[:1] + 2.0 * np.pi]))
     return float(2.0 * radius_m * np.sin(0.5 * np.min(gaps)))
+
+
+def desired_separation(theta: FloatArray, radius_m: float) -> FloatArray:
+    """Smallest distance (m) between two desired positions per step, for phases (steps, n)."""
+    if theta.shape[1] < 2:
+        return np.full(theta.shape[0], np.inf)
+    t = np.sort(np.mod(theta, 2.0 * np.pi), axis=1)
+    gaps = np.diff(np.concatenate([t, t[:, :1] + 2.0 * np.pi], axis=1), axis=1)
+    return 2.0 * radius_m * np.sin(0.5 * gaps.min(axis=1))
+
+
+def separation_events(theta: FloatArray, radius_m: float, safe_m: float, period_s: float) -> list[dict[str, Any]]:
+    """The monitor of desired positions: a warning each time two come closer than ``safe_m``, and an
+    info event when they part again (``theta`` (steps, n), the phases the agents used)."""
+    gap = desired_separation(theta, radius_m)
+    close = gap < safe_m
+    events = []
+    changes = np.flatnonzero(np.diff(np.concatenate([[False], close]).astype(np.int8)))
+    for k in changes:
+        on = bool(close[k])
+        events.append({"t": round(float(k * period_s), 6), "step": int(k), "kind": "warning" if on else "info",
+                       "event": "desired_positions_too_close" if on else "desired_positions_clear",
+                       "distance_m": round(float(gap[k]), 4), "safe_distance_m": safe_m})
+    return events
 
 
 @dataclass

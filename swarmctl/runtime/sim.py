@@ -12,8 +12,9 @@ import numpy as np
 
 from sitl.world import World
 
+from .. import fast
 from ..config.loader import LoadedMission
-from ..core import agent
+from ..core import agent as agent_module
 from ..core.pattern import spread_error
 from . import metrics as mx
 from . import output
@@ -42,53 +43,51 @@ def seeds(seed: int) -> tuple[np.random.Generator, np.random.Generator, int]:
 
 
 def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, overrides: dict[str, Any] | None = None,
-                 progress: Progress | None = None) -> RunResult:
+                 progress: Progress | None = None, engine: str = "auto") -> RunResult:
     """Fly ``loaded`` in the simulated world with every agent in this process.
 
     ``run_dir`` (created if needed) receives mission.yaml, metrics.json, timeseries.csv and
-    events.jsonl; None writes nothing.
+    events.jsonl; None writes nothing. ``engine`` picks the agents' implementation
+    (:func:`swarmctl.fast.engine`: ``auto``, ``numpy`` or ``compiled``); both give the same numbers.
     """
+    impl = fast.engine(engine)
     m, prof = loaded.mission, loaded.profile
     rng_world, rng_comms, agent_seed = seeds(m.seed)
     world = World(m, prof, rng_world)
     params = agent_params(m, prof)
-    state = agent.init(params, agent_seed)
+    state = impl.init(params, agent_seed)
     bus = Bus(params.nbr, params.nbr_used, m.vehicles.count, drop=m.comms.drop,
               latency_steps=m.comms.latency_steps, rng=rng_comms)
     steps = m.steps
     rec = mx.Recorder(steps=steps, n=m.vehicles.count, d=params.nbr.shape[1])
     velocity_kind = world.kind == "velocity"
-    safe = m.safe_distance()
-    events: list[dict[str, Any]] = []
-    too_close = False
+    first = world.sense()
+    # One throw-away step (prepare and update are pure) loads a compiled engine before the clock starts.
+    warm, _ = impl.prepare(params, state, first)
+    impl.update(params, warm, first, bus.inbox)
     start = time.perf_counter()
     for k in range(steps):
-        meas = world.sense()
-        state, msg = agent.prepare(params, state, meas)
+        meas = first if k == 0 else world.sense()
+        state, msg = impl.prepare(params, state, meas)
         inbox = bus.exchange(msg)
         theta_k = state.theta
-        state, cmd = agent.update(params, state, meas, inbox)
+        state, cmd = impl.update(params, state, meas, inbox)
         rec.record(p=world.position, v=world.velocity, alt=world.altitude, p0=world.target.position,
                    v0=world.target.velocity, x_hat=state.x, p_hat=state.rlse.p_hat, theta=theta_k,
                    accel=cmd.accel, vel_sp=cmd.velocity, u_trac=cmd.u_trac, visible=world.visible)
-        gap = mx.desired_min_separation(theta_k, m.formation.radius)
-        if (gap < safe) != too_close:
-            too_close = gap < safe
-            events.append({"t": round(k * m.period, 6), "step": k, "kind": "warning" if too_close else "info",
-                           "event": "desired_positions_too_close" if too_close else "desired_positions_clear",
-                           "distance_m": round(gap, 4), "safe_distance_m": safe})
         world.step(cmd.velocity if velocity_kind else cmd.accel)
         if progress is not None and k % 250 == 0:
             progress(k, steps)
     wall = time.perf_counter() - start
 
     arrays = rec.view()
+    events = mx.separation_events(arrays["theta"], m.formation.radius, m.safe_distance(), m.period)
     series = mx.error_series(arrays, params.nbr, params.nbr_used, m.formation.radius)
     summary = mx.summarize(series, tail_fraction=m.metrics.tail_fraction,
                            settle_threshold=m.settle_threshold(), period_s=m.period)
     metrics: dict[str, Any] = {
         "mission": m.name, "seed": m.seed, "vehicles": m.vehicles.count,
-        "duration_s": round(steps * m.period, 9), "period_s": m.period, "transport": "headless",
+        "duration_s": round(steps * m.period, 9), "period_s": m.period, "transport": "headless", "engine": "compiled" if impl is not agent_module else "numpy",
         "wall_s": round(wall, 6), "realtime_factor": round(steps * m.period / max(wall, 1e-9), 3),
         **summary,
         "phase_spread_error_rad": spread_error(state.theta),

@@ -35,22 +35,47 @@ CASES = [
     ("nan", _with("controller.kv", float("nan")), "controller.kv", "finite"),
     ("negative radius", _with("formation.radius", -4), "formation.radius", "must be > 0, got -4"),
     ("count mismatch", _with("vehicles.count", 5), "vehicles.initial_positions", "vehicles.count is 5"),
-    ("disconnected custom graph",
-     _with("topology", {"kind": "custom", "adjacency": [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]]}),
-     "topology.adjacency", "not connected"),
-    ("directed custom graph",
-     _with("topology", {"kind": "custom", "adjacency": [[0, 1, 0, 1], [0, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]]}),
-     "topology.adjacency", "symmetric"),
+    (
+        "disconnected custom graph",
+        _with(
+            "topology",
+            {"kind": "custom", "adjacency": [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]]},
+        ),
+        "topology.adjacency",
+        "not connected",
+    ),
+    (
+        "directed custom graph",
+        _with(
+            "topology",
+            {"kind": "custom", "adjacency": [[0, 1, 0, 1], [0, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]]},
+        ),
+        "topology.adjacency",
+        "symmetric",
+    ),
     ("theorem 2", _with("controller.kv", 0.05), "controller.kv", "Theorem 2"),
     ("theorem 2 upper", _with("controller.kv", 40), "controller.kv", "Theorem 2"),
     ("unstable inside the paper's interval", _with("controller.kv", 30), "controller.kv", "unstable"),
     ("unknown motion kind", _with("target.motion", {"kind": "teleport"}), "target.motion", "unknown kind"),
     ("missing key", _with("formation.radius", KeyError), "formation.radius", "missing required key"),
-    ("occlusion id", _with("world.occlusions", [{"vehicles": [7], "start": 1, "end": 2}]),
-     "world.occlusions[0].vehicles", "from 1 to 4"),
-    ("unknown profile", _with("vehicles.profile", "jumbo_jet"), "vehicles.profile", "unknown vehicle profile"),
-    ("list index", _with("vehicles.initial_positions", [[1, -3], [-3, 1], [-1, "x"], [-2, -1]]),
-     "vehicles.initial_positions[2][1]", "must be a number"),
+    (
+        "occlusion id",
+        _with("world.occlusions", [{"vehicles": [7], "start": 1, "end": 2}]),
+        "world.occlusions[0].vehicles",
+        "from 1 to 4",
+    ),
+    (
+        "unknown profile",
+        _with("vehicles.profile", "jumbo_jet"),
+        "vehicles.profile",
+        "unknown vehicle profile",
+    ),
+    (
+        "list index",
+        _with("vehicles.initial_positions", [[1, -3], [-3, 1], [-1, "x"], [-2, -1]]),
+        "vehicles.initial_positions[2][1]",
+        "must be a number",
+    ),
     ("empty file", "", None, "the file is empty"),
     ("not yaml", "name: [unclosed\n  seed: {", None, "not valid YAML"),
     ("not a mapping", "- 1\n- 2\n", None, "must be a mapping"),
@@ -94,7 +119,8 @@ def test_broken_profile_names_the_profile_file(tmp_path):
     (tmp_path / "vehicles").mkdir()
     (tmp_path / "vehicles" / "wobbly.yaml").write_text(
         "name: wobbly\nautopilot: px4\nmax_speed: -1\nmax_accel: 2\nvelocity_time_constant: 0.2\n"
-        "setpoint: velocity\naltitude: 5\n")
+        "setpoint: velocity\naltitude: 5\n"
+    )
     (tmp_path / "missions").mkdir()
     path = tmp_path / "missions" / "m.yaml"
     path.write_text(_with("vehicles.profile", "wobbly"))
@@ -107,13 +133,18 @@ def test_shipped_missions_and_profiles_are_valid():
     for path in sorted(MISSIONS.glob("*.yaml")):
         lm = load_mission(path)
         assert lm.mission.steps > 0
-    assert {p.stem for p in (MISSIONS.parent / "vehicles").glob("*.yaml")} >= {"generic_quad", "crazyflie", "px4_x500"}
+    assert {p.stem for p in (MISSIONS.parent / "vehicles").glob("*.yaml")} >= {
+        "generic_quad",
+        "crazyflie",
+        "px4_x500",
+    }
 
 
 def test_a_real_process_prints_no_traceback(tmp_path):
     path = Path(tmp_path) / "bad.yaml"
     path.write_text(_with("formation.radius", -1))
-    proc = subprocess.run([sys.executable, "-m", "swarmctl", "check", str(path)], capture_output=True, text=True,
-                          timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarmctl", "check", str(path)], capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"swarmctl: error: {path}: formation.radius: must be > 0, got -1"

@@ -10,14 +10,22 @@ from swarmctl.runtime.params import agent_params
 from swarmctl.runtime.sim import seeds
 from tests.conftest import mission
 
+
 def _swarm(name, **overrides):
     lm = mission(name, **overrides)
     rng_world, rng_comms, agent_seed = seeds(lm.mission.seed)
     world = World(lm.mission, lm.profile, rng_world)
     p = agent_params(lm.mission, lm.profile)
-    bus = Bus(p.nbr, p.nbr_used, lm.mission.vehicles.count, drop=lm.mission.comms.drop,
-              latency_steps=lm.mission.comms.latency_steps, rng=rng_comms)
+    bus = Bus(
+        p.nbr,
+        p.nbr_used,
+        lm.mission.vehicles.count,
+        drop=lm.mission.comms.drop,
+        latency_steps=lm.mission.comms.latency_steps,
+        rng=rng_comms,
+    )
     return lm, world, p, bus, agent_seed
+
 
 def test_batched_swarm_equals_separate_agents():
     for name in ("track", "lab_occlusion"):
@@ -48,6 +56,7 @@ def test_batched_swarm_equals_separate_agents():
             assert np.array_equal(world_a.position, world_b.position)
         assert np.array_equal(state.x, np.concatenate([s.x for s in states]))
 
+
 def test_agent_reads_only_its_own_inbox_row():
     lm, world, p, bus, seed = _swarm("track", duration=5)
     state = agent.init(p, seed)
@@ -61,6 +70,7 @@ def test_agent_reads_only_its_own_inbox_row():
     _, cmd2 = agent.update(p, state, meas, AgentMessage(data, inbox.n_total))
     assert np.array_equal(cmd.accel[1], cmd2.accel[1])
     assert not np.array_equal(cmd.accel[0], cmd2.accel[0])
+
 
 def test_message_carries_what_the_paper_lists():
     lm, world, p, bus, seed = _swarm("track", duration=5)

@@ -44,7 +44,11 @@ def test_neighbour_table_pads_unused_slots():
 
 def _routh_stable(kp, kv, t, lam):
     # bilinear transform of p(s, lambda) (proof of Theorem 2, s_i = 1): all coefficients positive
-    c2, c1, c0 = kp * t * t * lam, 2 * (kv * t * lam - kp * t * t * lam), kp * t * t * lam - 2 * kv * t * lam + 4
+    c2, c1, c0 = (
+        kp * t * t * lam,
+        2 * (kv * t * lam - kp * t * t * lam),
+        kp * t * t * lam - 2 * kv * t * lam + 4,
+    )
     return c2 > 0 and c1 > 0 and c0 > 0
 
 
@@ -70,5 +74,5 @@ def test_the_papers_interval_is_not_sufficient():
     coefficient k_p T^2 lambda - 2 k_v T lambda + 4 > 0 gives k_v < 2/(lambda T) + k_p T/2."""
     eig = graph.eigenvalues_f(graph.ring(4, 1 / 3), np.full(4, 1 / 3))
     chk = graph.theorem2(0.1, 20.0, 0.1, 1.0, eig)
-    assert chk.ok                      # inside the paper's interval (k_v < 24)
-    assert chk.spectral_radius > 1     # yet the error dynamics diverge (k_v > 12.005)
+    assert chk.ok  # inside the paper's interval (k_v < 24)
+    assert chk.spectral_radius > 1  # yet the error dynamics diverge (k_v > 12.005)

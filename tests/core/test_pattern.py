@@ -10,7 +10,9 @@ def _settle(theta, weights, steps, gains=None):
     n = theta.shape[0]
     k = pattern.default_coupling(n) if gains is None else gains
     for _ in range(steps):
-        theta = pattern.advance(theta, np.broadcast_to(theta, (n, n)), weights, k, phase_step_rad=DTHETA, period_s=T)
+        theta = pattern.advance(
+            theta, np.broadcast_to(theta, (n, n)), weights, k, phase_step_rad=DTHETA, period_s=T
+        )
     return theta
 
 
@@ -28,23 +30,27 @@ def test_the_papers_ring_of_four_settles_into_two_clusters():
     clustered = 0
     for _ in range(10):
         theta = _settle(rng.uniform(0, 2 * np.pi, 4), graph.ring(4, 1 / 3), 6000)
-        gap = lambda i, j: abs(np.angle(np.exp(1j * (theta[i] - theta[j]))))  # noqa: E731
-        if gap(0, 2) < 1e-3 and gap(1, 3) < 1e-3 and abs(gap(0, 1) - np.pi) < 1e-3:
+        gap = np.abs(np.angle(np.exp(1j * (theta[:, None] - theta[None, :]))))
+        if gap[0, 2] < 1e-3 and gap[1, 3] < 1e-3 and abs(gap[0, 1] - np.pi) < 1e-3:
             clustered += 1
-        assert pattern.spread_error(theta) > 1.0       # never the even spread
+        assert pattern.spread_error(theta) > 1.0  # never the even spread
     assert clustered == 10
 
 
 def test_default_coupling_is_the_papers_rule():
     assert pattern.default_coupling(5).tolist() == [1, 1, 1, 1, -1]
-    assert pattern.default_coupling(2).tolist() == [1, 0]   # documented exception (no linear term at synchrony)
+    assert pattern.default_coupling(2).tolist() == [
+        1,
+        0,
+    ]  # documented exception (no linear term at synchrony)
     rows = pattern.coupling_rows(np.array([3, 5]), 5)
     assert rows.tolist() == [[1, 1, -1, 0, 0], [1, 1, 1, 1, -1]]
 
 
 def test_uncoupled_phase_advances_by_the_phase_step():
-    theta = pattern.advance(np.array([1.0]), np.zeros((1, 1)), np.zeros((1, 1)), np.array([1.0]),
-                            phase_step_rad=-0.05, period_s=T)
+    theta = pattern.advance(
+        np.array([1.0]), np.zeros((1, 1)), np.zeros((1, 1)), np.array([1.0]), phase_step_rad=-0.05, period_s=T
+    )
     assert theta[0] == pytest.approx(0.95)
 
 

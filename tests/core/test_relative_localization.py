@@ -13,8 +13,14 @@ def _run(p0, deltas, noise=0.0, rng=None, forgetting=0.9, gamma_max=1000.0):
     for dlt in deltas:
         p = p + dlt
         d = np.linalg.norm(p) + (rng.normal(0, noise) if noise else 0.0)
-        state = rl.update(state, dlt[None, None, :], np.array([[d]]), np.array([[True]]),
-                          forgetting=forgetting, gamma_max=gamma_max)
+        state = rl.update(
+            state,
+            dlt[None, None, :],
+            np.array([[d]]),
+            np.array([[True]]),
+            forgetting=forgetting,
+            gamma_max=gamma_max,
+        )
         est.append(state.p_hat[0, 0].copy())
         truth.append(p.copy())
         gammas.append(state.gamma[0, 0].copy())
@@ -23,7 +29,9 @@ def _run(p0, deltas, noise=0.0, rng=None, forgetting=0.9, gamma_max=1000.0):
 
 def test_recovers_relative_position_from_exciting_noise_free_motion():
     k = np.arange(400)
-    deltas = 0.2 * np.stack([np.cos(0.05 * k), np.sin(0.05 * k)], axis=1)   # a circling pair, as in the pattern
+    deltas = 0.2 * np.stack(
+        [np.cos(0.05 * k), np.sin(0.05 * k)], axis=1
+    )  # a circling pair, as in the pattern
     est, truth, _ = _run([3.0, -2.0], deltas)
     err = np.linalg.norm(est - truth, axis=1)
     assert err[0] > 0.5
@@ -39,13 +47,19 @@ def test_does_not_diverge_without_excitation():
     assert np.all(np.isfinite(est)) and np.all(np.isfinite(gammas))
     assert np.trace(gammas[-1]) <= 1000.0 + 1e-9
     err = np.linalg.norm(est - truth, axis=1)
-    assert err.max() <= np.linalg.norm([2.0, 1.0]) + 1e-9      # never worse than the initial zero guess
+    assert err.max() <= np.linalg.norm([2.0, 1.0]) + 1e-9  # never worse than the initial zero guess
 
 
 def test_propagates_without_correction():
     state = rl.init(1, 1, 1.0)
-    out = rl.update(state, np.array([[[0.3, -0.1]]]), np.array([[5.0]]), np.array([[False]]),
-                    forgetting=0.9, gamma_max=1000.0)
+    out = rl.update(
+        state,
+        np.array([[[0.3, -0.1]]]),
+        np.array([[5.0]]),
+        np.array([[False]]),
+        forgetting=0.9,
+        gamma_max=1000.0,
+    )
     assert np.allclose(out.p_hat, [[[0.3, -0.1]]])
     assert np.array_equal(out.gamma, state.gamma)
 

@@ -4,8 +4,25 @@ import ast
 from pathlib import Path
 
 CORE = Path(__file__).resolve().parents[2] / "swarmctl" / "core"
-FORBIDDEN_MODULES = {"asyncio", "yaml", "rerun", "pymavlink", "mavsdk", "time", "datetime", "socket", "logging",
-                     "random", "os", "io", "pathlib", "json", "swarmctl.runtime", "swarmctl.config", "sitl"}
+FORBIDDEN_MODULES = {
+    "asyncio",
+    "yaml",
+    "rerun",
+    "pymavlink",
+    "mavsdk",
+    "time",
+    "datetime",
+    "socket",
+    "logging",
+    "random",
+    "os",
+    "io",
+    "pathlib",
+    "json",
+    "swarmctl.runtime",
+    "swarmctl.config",
+    "sitl",
+}
 FORBIDDEN_CALLS = {"open", "print", "input"}
 
 
@@ -30,12 +47,21 @@ def test_core_imports_nothing_impure():
                 assert node.func.id not in FORBIDDEN_CALLS, f"{path.name} calls {node.func.id}()"
             if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Attribute):
                 # np.random.<global function> (seed, rand, normal, ...) is global state; default_rng is not
-                if node.value.attr == "random" and node.attr not in ("default_rng", "Generator", "SeedSequence"):
+                if node.value.attr == "random" and node.attr not in (
+                    "default_rng",
+                    "Generator",
+                    "SeedSequence",
+                ):
                     raise AssertionError(f"{path.name} uses np.random.{node.attr}")
 
 
 def test_every_stage_cites_its_equation():
-    labels = {"relative_localization.py": "estimator", "target_filter.py": "correctDKF", "pattern.py": "oscillator",
-              "controller.py": "formationtrackingcontrol", "graph.py": "Theorem 2"}
+    labels = {
+        "relative_localization.py": "estimator",
+        "target_filter.py": "correctDKF",
+        "pattern.py": "oscillator",
+        "controller.py": "formationtrackingcontrol",
+        "graph.py": "Theorem 2",
+    }
     for name, label in labels.items():
         assert label in (CORE / name).read_text().split('"""')[1], name

@@ -8,8 +8,10 @@ import pytest
 from swarmctl.runtime.sim import run_headless
 from tests.conftest import mission
 
-NOISE_FREE = {"sensors": {"odometry_noise": 0.0, "range_noise": 0.0, "target_noise": 0.0, "camera_fov_deg": 90},
-              "world": {"process_noise": 0.0}}
+NOISE_FREE = {
+    "sensors": {"odometry_noise": 0.0, "range_noise": 0.0, "target_noise": 0.0, "camera_fov_deg": 90},
+    "world": {"process_noise": 0.0},
+}
 
 
 def _errors(result, name):
@@ -19,7 +21,7 @@ def _errors(result, name):
 def test_noise_free_track_is_exact():
     r = run_headless(mission("track", duration=200, **NOISE_FREE))
     rel = r.series["relative_localization"]
-    assert rel[-1000:].max() < 1e-6                      # the RLSE is exact once excited
+    assert rel[-1000:].max() < 1e-6  # the RLSE is exact once excited
     assert _errors(r, "tracking")["final"] < 0.05
     assert _errors(r, "target_position")["final"] < 1e-6
     assert r.metrics["phase_spread_error_rad"] < 1e-6
@@ -33,7 +35,7 @@ def test_track_with_noise_meets_the_bounds():
     assert e["formation"]["tail_mean"] < 0.35, msg
     assert e["relative_localization"]["tail_mean"] < 0.4, msg
     assert e["target_position"]["tail_mean"] < 0.25, msg
-    assert r.metrics["tail_min_separation_m"] > 4.0      # the even spread gives rho sqrt(2) = 5.66 m
+    assert r.metrics["tail_min_separation_m"] > 4.0  # the even spread gives rho sqrt(2) = 5.66 m
     assert r.metrics["phase_spread_error_rad"] < 1e-3
     assert e["tracking"]["settle_s"] is not None and e["tracking"]["settle_s"] < 90
 
@@ -54,7 +56,7 @@ def test_track_occlusion_keeps_tracking_through_the_window():
     err = r.series["target_position"]
     assert err[inside].max() < 1.0
     after = (t >= 40) & (t < 60)
-    assert err[after].mean() < 0.25                       # recovered after the window
+    assert err[after].mean() < 0.25  # recovered after the window
     assert _errors(r, "target_position")["tail_mean"] < 0.25
 
 
@@ -63,7 +65,7 @@ def test_lab_missions_converge_with_the_collision_term(name):
     r = run_headless(mission(name))
     e = r.metrics["errors"]
     msg = json.dumps(e)
-    assert e["tracking"]["tail_mean"] < 0.1, msg          # a quarter of rho = 0.4 m
+    assert e["tracking"]["tail_mean"] < 0.1, msg  # a quarter of rho = 0.4 m
     assert e["formation"]["tail_mean"] < 0.25, msg
     assert e["relative_localization"]["tail_mean"] < 0.1, msg
     assert e["target_position"]["tail_mean"] < 0.05, msg
@@ -83,10 +85,12 @@ def _without_wall(metrics):
 
 def test_same_seed_same_metrics_and_different_seed_differs(tmp_path):
     a = run_headless(mission("track", duration=40), tmp_path / "a")
-    b = run_headless(mission("track", duration=40), tmp_path / "b")
+    run_headless(mission("track", duration=40), tmp_path / "b")
     c = run_headless(mission("track", duration=40, seed=2), tmp_path / "c")
     ja, jb, jc = (json.loads((tmp_path / x / "metrics.json").read_text()) for x in "abc")
     assert _without_wall(ja) == _without_wall(jb)
     assert _without_wall(ja) != _without_wall(jc)
-    assert (tmp_path / "a" / "timeseries.csv").read_bytes() == (tmp_path / "b" / "timeseries.csv").read_bytes()
+    assert (tmp_path / "a" / "timeseries.csv").read_bytes() == (
+        tmp_path / "b" / "timeseries.csv"
+    ).read_bytes()
     assert a.metrics["seed"] == 1 and c.metrics["seed"] == 2

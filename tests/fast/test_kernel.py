@@ -1,0 +1,74 @@
+"""The compiled kernel computes what the numpy core computes, step by step."""
+
+import numpy as np
+import pytest
+
+from sitl.world import World
+from swarmctl.core import agent
+from swarmctl.fast import engine, kernel
+from swarmctl.runtime.bus import Bus
+from swarmctl.runtime.params import agent_params
+from swarmctl.runtime.sim import run_headless, seeds
+from tests.conftest import mission
+
+CASES = {
+    "track": {},
+    "lab_occlusion": {},  # collision term, velocity setpoints, obstacle
+    "track_occlusion": {"comms": {"drop": 0.3, "latency_steps": 1}},  # lossy, late messages
+    "track_varying": {
+        "estimator": {"dkf": {"indirect_weighting": "paper"}},
+        "controller": {"range_gate": None},
+    },
+}
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_kernel_matches_the_core_every_step(name):
+    lm = mission(name, duration=40, **CASES[name])
+    rng_w, rng_c, seed = seeds(lm.mission.seed)
+    world = World(lm.mission, lm.profile, rng_w)
+    p = agent_params(lm.mission, lm.profile)
+    bus = Bus(
+        p.nbr,
+        p.nbr_used,
+        lm.mission.vehicles.count,
+        drop=lm.mission.comms.drop,
+        latency_steps=lm.mission.comms.latency_steps,
+        rng=rng_c,
+    )
+    s = agent.init(p, seed)
+    for _ in range(lm.mission.steps):
+        meas = world.sense()
+        s1, m1 = agent.prepare(p, s, meas)
+        s2, m2 = kernel.prepare(p, s, meas)
+        np.testing.assert_allclose(m2.data, m1.data, rtol=0, atol=1e-9)
+        inbox = bus.exchange(m1)
+        a1, c1 = agent.update(p, s1, meas, inbox)
+        a2, c2 = kernel.update(p, s1, meas, inbox)
+        for field in ("x", "cov", "theta", "phase_theta", "phase_stamp", "ind_var"):
+            np.testing.assert_allclose(
+                getattr(a2, field), getattr(a1, field), rtol=0, atol=1e-9, err_msg=field
+            )
+        np.testing.assert_allclose(a2.rlse.p_hat, a1.rlse.p_hat, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a2.rlse.gamma, a1.rlse.gamma, rtol=0, atol=1e-9)
+        for field in ("accel", "velocity", "u_trac"):
+            np.testing.assert_allclose(
+                getattr(c2, field), getattr(c1, field), rtol=0, atol=1e-9, err_msg=field
+            )
+        s = a1
+        world.step(c1.velocity if world.kind == "velocity" else c1.accel)
+
+
+def test_both_engines_give_the_same_metrics():
+    a = run_headless(mission("track", duration=60), engine="numpy").metrics
+    b = run_headless(mission("track", duration=60), engine="compiled").metrics
+    assert a["engine"] == "numpy" and b["engine"] == "compiled"
+    for name, e in a["errors"].items():
+        for key in ("final", "tail_mean", "tail_max"):
+            assert b["errors"][name][key] == pytest.approx(e[key], abs=1e-9)
+
+
+def test_engine_selection():
+    assert engine("numpy") is agent
+    assert engine("compiled") is kernel
+    assert engine("auto") is kernel  # numba is part of the test install
