@@ -83,3 +83,35 @@ def test_message_carries_what_the_paper_lists():
     assert np.array_equal(msg.x_bar, state.x_bar)
     assert np.array_equal(msg.theta, state.theta)
     assert np.array_equal(msg.phase_stamp[np.arange(4), np.arange(4)], np.zeros(4))
+
+
+def test_pattern_respreads_when_a_vehicle_leaves_and_returns():
+    """Vehicle 4 goes silent: its relayed phase ages out and the other three spread 2 pi / 3 apart; when
+    it talks again the four spread 2 pi / 4 apart (the default gains follow the number of phases seen)."""
+    from swarmctl.core.messages import STAMP
+    from swarmctl.core.pattern import spread_error
+
+    lm, world, p, bus, seed = _swarm("track", duration=200)
+    state = agent.init(p, seed)
+    gone = p.nbr == 3
+
+    def run(steps, silent):
+        nonlocal state
+        for _ in range(steps):
+            meas = world.sense()
+            state, msg = agent.prepare(p, state, meas)
+            inbox = bus.exchange(msg)
+            if silent:
+                data = inbox.data.copy()
+                data[gone, STAMP] = -1.0                     # nobody hears vehicle 4
+                data[gone, 17:] = np.nan                     # nor anything it relayed
+                inbox = AgentMessage(data, inbox.n_total)
+            state, cmd = agent.update(p, state, meas, inbox)
+            world.step(cmd.accel)
+
+    run(600, silent=False)
+    assert spread_error(state.theta) < 1e-3
+    run(600, silent=True)
+    assert spread_error(state.theta[:3]) < 1e-3               # three vehicles, 120 degrees apart
+    run(600, silent=False)
+    assert spread_error(state.theta) < 1e-3
