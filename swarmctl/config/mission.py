@@ -366,29 +366,18 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     eig = graph.eigenvalues_f(a, m.target_weights())
     c = m.controller
     chk = graph.theorem2(c.kp, c.kv, m.period, c.u_max, eig)
+    gain_msg = None
     if not chk.ok:
-        msg = (
-            f"violates Theorem 2: need k_p T = {chk.kv_low:.4g} < k_v < 4/(lambda_n T U_trac) = "
-            f"{chk.kv_high:.4g}, got {c.kv}"
-        )
-        if c.allow_unproven_gains:
-            warnings.append(("controller.kv", msg))
-        else:
-            errors.append(
-                ("controller.kv", msg + " (set controller.allow_unproven_gains: true to fly anyway)")
-            )
+        gain_msg = (f"violates Theorem 2: need k_p T = {chk.kv_low:.4g} < k_v < 4/(lambda_n T U_trac) = "
+                    f"{chk.kv_high:.4g}, got {c.kv}")
     elif chk.spectral_radius >= 1.0:
-        msg = (
-            f"satisfies Theorem 2 but the unsaturated error dynamics are unstable (spectral radius "
-            f"{chk.spectral_radius:.4f}): the exact bound is k_v < 2/(lambda_n T) + k_p T/2 = "
-            f"{chk.kv_exact_high:.4g}, got {c.kv}"
-        )
-        if c.allow_unproven_gains:
-            warnings.append(("controller.kv", msg))
-        else:
-            errors.append(
-                ("controller.kv", msg + " (set controller.allow_unproven_gains: true to fly anyway)")
-            )
+        gain_msg = (f"satisfies Theorem 2 but the unsaturated error dynamics are unstable (spectral radius "
+                    f"{chk.spectral_radius:.4f}): the exact bound is k_v < 2/(lambda_n T) + k_p T/2 = "
+                    f"{chk.kv_exact_high:.4g}, got {c.kv}")
+    if gain_msg and c.allow_unproven_gains:
+        warnings.append(("controller.kv", gain_msg))
+    elif gain_msg:
+        errors.append(("controller.kv", gain_msg + " (set controller.allow_unproven_gains: true to fly anyway)"))
     if m.formation.phase_graph == "topology" and t.kind != "complete":
         warnings.append(
             (

@@ -240,6 +240,27 @@ class AgentState:
     ind_var: FloatArray
     proximity: FloatArray | None = None
 
+    def prepared(self, *, x_bar: FloatArray, cov_bar: FloatArray, seen: BoolArray, theta: FloatArray,
+                 phase_theta: FloatArray, phase_stamp: FloatArray) -> AgentState:
+        """The state after :func:`prepare`: the prediction, the phase and table, the next sequence number."""
+        return AgentState(
+            k=self.k, rlse=self.rlse, x=self.x, cov=self.cov, x_bar=x_bar, cov_bar=cov_bar,
+            initialised=self.initialised | seen, theta=theta, theta_fallback=self.theta_fallback,
+            phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=self.u_prev, seq=self.seq + 1,
+            ind_var=self.ind_var, proximity=self.proximity,
+        )
+
+    def updated(self, *, rlse: relative_localization.RlseState, x: FloatArray, cov: FloatArray,
+                theta: FloatArray, phase_theta: FloatArray, phase_stamp: FloatArray, u_prev: FloatArray,
+                ind_var: FloatArray, proximity: FloatArray | None) -> AgentState:
+        """The state after :func:`update`, ready for step k + 1."""
+        return AgentState(
+            k=self.k + 1, rlse=rlse, x=x, cov=cov, x_bar=self.x_bar, cov_bar=self.cov_bar,
+            initialised=self.initialised, theta=theta, theta_fallback=self.theta_fallback,
+            phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=u_prev, seq=self.seq, ind_var=ind_var,
+            proximity=proximity,
+        )
+
 
 def init(p: AgentParams, seed: int) -> AgentState:
     """Initial state (paper section VI: x_hat = 0, P = p0 I, Gamma = gamma0 I, random phases).
@@ -305,23 +326,8 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
         phase_theta=phase_theta,
         phase_stamp=phase_stamp,
     )
-    state = AgentState(
-        k=k,
-        rlse=s.rlse,
-        x=s.x,
-        cov=s.cov,
-        x_bar=x_bar,
-        cov_bar=cov_bar,
-        initialised=s.initialised | m.target_valid,
-        theta=theta,
-        theta_fallback=s.theta_fallback,
-        phase_theta=phase_theta,
-        phase_stamp=phase_stamp,
-        u_prev=s.u_prev,
-        seq=seq,
-        ind_var=s.ind_var,
-        proximity=s.proximity,
-    )
+    state = s.prepared(x_bar=x_bar, cov_bar=cov_bar, seen=m.target_valid, theta=theta, phase_theta=phase_theta,
+                       phase_stamp=phase_stamp)
     return state, msg
 
 
@@ -448,21 +454,6 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     accel = controller.saturate(accel, p.max_accel)
     velocity = controller.saturate(v_i + t * accel, p.max_speed)
 
-    state = AgentState(
-        k=k + 1,
-        rlse=rlse,
-        x=x_hat,
-        cov=cov,
-        x_bar=s.x_bar,
-        cov_bar=s.cov_bar,
-        initialised=s.initialised,
-        theta=theta_next,
-        theta_fallback=s.theta_fallback,
-        phase_theta=phase_theta,
-        phase_stamp=phase_stamp,
-        u_prev=accel,
-        seq=s.seq,
-        ind_var=ind_var,
-        proximity=m.proximity,
-    )
+    state = s.updated(rlse=rlse, x=x_hat, cov=cov, theta=theta_next, phase_theta=phase_theta,
+                      phase_stamp=phase_stamp, u_prev=accel, ind_var=ind_var, proximity=m.proximity)
     return state, Command(accel=accel, velocity=velocity, u_trac=u_trac)

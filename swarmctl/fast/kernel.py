@@ -129,24 +129,8 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
         float(s.k),
         s.seq,
     )
-    seq = s.seq + 1
-    state = AgentState(
-        k=s.k,
-        rlse=s.rlse,
-        x=s.x,
-        cov=s.cov,
-        x_bar=x_bar,
-        cov_bar=cov_bar,
-        initialised=s.initialised | m.target_valid,
-        theta=theta,
-        theta_fallback=s.theta_fallback,
-        phase_theta=pt,
-        phase_stamp=ps,
-        u_prev=s.u_prev,
-        seq=seq,
-        ind_var=s.ind_var,
-        proximity=s.proximity,
-    )
+    state = s.prepared(x_bar=x_bar, cov_bar=cov_bar, seen=m.target_valid, theta=theta, phase_theta=pt,
+                       phase_stamp=ps)
     return state, AgentMessage(data, p.n_total)
 
 
@@ -530,21 +514,6 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) 
         p.max_speed,
     )
     p_new, g_new, d_plane, x_hat, cov, ind_var, theta_next, pt, ps, accel, velocity, u_trac = out
-    state = AgentState(
-        k=s.k + 1,
-        rlse=RlseState(p_hat=p_new, gamma=g_new, d_prev=d_plane),
-        x=x_hat,
-        cov=cov,
-        x_bar=s.x_bar,
-        cov_bar=s.cov_bar,
-        initialised=s.initialised,
-        theta=theta_next,
-        theta_fallback=s.theta_fallback,
-        phase_theta=pt,
-        phase_stamp=ps,
-        u_prev=accel,
-        seq=s.seq,
-        ind_var=ind_var,
-        proximity=m.proximity,
-    )
+    state = s.updated(rlse=RlseState(p_hat=p_new, gamma=g_new, d_prev=d_plane), x=x_hat, cov=cov, theta=theta_next,
+                      phase_theta=pt, phase_stamp=ps, u_prev=accel, ind_var=ind_var, proximity=m.proximity)
     return state, Command(accel=accel, velocity=velocity, u_trac=u_trac)

@@ -3,13 +3,11 @@
 import numpy as np
 import pytest
 
-from sitl.world import World
 from swarmctl.core import agent
 from swarmctl.fast import engine, kernel
-from swarmctl.runtime.bus import Bus
-from swarmctl.runtime.params import agent_params
-from swarmctl.runtime.sim import run_headless, seeds
+from swarmctl.runtime.sim import run_headless
 from tests.conftest import mission
+from tests.core.test_agent import _swarm
 
 CASES = {
     "track": {},
@@ -24,18 +22,7 @@ CASES = {
 
 @pytest.mark.parametrize("name", CASES)
 def test_kernel_matches_the_core_every_step(name):
-    lm = mission(name, duration=40, **CASES[name])
-    rng_w, rng_c, seed = seeds(lm.mission.seed)
-    world = World(lm.mission, lm.profile, rng_w)
-    p = agent_params(lm.mission, lm.profile)
-    bus = Bus(
-        p.nbr,
-        p.nbr_used,
-        lm.mission.vehicles.count,
-        drop=lm.mission.comms.drop,
-        latency_steps=lm.mission.comms.latency_steps,
-        rng=rng_c,
-    )
+    lm, world, p, bus, seed = _swarm(name, duration=40, **CASES[name])
     s = agent.init(p, seed)
     for _ in range(lm.mission.steps):
         meas = world.sense()
