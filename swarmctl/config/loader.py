@@ -150,8 +150,9 @@ def load_profile(path: Path) -> VehicleProfile:
 
 
 def resolve_profile(name: str, mission_path: Path) -> Path:
-    """Where the profile ``name`` lives: a path relative to the mission, ``$SWARMCTL_VEHICLES``,
-    ``vehicles/`` beside the mission's folder, or the shipped profiles."""
+    """Where the profile ``name`` lives: a path relative to the mission (if it contains ``/`` or ends in
+    ``.yaml``), else the first ``<name>.yaml`` in ``$SWARMCTL_VEHICLES``, ``<mission dir>/../vehicles``,
+    ``<mission dir>/vehicles``, or the shipped profiles."""
     if name.endswith((".yaml", ".yml")) or "/" in name:
         return (mission_path.parent / name).resolve()
     dirs = [Path(d) for d in os.environ.get("SWARMCTL_VEHICLES", "").split(os.pathsep) if d]

@@ -137,11 +137,14 @@ class CollisionConfig(Section):
     k1: Pos
     k2: Pos
     d_safe: Pos
-    """m: range of the proximity sensing that feeds the term."""
+    """m: where the repulsive field acts (the proximity sensing reaches 2 d_safe)."""
     u_max: Pos
     """U_safe, m/s^2."""
     priority: Bool = True
-    """Cancel command components that close on a near vehicle (false: the paper's plain sum)."""
+    """Cancel the closing part of the command near a vehicle (false: the paper's plain sum)."""
+    yield_distance: Annotated[Num, Field(gt=0, le=1)] = 0.75
+    """The yield acts within yield_distance * d_safe (looking two periods ahead); the paper's field acts
+    within d_safe."""
 
 
 class ControllerConfig(Section):
@@ -151,6 +154,9 @@ class ControllerConfig(Section):
     """U_trac, m/s^2."""
     setpoint: Literal["acceleration", "velocity"] | None = None
     """None: the vehicle profile's preference."""
+    velocity_compensation: Bool = True
+    """Velocity setpoints lead by T / (1 - exp(-T / tau)) so the profile's first-order velocity loop realises
+    u_i (false: the paper's v_hat + T u, of which the vehicle realises only the share 1 - exp(-T / tau))."""
     collision: CollisionConfig | None = None
     range_gate: Pos | None = 0.1
     """An edge enters u_trac only while | |p_hat_ij| - d_ij | <= range_gate * d_ij (null: always, as the paper)."""
@@ -326,6 +332,10 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
             errors.append((f"world.occlusions[{i}].vehicles", f"vehicle ids run from 1 to {n}, got {bad[0]}"))
         if occ.end <= occ.start:
             errors.append((f"world.occlusions[{i}].end", f"must be > start ({occ.start}), got {occ.end}"))
+    step = m.formation.phase_step
+    if step == 0 or abs(step) > 2 * np.pi / 3:
+        errors.append(("formation.phase_step", f"must be non-zero and at most 2 pi / 3 = 2.094 in size, so that the "
+                       f"pattern excites the RLSE (paper, eq. PE_v), got {step}"))
     motion = m.target.motion
     if motion.kind == "circle":
         r0 = float(np.hypot(*np.subtract(m.target.initial_position, motion.center)))
@@ -352,6 +362,8 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
                 "the graph is not connected (Assumption 1)",
             )
         )
+    elif not graph.is_uniform(a):
+        warnings.append(("topology.adjacency", "the weights are not uniform: Assumption 1 does not hold"))
     elif not graph.is_circulant(a):
         warnings.append(
             (

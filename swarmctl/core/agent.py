@@ -96,6 +96,9 @@ class AgentParams:
     """Vehicle limit, m/s."""
     max_accel: float
     """Vehicle limit, m/s^2."""
+    velocity_lead_s: float = 0.1
+    """Velocity setpoints are v_hat_i + velocity_lead_s * u_i: T in the paper; T / (1 - exp(-T / tau)) when
+    the vehicle's first-order velocity loop (time constant tau) is compensated, so that it realises u_i."""
     accel_gain: float = 1.0
     """Share of the commanded u_i the vehicle realises within one period: 1 for acceleration setpoints,
     1 - exp(-T / tau) for velocity setpoints tracked by a first-order loop (the DKF's B u_i,k-1)."""
@@ -182,8 +185,9 @@ class Measurements:
 class Command:
     """The setpoint for [k, k+1) (leading axis B).
 
-    ``accel`` u_i (m/s^2, clamped to max_accel) and ``velocity`` v_hat_i + T u_i (m/s, clamped to
-    max_speed); the runtime sends the kind the mission chose. ``u_trac`` is the unsaturated consensus
+    ``accel`` u_i (m/s^2, clamped to max_accel) and ``velocity`` v_hat_i + lead u_i (m/s, clamped to
+    max_speed; lead is T, or T / (1 - exp(-T / tau)) to compensate the vehicle's velocity loop); the
+    runtime sends the kind the mission chose. ``u_trac`` is the unsaturated consensus
     term (for the saturation diagnostics).
     """
 
@@ -379,8 +383,11 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
         err = q_aligned - np.where(m.target_valid[:, None], m.target, 0.0)[:, None, :]
         ind_var = np.where(np.isnan(ind_var), d_plane * d_plane, ind_var)
         ind_var = np.where(both, 0.95 * ind_var + 0.05 * (err * err).sum(axis=-1), ind_var)
+        # ind_var is the mean square of a 2-D difference that holds both cameras' noise: per axis the
+        # indirect measurement's own variance is ind_var / 2 - sigma_q^2 (at least sigma_q^2).
         # No range yet (NaN): the neighbour's measurement cannot be weighed, so it does not count.
-        precision = np.nan_to_num(1.0 / (p.std_target * p.std_target + ind_var), nan=0.0)
+        var = np.maximum(0.5 * ind_var - p.std_target * p.std_target, p.std_target * p.std_target)
+        precision = np.nan_to_num(1.0 / var, nan=0.0)
     else:
         precision = np.full(q_valid.shape, 1.0 / (p.std_target * p.std_target))
     nbrs = target_filter.Neighbours(
@@ -449,10 +456,10 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     if p.collision is not None and m.proximity is not None:
         col = p.collision
         if col.priority:
-            accel = controller.yield_to(m.proximity, s.proximity, accel, col.d_safe, t)
+            accel = controller.yield_to(m.proximity, s.proximity, accel, col.yield_distance * col.d_safe, t)
         accel = accel + controller.saturate(controller.collision_term(m.proximity, col), col.u_max)
     accel = controller.saturate(accel, p.max_accel)
-    velocity = controller.saturate(v_i + t * accel, p.max_speed)
+    velocity = controller.saturate(v_i + p.velocity_lead_s * accel, p.max_speed)
 
     state = s.updated(rlse=rlse, x=x_hat, cov=cov, theta=theta_next, phase_theta=phase_theta,
                       phase_stamp=phase_stamp, u_prev=accel, ind_var=ind_var, proximity=m.proximity)

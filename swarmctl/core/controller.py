@@ -27,7 +27,9 @@ class CollisionParams:
     d_safe: float
     u_max: float
     priority: bool = True
-    """Also cancel every command component that closes on a point within d_safe (see :func:`yield_to`)."""
+    """Also cancel the command's closing part near a point (see :func:`yield_to`)."""
+    yield_distance: float = 0.75
+    """The yield acts on points that are, or within two periods will be, closer than yield_distance * d_safe."""
 
 
 def saturate(u: FloatArray, bound: float) -> FloatArray:
@@ -92,16 +94,16 @@ def collision_term(points: FloatArray, c: CollisionParams) -> FloatArray:
 
 
 def yield_to(
-    points: FloatArray, previous: FloatArray | None, accel: FloatArray, d_safe: float, period_s: float
+    points: FloatArray, previous: FloatArray | None, accel: FloatArray, distance: float, period_s: float
 ) -> FloatArray:
     """Remove from ``accel`` (B, 2) what would close on a sensed point that is, or within two periods will
-    be, inside ``d_safe``.
+    be, closer than ``distance`` (m).
 
     The paper adds the bounded repulsion to the bounded tracking term, and with U_safe < U_trac the
     tracking term can still push two vehicles together while the relative estimates are wrong
     (the first seconds, before the RLSE converges). Here the closing speed c of each point comes from
     two consecutive proximity readings (``previous``, same slots), and for every point with
-    |r| - 2 T c <= d_safe the command loses its closing part max(0, a.e + c / T) e, so that the vehicle
+    |r| - 2 T c <= distance the command loses its closing part max(0, a.e + c / T) e, so that the vehicle
     stops closing within a period. Points are handled one after another (exact for one point,
     conservative for several).
     """
@@ -114,7 +116,7 @@ def yield_to(
     if previous is not None:
         rate = ((previous - points) * unit).sum(axis=-1) / period_s  # > 0 while approaching
         closing = np.where(np.isfinite(rate), np.maximum(rate, 0.0), 0.0)
-    near = safe - 2.0 * period_s * closing <= d_safe
+    near = safe - 2.0 * period_s * closing <= distance
     if not near.any():
         return accel
     a = accel.copy()

@@ -117,7 +117,8 @@ def correct(
     Every source s in N_i ∪ {i} adds H^T R_s^-1 H to the information and H^T R_s^-1 (z_s - H x_bar) to
     the correction. A source that did not see the target drops its position part; its delta part (which
     is agent i's own delta_i, eq. ``z_x_change``) stays while its message is usable. With no
-    position source at all the target part is only predicted (plus consensus). A NaN delta_own
+    position source at all the target part gets no position information: it moves only through the
+    consensus term and its covariance with v_i (corrected by delta). A NaN delta_own
     (odometry dropout) removes every delta part.
 
     Parameters

@@ -196,6 +196,8 @@ def _update(
     u_safe,
     max_accel,
     max_speed,
+    lead,
+    yield_d,
 ):  # pragma: no cover - compiled
     b_n, d_n = used.shape
     n = phase_theta.shape[1]
@@ -294,7 +296,7 @@ def _update(
                     e0, e1 = qa[d, 0] - target[b, 0], qa[d, 1] - target[b, 1]
                     iv = 0.95 * iv + 0.05 * (e0 * e0 + e1 * e1)
                 iv_out[b, d] = iv
-                pr = 1.0 / (std_q * std_q + iv)
+                pr = 1.0 / max(0.5 * iv - std_q * std_q, std_q * std_q)
                 prec[d] = pr if math.isfinite(pr) else 0.0
             else:
                 prec[d] = 1.0 / (std_q * std_q)
@@ -426,7 +428,7 @@ def _update(
                         rate = ((prox_prev[b, mm, 0] - rx) * ex + (prox_prev[b, mm, 1] - ry) * ey) / t
                         if math.isfinite(rate):
                             closing = max(rate, 0.0)
-                    if dist - 2.0 * t * closing <= d_safe:
+                    if dist - 2.0 * t * closing <= yield_d:
                         cut = max(0.0, (a0 * ex + a1 * ey) + closing / t)
                         a0 -= cut * ex
                         a1 -= cut * ey
@@ -443,7 +445,7 @@ def _update(
             a0, a1 = a0 + c0, a1 + c1
         a0, a1 = _sat(a0, a1, max_accel)
         accel[b, 0], accel[b, 1] = a0, a1
-        v0_, v1_ = _sat(x_hat[b, 4] + t * a0, x_hat[b, 5] + t * a1, max_speed)
+        v0_, v1_ = _sat(x_hat[b, 4] + lead * a0, x_hat[b, 5] + lead * a1, max_speed)
         velocity[b, 0], velocity[b, 1] = v0_, v1_
     return p_new, g_new, d_plane, x_hat, cov, iv_out, theta_next, pt_out, ps_out, accel, velocity, u_tr
 
@@ -512,6 +514,8 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) 
         col.u_max if col else 0.0,
         p.max_accel,
         p.max_speed,
+        p.velocity_lead_s,
+        col.yield_distance * col.d_safe if col else 0.0,
     )
     p_new, g_new, d_plane, x_hat, cov, ind_var, theta_next, pt, ps, accel, velocity, u_trac = out
     state = s.updated(rlse=RlseState(p_hat=p_new, gamma=g_new, d_prev=d_plane), x=x_hat, cov=cov, theta=theta_next,

@@ -26,6 +26,16 @@ def agent_params(mission: Mission, profile: VehicleProfile) -> AgentParams:
     else:
         phase_w = adj.copy()
     floor = est.dkf.min_measurement_std
+    # A first-order velocity loop realises the share a = 1 - exp(-T / tau) of a velocity step per period:
+    # either the setpoint leads by T / a so that u_i is realised (compensated), or the DKF predicts a u_i.
+    kind = c.setpoint or profile.setpoint
+    realised = float(1.0 - np.exp(-t / profile.velocity_time_constant))
+    if kind == "acceleration":
+        lead, gain = t, 1.0
+    elif c.velocity_compensation:
+        lead, gain = t / realised, 1.0
+    else:
+        lead, gain = t, realised
     col = c.collision
     return AgentParams(
         period_s=t,
@@ -58,11 +68,11 @@ def agent_params(mission: Mission, profile: VehicleProfile) -> AgentParams:
         kv=c.kv,
         u_trac=c.u_max,
         collision=None if col is None else CollisionParams(k1=col.k1, k2=col.k2, d_safe=col.d_safe, u_max=col.u_max,
-                                                        priority=col.priority),
+                                                        priority=col.priority, yield_distance=col.yield_distance),
         max_speed=profile.max_speed,
         max_accel=profile.max_accel,
-        accel_gain=1.0 if (c.setpoint or profile.setpoint) == "acceleration"
-        else float(1.0 - np.exp(-t / profile.velocity_time_constant)),
+        velocity_lead_s=lead,
+        accel_gain=gain,
         adaptive_indirect=est.dkf.indirect_weighting == "adaptive",
         range_gate=c.range_gate,
         dz2=None if np.all(alt == alt[0]) else np.where(used, (alt[:, None] - alt[nbr]) ** 2, 0.0),

@@ -94,3 +94,24 @@ def test_same_seed_same_metrics_and_different_seed_differs(tmp_path):
         tmp_path / "b" / "timeseries.csv"
     ).read_bytes()
     assert a.metrics["seed"] == 1 and c.metrics["seed"] == 2
+
+
+@pytest.mark.parametrize("profile", ["generic_quad", "px4_x500"])
+def test_velocity_setpoints_track_as_well_as_accelerations(profile):
+    """The vehicle's first-order velocity loop is compensated (controller.velocity_compensation)."""
+    vehicles = {"profile": profile, "count": 4, "initial_positions": [[1, -3], [-3, 1], [-1, 2], [-2, -1]],
+                "altitude": 15}
+    controller = {"kp": 0.9, "kv": 0.5, "u_max": 0.7, "setpoint": "velocity"}
+    r = run_headless(mission("track", vehicles=vehicles, controller=controller))
+    e = r.metrics["errors"]
+    assert e["tracking"]["tail_mean"] < 0.1 and e["formation"]["tail_mean"] < 0.35, json.dumps(e)
+
+
+def test_a_path_graph_without_regular_degree_runs_finite():
+    """Unused neighbour slots (degrees 1 and 2) must not leak NaN into any estimate."""
+    adjacency = [[0, 1, 0, 0], [1, 0, 1, 0], [0, 1, 0, 1], [0, 0, 1, 0]]
+    r = run_headless(mission("track", duration=60, topology={"kind": "custom", "adjacency": adjacency,
+                                                             "weight": 0.3333, "target_weight": 0.3333}))
+    assert all(np.isfinite(v).all() for v in r.series.values())
+    assert np.isfinite(r.arrays["x_hat"]).all() and np.isfinite(r.arrays["p_hat"]).all()
+    assert r.metrics["errors"]["tracking"]["tail_mean"] < 0.5
