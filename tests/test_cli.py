@@ -64,7 +64,13 @@ def test_sim_writes_the_run_directory(tmp_path, capsys):
     assert header[:3] == ["step", "t", "err_tracking"] and "v4_target_x" in header
     assert len((out / "timeseries.csv").read_text().splitlines()) == 201
     resolved = (out / "mission.yaml").read_text()
-    assert "resolved_profile" in resolved and "seed: 3" in resolved
+    assert resolved.startswith("# Resolved from") and "seed: 3" in resolved and "gamma_max: 1000.0" in resolved
+    assert (out / "vehicles" / "generic_quad.yaml").is_file()
+    # the run directory's mission flies again, to the same numbers
+    again = tmp_path / "again"
+    assert main(["sim", str(out / "mission.yaml"), "--out", str(again), "--quiet"]) == 0
+    m2 = json.loads((again / "metrics.json").read_text())
+    assert m2["errors"] == metrics["errors"] and m2["seed"] == 3
 
 
 def test_sim_json_mode(tmp_path, capsys):

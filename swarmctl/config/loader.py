@@ -151,12 +151,12 @@ def load_profile(path: Path) -> VehicleProfile:
 
 def resolve_profile(name: str, mission_path: Path) -> Path:
     """Where the profile ``name`` lives: a path relative to the mission (if it contains ``/`` or ends in
-    ``.yaml``), else the first ``<name>.yaml`` in ``$SWARMCTL_VEHICLES``, ``<mission dir>/../vehicles``,
-    ``<mission dir>/vehicles``, or the shipped profiles."""
+    ``.yaml``), else the first ``<name>.yaml`` in ``$SWARMCTL_VEHICLES``, ``<mission dir>/vehicles`` (a run
+    directory keeps its profile there), ``<mission dir>/../vehicles``, or the shipped profiles."""
     if name.endswith((".yaml", ".yml")) or "/" in name:
         return (mission_path.parent / name).resolve()
     dirs = [Path(d) for d in os.environ.get("SWARMCTL_VEHICLES", "").split(os.pathsep) if d]
-    dirs += [mission_path.parent.parent / "vehicles", mission_path.parent / "vehicles", BUILTIN_VEHICLES]
+    dirs += [mission_path.parent / "vehicles", mission_path.parent.parent / "vehicles", BUILTIN_VEHICLES]
     for d in dirs:
         candidate = d / f"{name}.yaml"
         if candidate.is_file():

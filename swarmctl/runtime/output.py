@@ -24,16 +24,22 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def resolved_mission(loaded: LoadedMission, overrides: dict[str, Any]) -> dict[str, Any]:
-    """The mission with every default filled in, plus the vehicle profile it resolved to."""
+    """The mission with every default filled in (a valid mission file), its profile and its origin."""
     doc = loaded.mission.model_dump(mode="json")
-    doc["vehicles"]["resolved_profile"] = loaded.profile.model_dump(mode="json")
-    doc["vehicles"]["resolved_profile"]["file"] = str(loaded.profile_path)
-    doc["source"] = {"file": str(loaded.path), "overrides": overrides}
-    return doc
+    doc["vehicles"]["profile"] = loaded.profile.name
+    return {"mission": doc, "profile": loaded.profile.model_dump(mode="json", exclude_none=True),
+            "source": str(loaded.path), "profile_source": str(loaded.profile_path), "overrides": overrides}
 
 
 def write_mission(run_dir: Path, doc: dict[str, Any]) -> None:
-    _atomic_write(run_dir / "mission.yaml", yaml.safe_dump(doc, sort_keys=False))
+    """``mission.yaml`` (runnable again: ``swarmctl sim RUN_DIR/mission.yaml``) and the profile it used in
+    ``vehicles/<name>.yaml`` beside it, where the profile lookup finds it first."""
+    header = (f"# Resolved from {doc['source']} (overrides: {json.dumps(doc['overrides'])}); vehicle profile "
+              f"{doc['profile']['name']} from {doc['profile_source']}, copied to vehicles/.\n")
+    vehicles = run_dir / "vehicles"
+    vehicles.mkdir(exist_ok=True)
+    _atomic_write(vehicles / f"{doc['profile']['name']}.yaml", yaml.safe_dump(doc["profile"], sort_keys=False))
+    _atomic_write(run_dir / "mission.yaml", header + yaml.safe_dump(doc["mission"], sort_keys=False))
 
 
 def write_metrics(run_dir: Path, metrics: dict[str, Any]) -> None:
