@@ -226,6 +226,8 @@ class AgentState:
         Learnt variance of each neighbour's aligned target measurement, m^2 (NaN: not yet).
     proximity : (B, M, 2) float or None
         The previous proximity reading (for closing speeds).
+    phase_pending : (B,) bool
+        ``phase_init: bearing`` and the vehicle has not seen the target yet.
     """
 
     k: int
@@ -243,15 +245,16 @@ class AgentState:
     seq: IntArray
     ind_var: FloatArray
     proximity: FloatArray | None = None
+    phase_pending: BoolArray | None = None
 
     def prepared(self, *, x_bar: FloatArray, cov_bar: FloatArray, seen: BoolArray, theta: FloatArray,
-                 phase_theta: FloatArray, phase_stamp: FloatArray) -> AgentState:
+                 phase_theta: FloatArray, phase_stamp: FloatArray, pending: BoolArray) -> AgentState:
         """The state after :func:`prepare`: the prediction, the phase and table, the next sequence number."""
         return AgentState(
             k=self.k, rlse=self.rlse, x=self.x, cov=self.cov, x_bar=x_bar, cov_bar=cov_bar,
             initialised=self.initialised | seen, theta=theta, theta_fallback=self.theta_fallback,
             phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=self.u_prev, seq=self.seq + 1,
-            ind_var=self.ind_var, proximity=self.proximity,
+            ind_var=self.ind_var, proximity=self.proximity, phase_pending=pending,
         )
 
     def updated(self, *, rlse: relative_localization.RlseState, x: FloatArray, cov: FloatArray,
@@ -262,7 +265,7 @@ class AgentState:
             k=self.k + 1, rlse=rlse, x=x, cov=cov, x_bar=self.x_bar, cov_bar=self.cov_bar,
             initialised=self.initialised, theta=theta, theta_fallback=self.theta_fallback,
             phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=u_prev, seq=self.seq, ind_var=ind_var,
-            proximity=proximity,
+            proximity=proximity, phase_pending=self.phase_pending,
         )
 
 
@@ -291,6 +294,7 @@ def init(p: AgentParams, seed: int) -> AgentState:
         u_prev=np.zeros((b, 2)),
         seq=np.full(b, -1, dtype=np.int64),
         ind_var=np.full((b, d), np.nan),
+        phase_pending=np.full(b, p.phase_init == "bearing"),
     )
 
 
@@ -307,10 +311,14 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
         x_bar[start, V0] = 0.0
         x_bar[start, VI] = np.where(have_delta[start, None], m.delta[start] / t, 0.0)
     theta = s.theta
-    if np.isnan(theta).any():
-        bearing = np.arctan2(m.target[:, 1], m.target[:, 0])
-        theta = np.where(np.isnan(theta), np.where(m.target_valid, bearing, s.theta_fallback), theta)
-        theta = np.mod(theta, 2.0 * np.pi)
+    # phase_init bearing: theta_i,0 is the bearing of the first target measurement; until a vehicle first
+    # sees the target it flies with its fallback phase.
+    pending = s.phase_pending
+    if pending.any():
+        bearing = np.mod(np.arctan2(m.target[:, 1], m.target[:, 0]), 2.0 * np.pi)
+        first = pending & m.target_valid
+        theta = np.where(first, bearing, np.where(np.isnan(theta), s.theta_fallback, theta))
+        pending = pending & ~m.target_valid
     rows = np.arange(p.batch)
     phase_theta = s.phase_theta.copy()
     phase_stamp = s.phase_stamp.copy()
@@ -331,7 +339,7 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
         phase_stamp=phase_stamp,
     )
     state = s.prepared(x_bar=x_bar, cov_bar=cov_bar, seen=m.target_valid, theta=theta, phase_theta=phase_theta,
-                       phase_stamp=phase_stamp)
+                       phase_stamp=phase_stamp, pending=pending)
     return state, msg
 
 

@@ -43,7 +43,7 @@ def _prepare(
     delta,
     theta,
     fallback,
-    bearing_init,
+    pending,
     phase_theta,
     phase_stamp,
     index,
@@ -55,6 +55,7 @@ def _prepare(
     x_bar = np.empty_like(x)
     cov_bar = np.empty_like(cov)
     theta_out = theta.copy()
+    pending_out = pending.copy()
     pt = phase_theta.copy()
     ps = phase_stamp.copy()
     data = np.empty((b_n, HEADER + 2 * n))
@@ -82,9 +83,12 @@ def _prepare(
             x_bar[b, 3] = 0.0
             x_bar[b, 4] = delta[b, 0] / t if have else 0.0
             x_bar[b, 5] = delta[b, 1] / t if have else 0.0
-        if math.isnan(theta_out[b]):
-            th = math.atan2(target[b, 1], target[b, 0]) if (valid[b] and bearing_init) else fallback[b]
-            theta_out[b] = th % _TWO_PI
+        if pending[b]:
+            if valid[b]:
+                theta_out[b] = math.atan2(target[b, 1], target[b, 0]) % _TWO_PI
+                pending_out[b] = False
+            elif math.isnan(theta_out[b]):
+                theta_out[b] = fallback[b]
         pt[b, index[b]] = theta_out[b]
         ps[b, index[b]] = k
         data[b, SENDER] = index[b]
@@ -103,12 +107,12 @@ def _prepare(
         for j in range(n):
             data[b, HEADER + j] = pt[b, j]
             data[b, HEADER + n + j] = ps[b, j]
-    return x_bar, cov_bar, theta_out, pt, ps, data
+    return x_bar, cov_bar, theta_out, pt, ps, data, pending_out
 
 
 def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState, AgentMessage]:
     """:func:`swarmctl.core.agent.prepare`, compiled."""
-    x_bar, cov_bar, theta, pt, ps, data = _prepare(
+    x_bar, cov_bar, theta, pt, ps, data, pending = _prepare(
         s.x,
         s.cov,
         s.u_prev,
@@ -122,7 +126,7 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
         m.delta,
         s.theta,
         s.theta_fallback,
-        p.phase_init == "bearing",
+        s.phase_pending,
         s.phase_theta,
         s.phase_stamp,
         p.index,
@@ -130,7 +134,7 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
         s.seq,
     )
     state = s.prepared(x_bar=x_bar, cov_bar=cov_bar, seen=m.target_valid, theta=theta, phase_theta=pt,
-                       phase_stamp=ps)
+                       phase_stamp=ps, pending=pending)
     return state, AgentMessage(data, p.n_total)
 
 

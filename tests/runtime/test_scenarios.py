@@ -115,3 +115,16 @@ def test_a_path_graph_without_regular_degree_runs_finite():
     assert all(np.isfinite(v).all() for v in r.series.values())
     assert np.isfinite(r.arrays["x_hat"]).all() and np.isfinite(r.arrays["p_hat"]).all()
     assert r.metrics["errors"]["tracking"]["tail_mean"] < 0.5
+
+
+def test_bearing_phase_init_waits_for_the_first_sighting():
+    """Vehicle 2 of lab_occlusion is behind the cylinder at the start: its phase becomes the bearing of
+    its first target measurement, whenever that comes (formation.phase_init: bearing)."""
+    r = run_headless(mission("lab_occlusion", duration=15))
+    seen = r.arrays["visible"][:, 1] > 0.5
+    first = int(np.argmax(seen))
+    assert first > 0 and not seen[:first].any()
+    rel = r.arrays["p"][first, 1] - r.arrays["p0"][first]
+    bearing = np.mod(np.arctan2(rel[1], rel[0]), 2 * np.pi)
+    assert abs(np.angle(np.exp(1j * (r.arrays["theta"][first, 1] - bearing)))) < 0.01
+    assert abs(np.angle(np.exp(1j * (r.arrays["theta"][first - 1, 1] - bearing)))) > 0.05
