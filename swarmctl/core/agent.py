@@ -197,8 +197,48 @@ class Command:
 
 
 @dataclass(frozen=True, slots=True)
+class OwnHistory:
+    """A ring of an agent batch's own last H steps, one row per step (B, H, 3 + D): the displacement
+    (x, y, m), whether it was measured (1/0), and the plane ranges to each neighbour slot (m, NaN
+    unknown). Step k sits in row k mod H."""
+
+    data: FloatArray
+
+    @property
+    def size(self) -> int:
+        return int(self.data.shape[1])
+
+    @classmethod
+    def empty(cls, batch: int, slots: int, size: int) -> OwnHistory:
+        data = np.full((batch, size, 3 + slots), np.nan)
+        data[:, :, :3] = 0.0
+        return cls(data)
+
+    def record(self, k: int, delta: FloatArray, have: BoolArray, ranges: FloatArray) -> OwnHistory:
+        """A copy holding step k's values."""
+        data = self.data.copy()
+        row = data[:, k % self.size]
+        row[:, 0:2], row[:, 2], row[:, 3:] = delta, have, ranges
+        return OwnHistory(data)
+
+    def at(self, step: FloatArray) -> tuple[FloatArray, BoolArray, FloatArray]:
+        """Values at ``step`` (B, D) per edge: displacement (B, D, 2), measured (B, D), range (B, D)."""
+        i = np.mod(step, self.size).astype(np.int64)
+        rows = np.arange(self.data.shape[0])[:, None]
+        cols = np.arange(self.data.shape[2] - 3)[None, :]
+        picked = self.data[rows, i]                                          # (B, D, 3 + D)
+        return picked[..., 0:2], picked[..., 2] > 0.5, self.data[rows, i, 3 + cols]
+
+    def since(self, step: FloatArray, k: int) -> FloatArray:
+        """Sum (B, D, 2) of the displacements of steps step+1 .. k for each edge."""
+        held = k - np.mod(k - np.arange(self.size), self.size)             # the step in each ring row
+        newer = (held[None, None, :] > step[..., None]).astype(float)       # (B, D, H)
+        return np.einsum("bdh,bhk->bdk", newer, self.data[..., 0:2])
+
+
+@dataclass(slots=True)  # not frozen: it is built twice a step, and frozen init costs 20 setattr calls
 class AgentState:
-    """State of an agent batch between steps.
+    """State of an agent batch between steps. Treat it as immutable: every step returns a new one.
 
     Attributes
     ----------
@@ -228,6 +268,12 @@ class AgentState:
         The previous proximity reading (for closing speeds).
     phase_pending : (B,) bool
         ``phase_init: bearing`` and the vehicle has not seen the target yet.
+    history : OwnHistory
+        The own displacements and ranges of the last steps (for late neighbour messages).
+    rlse_stamp : (B, D) float
+        The step each edge's RLSE state ``rlse`` belongs to (-1: no message yet).
+    p_ij : (B, D, 2) float
+        The relative positions the agent uses at its last step: ``rlse.p_hat`` moved forward to that step.
     """
 
     k: int
@@ -246,6 +292,9 @@ class AgentState:
     ind_var: FloatArray
     proximity: FloatArray | None = None
     phase_pending: BoolArray | None = None
+    history: OwnHistory | None = None
+    rlse_stamp: FloatArray | None = None
+    p_ij: FloatArray | None = None
 
     def prepared(self, *, x_bar: FloatArray, cov_bar: FloatArray, seen: BoolArray, theta: FloatArray,
                  phase_theta: FloatArray, phase_stamp: FloatArray, pending: BoolArray) -> AgentState:
@@ -254,18 +303,21 @@ class AgentState:
             k=self.k, rlse=self.rlse, x=self.x, cov=self.cov, x_bar=x_bar, cov_bar=cov_bar,
             initialised=self.initialised | seen, theta=theta, theta_fallback=self.theta_fallback,
             phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=self.u_prev, seq=self.seq + 1,
-            ind_var=self.ind_var, proximity=self.proximity, phase_pending=pending,
+            ind_var=self.ind_var, proximity=self.proximity, phase_pending=pending, history=self.history,
+            rlse_stamp=self.rlse_stamp, p_ij=self.p_ij,
         )
 
     def updated(self, *, rlse: relative_localization.RlseState, x: FloatArray, cov: FloatArray,
                 theta: FloatArray, phase_theta: FloatArray, phase_stamp: FloatArray, u_prev: FloatArray,
-                ind_var: FloatArray, proximity: FloatArray | None) -> AgentState:
+                ind_var: FloatArray, proximity: FloatArray | None, history: OwnHistory,
+                rlse_stamp: FloatArray, p_ij: FloatArray) -> AgentState:
         """The state after :func:`update`, ready for step k + 1."""
         return AgentState(
             k=self.k + 1, rlse=rlse, x=x, cov=cov, x_bar=self.x_bar, cov_bar=self.cov_bar,
             initialised=self.initialised, theta=theta, theta_fallback=self.theta_fallback,
             phase_theta=phase_theta, phase_stamp=phase_stamp, u_prev=u_prev, seq=self.seq, ind_var=ind_var,
-            proximity=proximity, phase_pending=self.phase_pending,
+            proximity=proximity, phase_pending=self.phase_pending, history=history, rlse_stamp=rlse_stamp,
+            p_ij=p_ij,
         )
 
 
@@ -295,6 +347,9 @@ def init(p: AgentParams, seed: int) -> AgentState:
         seq=np.full(b, -1, dtype=np.int64),
         ind_var=np.full((b, d), np.nan),
         phase_pending=np.full(b, p.phase_init == "bearing"),
+        history=OwnHistory.empty(b, d, p.message_max_age + 1),
+        rlse_stamp=np.full((b, d), -1.0),
+        p_ij=np.zeros((b, d, 2)),
     )
 
 
@@ -359,22 +414,33 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     x_bar_j = nb.x_bar
     v_j, v0_j = x_bar_j[..., VI], x_bar_j[..., V0]
 
-    # eq. estimator
+    # eq. estimator, run at the time of each neighbour's newest displacement (messages may be late or lost)
     have_di = np.isfinite(m.delta[:, 0] + m.delta[:, 1])
     delta_i = m.delta if have_di.all() else np.where(have_di[:, None], m.delta, t * s.x_bar[:, VI])
-    delta_nb = nb.delta
-    have_dj = (age == 0) & usable & np.isfinite(delta_nb[..., 0] + delta_nb[..., 1])
-    delta_j = np.where(have_dj[..., None], delta_nb, t * v_j)
     d_plane = m.ranges if p.dz2 is None else np.sqrt(np.maximum(m.ranges * m.ranges - p.dz2, 0.0))
-    rlse = relative_localization.update(
-        s.rlse,
-        delta_i[:, None, :] - delta_j,
-        d_plane,
-        have_dj & have_di[:, None],
-        forgetting=p.forgetting,
-        gamma_max=p.gamma_max,
-    )
-    p_ij = rlse.p_hat
+    hist = s.history.record(k, delta_i, have_di, d_plane)
+    stamp_j = np.where(usable, inbox.stamp, -1.0)
+    have_dj = usable & np.isfinite(nb.delta[..., 0] + nb.delta[..., 1])
+    rlse, edge_step = s.rlse, s.rlse_stamp
+    # a first message: start just before it
+    edge_step = np.where((edge_step < 0) & (stamp_j >= 0), stamp_j - 1.0, edge_step)
+    # Advance every edge's estimate, one step at a time, to the newest step with the neighbour's delta_j
+    # (or, for an edge silent for a whole history, to the oldest step still held).
+    oldest = np.where(edge_step >= 0, k - hist.size + 1.0, edge_step)
+    goal = np.maximum(np.where(stamp_j > edge_step, stamp_j, edge_step), oldest)
+    while (edge_step < goal).any():
+        moving = edge_step < goal
+        at = edge_step + 1.0
+        d_i, ok_i, d_t = hist.at(at)
+        arrived = moving & (at == stamp_j) & have_dj
+        delta_j = np.where(arrived[..., None], nb.delta, t * v_j)
+        moved = relative_localization.update(rlse, d_i - delta_j, d_t, arrived & ok_i,
+                                             forgetting=p.forgetting, gamma_max=p.gamma_max)
+        rlse = relative_localization.where(moving, moved, rlse)
+        edge_step = np.where(moving, at, edge_step)
+    # p_ij,k: the estimate at its step moved forward by the own displacements since, and the
+    # neighbour's predicted ones.
+    p_ij = rlse.p_hat + hist.since(edge_step, k) - ((k - edge_step) * t)[..., None] * v_j
 
     # eqs. z_x_change and correctDKF
     lag = (age * usable * t)[..., None]
@@ -470,5 +536,6 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     velocity = controller.saturate(v_i + p.velocity_lead_s * accel, p.max_speed)
 
     state = s.updated(rlse=rlse, x=x_hat, cov=cov, theta=theta_next, phase_theta=phase_theta,
-                      phase_stamp=phase_stamp, u_prev=accel, ind_var=ind_var, proximity=m.proximity)
+                      phase_stamp=phase_stamp, u_prev=accel, ind_var=ind_var, proximity=m.proximity, history=hist,
+                      rlse_stamp=edge_step, p_ij=p_ij)
     return state, Command(accel=accel, velocity=velocity, u_trac=u_trac)

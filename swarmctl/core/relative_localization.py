@@ -101,3 +101,12 @@ def update(
     innovation = np.where(ok, y - (delta_ij * p_prev).sum(axis=-1), 0.0)
     p_new = p_prev + delta_ij + (new_gamma @ delta_ij[..., None])[..., 0] * innovation[..., None]
     return RlseState(p_hat=p_new, gamma=np.where(ok[..., None, None], new_gamma, gamma), d_prev=d)
+
+
+def where(mask: BoolArray, a: RlseState, b: RlseState) -> RlseState:
+    """Edge-wise ``mask ? a : b`` (mask (B, D))."""
+    return RlseState(
+        p_hat=np.where(mask[..., None], a.p_hat, b.p_hat),
+        gamma=np.where(mask[..., None, None], a.gamma, b.gamma),
+        d_prev=np.where(mask, a.d_prev, b.d_prev),
+    )

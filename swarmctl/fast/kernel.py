@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit
 
 from ..core import agent as core
-from ..core.agent import AgentParams, AgentState, Command, Measurements
+from ..core.agent import AgentParams, AgentState, Command, Measurements, OwnHistory
 from ..core.messages import (
     HEADER,
     Q_VALID,
@@ -160,6 +160,8 @@ def _update(
     p_hat,
     gamma,
     d_prev,
+    edge_step,
+    hist,
     beta,
     gamma_max,
     x_bar,
@@ -206,7 +208,13 @@ def _update(
     b_n, d_n = used.shape
     n = phase_theta.shape[1]
     p_new = np.empty_like(p_hat)
+    p_cur = np.empty_like(p_hat)
     g_new = np.empty_like(gamma)
+    dprev_new = np.empty_like(d_prev)
+    step_new = np.empty_like(edge_step)
+    hb = hist.copy()
+    h_n = hb.shape[1]
+    slot_k = int(k % h_n)
     d_plane = np.empty_like(ranges)
     x_hat = np.empty_like(x_bar)
     cov = np.empty_like(cov_bar)
@@ -242,6 +250,7 @@ def _update(
         have_di = math.isfinite(delta[b, 0] + delta[b, 1])
         di0 = delta[b, 0] if have_di else t * x_bar[b, 4]
         di1 = delta[b, 1] if have_di else t * x_bar[b, 5]
+        hb[b, slot_k, 0], hb[b, slot_k, 1], hb[b, slot_k, 2] = di0, di1, 1.0 if have_di else 0.0
         for d in range(d_n):
             u = usable[d] > 0.5
             vj[d, 0] = inbox[b, d, 12] if u else 0.0
@@ -250,40 +259,65 @@ def _update(
             v01 = inbox[b, d, 11] if u else 0.0
             dj0 = inbox[b, d, 3] if u else 0.0
             dj1 = inbox[b, d, 4] if u else 0.0
-            have_dj = age[d] == 0 and u and math.isfinite(dj0 + dj1)
-            if not have_dj:
-                dj0 = t * vj[d, 0]
-                dj1 = t * vj[d, 1]
+            have_dj = u and math.isfinite(dj0 + dj1)
             r = ranges[b, d]
             dp = math.sqrt(max(r * r - dz2[b, d], 0.0)) if has_dz2 else r
             d_plane[b, d] = dp
-            # relative_localization.update
-            dx, dy = di0 - dj0, di1 - dj1
-            ga, gb, gc, gd = gamma[b, d, 0, 0], gamma[b, d, 0, 1], gamma[b, d, 1, 0], gamma[b, d, 1, 1]
-            gx = ga * dx + gb * dy
-            gy = gc * dx + gd * dy
-            den = beta + (dx * gx + dy * gy)
-            na = ga - gx * (gx / den)
-            nb_ = gb - gx * (gy / den)
-            nc = gc - gy * (gx / den)
-            nd = gd - gy * (gy / den)
-            sc = 0.5 * min(1.0 / beta, gamma_max / (na + nd))
-            na, nd, off = (na + na) * sc, (nd + nd) * sc, (nb_ + nc) * sc
-            ok = have_dj and have_di and math.isfinite(dp * d_prev[b, d])
+            hb[b, slot_k, 3 + d] = dp
+            # agent.update: advance the edge's RLSE state to the neighbour's newest delta_j
+            stamp = inbox[b, d, STAMP] if u else -1.0
+            es = edge_step[b, d]
+            if es < 0 and stamp >= 0:
+                es = stamp - 1.0
+            oldest = k - h_n + 1.0 if es >= 0 else es
+            goal = max(stamp if stamp > es else es, oldest)
             px, py = p_hat[b, d, 0], p_hat[b, d, 1]
-            inn = 0.0
-            if ok:
-                y = 0.5 * (dp * dp - d_prev[b, d] * d_prev[b, d] - (dx * dx + dy * dy))
-                inn = y - (dx * px + dy * py)
-                g_new[b, d, 0, 0], g_new[b, d, 0, 1], g_new[b, d, 1, 0], g_new[b, d, 1, 1] = na, off, off, nd
-            else:
-                g_new[b, d, 0, 0], g_new[b, d, 0, 1], g_new[b, d, 1, 0], g_new[b, d, 1, 1] = ga, gb, gc, gd
-            p_new[b, d, 0] = px + dx + (na * dx + off * dy) * inn
-            p_new[b, d, 1] = py + dy + (off * dx + nd * dy) * inn
+            ga, gb, gc, gd = gamma[b, d, 0, 0], gamma[b, d, 0, 1], gamma[b, d, 1, 0], gamma[b, d, 1, 1]
+            dprev = d_prev[b, d]
+            while es < goal:
+                at = es + 1.0
+                sl = int(at % h_n)
+                arrived = at == stamp and have_dj
+                # relative_localization.update
+                dx = hb[b, sl, 0] - (dj0 if arrived else t * vj[d, 0])
+                dy = hb[b, sl, 1] - (dj1 if arrived else t * vj[d, 1])
+                dt_ = hb[b, sl, 3 + d]
+                gx = ga * dx + gb * dy
+                gy = gc * dx + gd * dy
+                den = beta + (dx * gx + dy * gy)
+                na = ga - gx * (gx / den)
+                nb_ = gb - gx * (gy / den)
+                nc = gc - gy * (gx / den)
+                nd = gd - gy * (gy / den)
+                sc = 0.5 * min(1.0 / beta, gamma_max / (na + nd))
+                na, nd, off = (na + na) * sc, (nd + nd) * sc, (nb_ + nc) * sc
+                ok = arrived and hb[b, sl, 2] > 0.5 and math.isfinite(dt_ * dprev)
+                inn = 0.0
+                if ok:
+                    y = 0.5 * (dt_ * dt_ - dprev * dprev - (dx * dx + dy * dy))
+                    inn = y - (dx * px + dy * py)
+                px, py = px + dx + (na * dx + off * dy) * inn, py + dy + (off * dx + nd * dy) * inn
+                if ok:
+                    ga, gb, gc, gd = na, off, off, nd
+                dprev = dt_
+                es = at
+            p_new[b, d, 0], p_new[b, d, 1] = px, py
+            g_new[b, d, 0, 0], g_new[b, d, 0, 1], g_new[b, d, 1, 0], g_new[b, d, 1, 1] = ga, gb, gc, gd
+            dprev_new[b, d] = dprev
+            step_new[b, d] = es
+            # the estimate moved forward to step k (OwnHistory.since)
+            c0, c1 = px, py
+            for hh in range(h_n):
+                held = k - ((k - hh) % h_n)
+                if held > es:
+                    c0 += hb[b, hh, 0]
+                    c1 += hb[b, hh, 1]
+            p_cur[b, d, 0] = c0 - (k - es) * t * vj[d, 0]
+            p_cur[b, d, 1] = c1 - (k - es) * t * vj[d, 1]
             # z_x_change: align the neighbour's measurement and prediction
             lag = age[d] * t if u else 0.0
-            s0 = (lag * (vj[d, 0] - v00) + p_new[b, d, 0]) if u else 0.0
-            s1 = (lag * (vj[d, 1] - v01) + p_new[b, d, 1]) if u else 0.0
+            s0 = (lag * (vj[d, 0] - v00) + p_cur[b, d, 0]) if u else 0.0
+            s1 = (lag * (vj[d, 1] - v01) + p_cur[b, d, 1]) if u else 0.0
             q_ok = u and inbox[b, d, Q_VALID] > 0.5
             qv[d] = 1.0 if q_ok else 0.0
             qa[d, 0] = inbox[b, d, 5] + s0 if q_ok else 0.0
@@ -402,15 +436,15 @@ def _update(
             a = nbr_w[b, d]
             if has_gate:
                 dp = d_plane[b, d]
-                if not abs(math.hypot(p_new[b, d, 0], p_new[b, d, 1]) - dp) <= gate * dp:
+                if not abs(math.hypot(p_cur[b, d, 0], p_cur[b, d, 1]) - dp) <= gate * dp:
                     a = 0.0
             if a == 0.0:
                 continue
             th_j = inbox[b, d, THETA] + age[d] * dth
             zj = radius * complex(math.cos(th_j), math.sin(th_j))
             vj_s = zj * step
-            ep0 += a * (p_new[b, d, 0] - (zi.real - zj.real))
-            ep1 += a * (p_new[b, d, 1] - (zi.imag - zj.imag))
+            ep0 += a * (p_cur[b, d, 0] - (zi.real - zj.real))
+            ep1 += a * (p_cur[b, d, 1] - (zi.imag - zj.imag))
             ev0 += a * (x_hat[b, 4] - vj[d, 0] - (vi_s.real - vj_s.real))
             ev1 += a * (x_hat[b, 5] - vj[d, 1] - (vi_s.imag - vj_s.imag))
         ut0, ut1 = -kp * ep0 - kv * ev0, -kp * ep1 - kv * ev1
@@ -451,7 +485,8 @@ def _update(
         accel[b, 0], accel[b, 1] = a0, a1
         v0_, v1_ = _sat(x_hat[b, 4] + lead * a0, x_hat[b, 5] + lead * a1, max_speed)
         velocity[b, 0], velocity[b, 1] = v0_, v1_
-    return p_new, g_new, d_plane, x_hat, cov, iv_out, theta_next, pt_out, ps_out, accel, velocity, u_tr
+    return (p_new, g_new, dprev_new, x_hat, cov, iv_out, theta_next, pt_out, ps_out, accel, velocity, u_tr,
+            p_cur, step_new, hb)
 
 
 _EMPTY2 = np.zeros((1, 1))
@@ -478,6 +513,8 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) 
         s.rlse.p_hat,
         s.rlse.gamma,
         s.rlse.d_prev,
+        s.rlse_stamp,
+        s.history.data,
         p.forgetting,
         p.gamma_max,
         s.x_bar,
@@ -521,7 +558,9 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) 
         p.velocity_lead_s,
         col.yield_distance * col.d_safe if col else 0.0,
     )
-    p_new, g_new, d_plane, x_hat, cov, ind_var, theta_next, pt, ps, accel, velocity, u_trac = out
-    state = s.updated(rlse=RlseState(p_hat=p_new, gamma=g_new, d_prev=d_plane), x=x_hat, cov=cov, theta=theta_next,
-                      phase_theta=pt, phase_stamp=ps, u_prev=accel, ind_var=ind_var, proximity=m.proximity)
+    (p_new, g_new, d_prev, x_hat, cov, ind_var, theta_next, pt, ps, accel, velocity, u_trac, p_cur, edge_step,
+     hist) = out
+    state = s.updated(rlse=RlseState(p_hat=p_new, gamma=g_new, d_prev=d_prev), x=x_hat, cov=cov, theta=theta_next,
+                      phase_theta=pt, phase_stamp=ps, u_prev=accel, ind_var=ind_var, proximity=m.proximity,
+                      history=OwnHistory(hist), rlse_stamp=edge_step, p_ij=p_cur)
     return state, Command(accel=accel, velocity=velocity, u_trac=u_trac)

@@ -32,7 +32,7 @@ def test_kernel_matches_the_core_every_step(name):
         inbox = bus.exchange(m1)
         a1, c1 = agent.update(p, s1, meas, inbox)
         a2, c2 = kernel.update(p, s1, meas, inbox)
-        for field in ("x", "cov", "theta", "phase_theta", "phase_stamp", "ind_var"):
+        for field in ("x", "cov", "theta", "phase_theta", "phase_stamp", "ind_var", "p_ij", "rlse_stamp"):
             np.testing.assert_allclose(
                 getattr(a2, field), getattr(a1, field), rtol=0, atol=1e-9, err_msg=field
             )

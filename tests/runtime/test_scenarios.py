@@ -128,3 +128,12 @@ def test_bearing_phase_init_waits_for_the_first_sighting():
     bearing = np.mod(np.arctan2(rel[1], rel[0]), 2 * np.pi)
     assert abs(np.angle(np.exp(1j * (r.arrays["theta"][first, 1] - bearing)))) < 0.01
     assert abs(np.angle(np.exp(1j * (r.arrays["theta"][first - 1, 1] - bearing)))) > 0.05
+
+
+@pytest.mark.parametrize("latency", [1, 3])
+def test_late_messages_do_not_stop_relative_localization(latency):
+    """The RLSE runs at the time of the neighbour's newest displacement and is moved forward to now."""
+    perfect = run_headless(mission("track")).metrics["errors"]
+    late = run_headless(mission("track", comms={"drop": 0.0, "latency_steps": latency})).metrics["errors"]
+    assert late["relative_localization"]["tail_mean"] < 1.2 * perfect["relative_localization"]["tail_mean"]
+    assert late["tracking"]["tail_mean"] < 0.1
