@@ -13,6 +13,8 @@ FloatArray = NDArray[np.float64]
 
 def clamp_norm(x: FloatArray, bound: float) -> FloatArray:
     """Scale rows of x (n, 2) down to norm <= bound."""
+    if np.abs(x).max(initial=0.0) * 1.4142135623730951 <= bound:   # every row surely inside: skip the norms
+        return x
     norm = np.hypot(x[:, 0], x[:, 1])
     return x * (bound / np.maximum(norm, bound))[:, None]
 

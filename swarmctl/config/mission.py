@@ -303,7 +303,7 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
         errors.append(
             (
                 "vehicles.initial_positions",
-                f"has {len(m.vehicles.initial_positions)} positions but vehicles.count is {n}",
+                f"has {len(m.vehicles.initial_positions)} position(s) but vehicles.count is {n}",
             )
         )
     alt = m.vehicles.altitude
