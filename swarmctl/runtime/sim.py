@@ -73,7 +73,7 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
         theta_k = state.theta
         state, cmd = impl.update(params, state, meas, inbox)
         rec.record(p=world.position, v=world.velocity, alt=world.altitude, p0=world.target.position,
-                   v0=world.target.velocity, x_hat=state.x, p_hat=state.rlse.p_hat, theta=theta_k,
+                   v0=world.target.velocity, x_hat=state.x, p_hat=state.p_ij, theta=theta_k,
                    accel=cmd.accel, vel_sp=cmd.velocity, u_trac=cmd.u_trac, visible=world.visible)
         world.step(cmd.velocity if velocity_kind else cmd.accel)
         if progress is not None and k % 250 == 0:
