@@ -253,9 +253,9 @@ class AgentState:
     initialised : (B,) bool
         Warm start done.
     theta : (B,) float
-        theta_i,k, rad (NaN until the first step with ``phase_init: bearing``).
+        theta_i,k, rad (NaN before the first step with ``phase_init: bearing``).
     theta_fallback : (B,) float
-        Random phase used when no bearing is available at the first step.
+        Random phase flown until the vehicle first sees the target (``phase_init: bearing``).
     phase_theta, phase_stamp : (B, N)
         Phase table (rad, step of validity; -1 unknown).
     u_prev : (B, 2) float
@@ -403,8 +403,9 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
 
     ``inbox`` (B, D) holds the latest message heard from each neighbour slot. A message of age a > 0
     steps (lost or late) still serves the DKF and the controller while a <= ``message_max_age``,
-    moved forward by a T (v_bar_j - v_bar_0^j); the RLSE needs delta_j,k itself and otherwise only
-    propagates the edge with the neighbour's predicted velocity.
+    moved forward by a T (v_bar_j - v_bar_0^j). Each edge's RLSE runs at the step of the neighbour's
+    newest delta_j (from the agent's own history of displacements and ranges) and its estimate is then
+    moved forward to step k.
     """
     k, t, dth = s.k, p.period_s, p.phase_step_rad
     age = k - inbox.stamp

@@ -33,7 +33,7 @@ def resolved_mission(loaded: LoadedMission, overrides: dict[str, Any]) -> dict[s
 
 def write_mission(run_dir: Path, doc: dict[str, Any]) -> None:
     """``mission.yaml`` (runnable again: ``swarmctl sim RUN_DIR/mission.yaml``) and the profile it used in
-    ``vehicles/<name>.yaml`` beside it, where the profile lookup finds it first."""
+    ``vehicles/<name>.yaml`` beside it, where the profile lookup finds it (after ``$SWARMCTL_VEHICLES``)."""
     header = (f"# Resolved from {doc['source']} (overrides: {json.dumps(doc['overrides'])}); vehicle profile "
               f"{doc['profile']['name']} from {doc['profile_source']}, copied to vehicles/.\n")
     vehicles = run_dir / "vehicles"

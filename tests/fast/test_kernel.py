@@ -37,6 +37,8 @@ def test_kernel_matches_the_core_every_step(name):
                 getattr(a2, field), getattr(a1, field), rtol=0, atol=1e-9, err_msg=field
             )
         np.testing.assert_allclose(a2.rlse.p_hat, a1.rlse.p_hat, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a2.history.data, a1.history.data, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a2.rlse.d_prev, a1.rlse.d_prev, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a2.rlse.gamma, a1.rlse.gamma, rtol=0, atol=1e-9)
         for field in ("accel", "velocity", "u_trac"):
             np.testing.assert_allclose(
