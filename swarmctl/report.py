@@ -100,3 +100,27 @@ def metrics_lines(metrics: dict[str, Any]) -> list[str]:
             f"{m['desired_separation_warnings']} time(s); see events.jsonl"
         )
     return lines
+
+
+def fly_lines(metrics: dict[str, Any]) -> list[str]:
+    """The one-screen summary of ``swarmctl fly``: the run's metrics (when the world's truth is known)
+    and how the flight went."""
+    m = metrics
+    f = m["flight"]
+    if m.get("errors") is not None:
+        lines = metrics_lines(m)
+    else:
+        lines = [f"{m['mission']}: {m['vehicles']} vehicles, {m['duration_s']:g} s of formation, "
+                 f"{m['transport']}, seed {m['seed']} (no ground truth: errors need the world's positions)"]
+    status = "completed" if f["completed"] else ("interrupted" if f["interrupted"] else "FAILED")
+    lines.append(f"flight {status} ({f['phase']}): {f['sim_s']:.1f} s flown in {f['wall_s']:.3g} s wall"
+                 + (f" ({f['realtime_factor']:.3g}x)" if f.get("realtime_factor") else "")
+                 + f", {m['mavlink']['packets_in'] + m['mavlink']['packets_out']} MAVLink packets")
+    loop = m.get("loop", {}).get("formation")
+    if loop:
+        lines.append(f"real-time loop: {loop['ticks']} ticks, latest start {loop['max_late_s'] * 1e3:.1f} ms "
+                     f"late (p99 {loop['p99_late_s'] * 1e3:.1f} ms), {loop['later_than_period']} later "
+                     "than T")
+    if f["error"] and not f["interrupted"]:
+        lines.append(f"error: {f['error']}")
+    return lines

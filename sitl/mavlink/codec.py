@@ -22,6 +22,7 @@ MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE
 HEADER_LEN = 10  # magic .. msgid
 SIGNATURE_LEN = 13
+SMALL_BATCH = 32  # rows up to which frame_batch frames message by message (faster than the array path)
 IFLAG_SIGNED = 0x01
 
 _NUMPY_TYPES = {
@@ -91,6 +92,13 @@ def _spec_from_class(cls: Any) -> MessageSpec:
     )
 
 
+def _as_list(x: Any, m: int) -> list[int]:
+    """Per-row integers from a scalar or an (m,) array (np.broadcast_to costs microseconds)."""
+    if isinstance(x, np.ndarray) and x.ndim == 1:
+        return [int(v) for v in x.tolist()]
+    return [int(x)] * m
+
+
 @dataclass(slots=True)
 class Inbound:
     """One decoded incoming message."""
@@ -142,6 +150,8 @@ class Codec:
         m = payload.shape[0]
         if m == 0:
             return []
+        if m <= SMALL_BATCH:
+            return self._frame_small(spec, payload, seq, sysid, compid)
         plen = spec.length
         body = payload.view(np.uint8).reshape(m, plen)
         nonzero = body != 0
@@ -171,6 +181,29 @@ class Codec:
             end = offset + HEADER_LEN + length
             append(raw[offset:end] + crc(view[offset + 1 : end + 1]).to_bytes(2, "little"))
             offset += width
+        return out
+
+    def _frame_small(
+        self,
+        spec: MessageSpec,
+        payload: np.ndarray,
+        seq: np.ndarray,
+        sysid: np.ndarray,
+        compid: int | np.ndarray,
+    ) -> list[bytes]:
+        """:meth:`frame_batch` message by message (for a few rows the arrays cost more than they save)."""
+        plen = spec.length
+        raw = payload.tobytes()
+        ids = bytes((spec.msgid & 0xFF, (spec.msgid >> 8) & 0xFF, spec.msgid >> 16))
+        extra = bytes((spec.crc_extra,))
+        m = len(payload)
+        seqs, sysids, compids = (_as_list(x, m) for x in (seq, sysid, compid))
+        crc = self._crc
+        out: list[bytes] = []
+        for r in range(m):
+            body = raw[r * plen : (r + 1) * plen].rstrip(b"\0") or b"\0"  # MAVLink 2 truncation, >= 1 byte
+            head = bytes((len(body), 0, 0, seqs[r] & 0xFF, sysids[r] & 0xFF, compids[r] & 0xFF)) + ids
+            out.append(b"\xfd" + head + body + crc(head + body + extra).to_bytes(2, "little"))
         return out
 
     def payload(self, key: int | str, /, **values: Any) -> np.ndarray:

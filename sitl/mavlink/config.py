@@ -47,9 +47,10 @@ class PortLayout:
         return self.gcs_bind_base + i
 
     @staticmethod
-    def from_base(base_port: int, gcs: bool = False) -> PortLayout:
-        """Clients listen on ``base_port + i``, the emulator binds ``base_port + 40 + i`` (PX4's spacing)."""
-        return PortLayout(api_remote_base=base_port, api_bind_base=base_port + 40, gcs=gcs)
+    def from_base(base_port: int, gcs: bool = False, vehicles: int = 1) -> PortLayout:
+        """Clients listen on ``base_port + i``, the emulator binds ``base_port + 40 + i`` (PX4's spacing),
+        or ``base_port + vehicles + i`` for more than 40 vehicles (so the two ranges never overlap)."""
+        return PortLayout(api_remote_base=base_port, api_bind_base=base_port + max(40, vehicles), gcs=gcs)
 
 
 @dataclass(frozen=True)

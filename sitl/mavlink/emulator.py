@@ -21,7 +21,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -36,6 +36,13 @@ from sitl.mavlink.sensing import SwarmSensorFrame, SwarmSensorProvider
 from swarmctl.mavlink import dialect as swarm_dialect
 
 _log = logging.getLogger(__name__)
+
+try:  # the compiled guard of the state machine and quiet-tick batches (numba); else tick by tick in numpy
+    from sitl.mavlink.physics_kernel import quiet_tick as _quiet_tick
+    from sitl.mavlink.physics_kernel import quiet_ticks as _quiet_ticks
+except ImportError:  # pragma: no cover - numba is optional
+    _quiet_tick = _quiet_ticks = None
+_TAKEOFF, _RTL, _OFFBOARD = (MODE_INDEX[m] for m in (Mode.TAKEOFF, Mode.RTL, Mode.OFFBOARD))
 
 EARTH_RADIUS = 6378137.0  # m, WGS84 equatorial radius (tangent-plane approximation)
 API, GCS = 0, 1
@@ -60,6 +67,8 @@ TM_X, TM_Y, TM_Z = 1, 2, 4
 TM_VX, TM_VY, TM_VZ = 8, 16, 32
 TM_AX, TM_AY, TM_AZ = 64, 128, 256
 TM_FORCE, TM_YAW, TM_YAW_RATE = 512, 1024, 2048
+_SP_FIELDS = (("x", TM_X), ("y", TM_Y), ("z", TM_Z), ("vx", TM_VX), ("vy", TM_VY), ("vz", TM_VZ),
+              ("afx", TM_AX), ("afy", TM_AY), ("afz", TM_AZ))
 
 MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
@@ -99,6 +108,12 @@ STREAMS: tuple[tuple[str, float, float], ...] = (
 STREAM_NAMES = tuple(s[0] for s in STREAMS)
 _STREAM_INDEX = {name: i for i, name in enumerate(STREAM_NAMES)}
 _ARMED_ONLY_STREAMS = frozenset({"POSITION_TARGET_LOCAL_NED"})  # PX4 echoes a setpoint only while flying
+# Streams whose encoders read the state directly, and those that need only the status part of the
+# per-tick derived quantities; the others also need the geometry (lat/lon, attitude, quaternion).
+_PLAIN_STREAMS = frozenset(_STREAM_INDEX[name] for name in (
+    "LOCAL_POSITION_NED", "SYS_STATUS", "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "BATTERY_STATUS",
+    "POSITION_TARGET_LOCAL_NED", "SYSTEM_TIME"))
+_STATUS_STREAMS = frozenset(_STREAM_INDEX[name] for name in ("HEARTBEAT", "EXTENDED_SYS_STATE"))
 
 
 @dataclass(frozen=True)
@@ -205,6 +220,13 @@ class Emulator:
         yaw0 = None if config.spawn_yaw_deg is None else np.radians(np.asarray(config.spawn_yaw_deg))
         self.phys = PointMassSwarm(n, yaw0)
         self._vel_cmd = np.zeros((n, 3))
+        self._limits_cache: Limits | None = None
+        self._limits_version = -1
+        self._loss_cache = np.zeros(n, dtype=np.int64)
+        self._loss_version = -1
+        self._derived_dirty = True
+        self._status_dirty = True
+        self._next_keepalive_wall = -math.inf
         self._ctl_pos = np.full((n, 3), np.nan)  # controller setpoints of the last tick (for the echo)
         self._ctl_vel = np.full((n, 3), np.nan)
         self._ctl_acc = np.full((n, 3), np.nan)
@@ -252,6 +274,8 @@ class Emulator:
             self.close()
             raise
         n_links = len(self._links)
+        self._api_links = [lk for lk in self._links if lk.kind == API]
+        self._sysid_list = [int(x) for x in self.sysids]
         self._link_vehicle = np.array([lk.vehicle for lk in self._links], dtype=np.int64)
         self._link_kind = np.array([lk.kind for lk in self._links], dtype=np.int64)
         self._seq = np.zeros(n_links, dtype=np.int64)
@@ -266,6 +290,7 @@ class Emulator:
         # Stagger first messages over one interval so N vehicles do not burst in the same tick.
         phase = (np.arange(n_links) * 0.6180339887) % 1.0
         self._next_due = (np.maximum(self._interval, 0) * phase[None, :]).astype(np.int64)
+        self._update_min_due()
         self._stream_specs: list[MessageSpec] = [self.codec.spec(name) for name in STREAM_NAMES]
         self._encoders: list[Callable[[np.ndarray], np.ndarray]] = [
             getattr(self, "_enc_" + name.lower()) for name in STREAM_NAMES
@@ -285,6 +310,13 @@ class Emulator:
             swarm_dialect.MSG_ID_SWARM_STEP_ACK: self._on_swarm_step_ack,
         }
         self._refresh_derived()
+        if _quiet_tick is not None:  # load the compiled kernels now rather than in the first ticks
+            self._update_state_machine(self._t_us)
+            if self.phys._kernel is not None:
+                self._do_ticks_batch(0)
+        attach = getattr(sensors, "attach", None)
+        if callable(attach):
+            attach(self)  # a provider that models the world may read modes and velocities (never sent)
 
     # ================================================================== public API
 
@@ -423,10 +455,12 @@ class Emulator:
         n_ticks = int(round(ticks))
         if n_ticks < 0 or abs(ticks - n_ticks) > 1e-6 * max(1.0, ticks):
             raise ValueError(f"dt must be a non-negative multiple of the physics tick {self.physics_dt} s")
-        for _ in range(n_ticks):
+        remaining = n_ticks
+        while remaining > 0:
             self._service_io(0.0)
             with self._lock:
-                boundary = self._do_tick()
+                done, boundary = self._do_ticks(remaining)
+            remaining -= done
             if boundary and self._clients:
                 self._lockstep_wait(self._step)
         self._service_io(0.0)
@@ -773,6 +807,9 @@ class Emulator:
 
     def _heartbeat_keepalive(self, now: float) -> None:
         """While lockstep time stands still, keep 1 Hz heartbeats going so clients stay connected."""
+        if now < self._next_keepalive_wall:
+            return
+        self._next_keepalive_wall = now + 0.1  # check the links at most ten times per wall second
         s = _STREAM_INDEX["HEARTBEAT"]
         due = [
             lk.index
@@ -887,6 +924,7 @@ class Emulator:
                 new = max(interval, 1)
             self._interval[s, link.index] = new
             self._next_due[s, link.index] = self._t_us + max(new, 0)
+            self._update_min_due()
             return RESULT_ACCEPTED
         return RESULT_UNSUPPORTED
 
@@ -1095,38 +1133,45 @@ class Emulator:
             self._statustext(i, "Offboard: coordinate frame unsupported", 4)
             return
         mask = int(f["type_mask"])
-
-        def axes(names: tuple[str, str, str], bits: tuple[int, int, int]) -> np.ndarray:
-            return np.array([math.nan if mask & b else float(f[k]) for k, b in zip(names, bits, strict=True)])
-
-        pos = axes(("x", "y", "z"), (TM_X, TM_Y, TM_Z))
-        vel = axes(("vx", "vy", "vz"), (TM_VX, TM_VY, TM_VZ))
-        acc = axes(("afx", "afy", "afz"), (TM_AX, TM_AY, TM_AZ))
+        # Plain floats until the end: a setpoint arrives every step per vehicle, and numpy on 3-vectors
+        # costs more than the checks themselves.
+        setpoint = [math.nan] * 9
+        for k, (key, bit) in enumerate(_SP_FIELDS):
+            if not mask & bit:
+                setpoint[k] = float(f[key])
         yaw = math.nan if mask & TM_YAW else float(f["yaw"])
         yaw_rate = math.nan if mask & TM_YAW_RATE else float(f["yaw_rate"])
-        used = {
-            "position": [float(f[k]) for k, b in (("x", TM_X), ("y", TM_Y), ("z", TM_Z)) if not mask & b],
-            "velocity": [
-                float(f[k]) for k, b in (("vx", TM_VX), ("vy", TM_VY), ("vz", TM_VZ)) if not mask & b
-            ],
-            "acceleration": [
-                float(f[k]) for k, b in (("afx", TM_AX), ("afy", TM_AY), ("afz", TM_AZ)) if not mask & b
-            ],
-            "yaw": [] if mask & TM_YAW else [yaw],
-            "yaw rate": [] if mask & TM_YAW_RATE else [yaw_rate],
-        }
-        if any(not math.isfinite(x) for vals in used.values() for x in vals):
+        used = [setpoint[k] for k, (_, bit) in enumerate(_SP_FIELDS) if not mask & bit]
+        if not mask & TM_YAW:
+            used.append(yaw)
+        if not mask & TM_YAW_RATE:
+            used.append(yaw_rate)
+        if not all(math.isfinite(x) for x in used):
             self._statustext(i, "Offboard: non-finite setpoint rejected", 4)
             return
-        bounds = {"position": SP_MAX_POS, "velocity": SP_MAX_VEL, "acceleration": SP_MAX_ACC}
-        bounds["yaw rate"] = SP_MAX_YAW_RATE
-        for what, limit in bounds.items():
-            if any(abs(x) > limit for x in used[what]):
+        for what, first, limit in (("position", 0, SP_MAX_POS), ("velocity", 3, SP_MAX_VEL),
+                                   ("acceleration", 6, SP_MAX_ACC)):
+            if any(abs(x) > limit for x in setpoint[first : first + 3] if x == x):
                 self._statustext(i, f"Offboard: absurd {what} setpoint rejected", 4)
                 return
-        if np.isfinite(acc).any() and mask & TM_FORCE:
+        if yaw_rate == yaw_rate and abs(yaw_rate) > SP_MAX_YAW_RATE:
+            self._statustext(i, "Offboard: absurd yaw rate setpoint rejected", 4)
+            return
+        if mask & TM_FORCE and not all(mask & bit for _, bit in _SP_FIELDS[6:]):
             self._statustext(i, "Offboard: force setpoint not supported", 4)
             return
+        if all(mask & bit for _, bit in _SP_FIELDS):
+            self._statustext(i, "Offboard: invalid setpoint (all ignored)", 4)
+            return
+        if frame == MAV_FRAME_LOCAL_NED:
+            self.sp_pos[i] = setpoint[0:3]
+            self.sp_vel[i] = setpoint[3:6]
+            self.sp_acc[i] = setpoint[6:9]
+            self.sp_yaw[i] = yaw
+            self.sp_yaw_rate[i] = yaw_rate
+            self.sp_time_us[i] = self._t_us
+            return
+        pos, vel, acc = np.array(setpoint[0:3]), np.array(setpoint[3:6]), np.array(setpoint[6:9])
         if frame == MAV_FRAME_BODY_NED:
             pos[:] = math.nan  # PX4 ignores body-frame positions
             # Velocity turns with the heading only; a complete acceleration vector with the full
@@ -1151,6 +1196,7 @@ class Emulator:
 
     def _body_to_ned(self, i: int) -> np.ndarray:
         """Rotation body FRD -> NED of vehicle i (ZYX Euler: yaw, pitch, roll)."""
+        self._ensure_derived()
         roll, pitch = self._roll[i], self._pitch[i]
         yaw = self.phys.yaw[i]
         cr, sr, cp, sp, cy, sy = (
@@ -1176,10 +1222,13 @@ class Emulator:
         return step * self.period_us + (sub * self.period_us) // self.substeps
 
     def _limits(self) -> Limits:
+        """The controller limits from the parameters (cached until a parameter changes; read-only)."""
+        if self._limits_cache is not None and self._limits_version == self.params.version:
+            return self._limits_cache
         prm = self.params
         vel_xy = np.minimum(prm.column("MPC_XY_VEL_MAX"), self._profile_speed)
         acc_xy = np.minimum(prm.column("MPC_ACC_HOR_MAX"), self._profile_acc)
-        return Limits(
+        limits = Limits(
             vel_xy=vel_xy,
             vel_up=prm.column("MPC_Z_VEL_MAX_UP").copy(),
             vel_down=prm.column("MPC_Z_VEL_MAX_DN").copy(),
@@ -1190,46 +1239,108 @@ class Emulator:
             pos_gain_z=prm.column("MPC_Z_P").copy(),
             yaw_rate=np.radians(prm.column("MPC_YAWRAUTO_MAX")),
         )
+        self._limits_cache, self._limits_version = limits, prm.version
+        return limits
 
-    def _mode_setpoints(self, limits: Limits) -> tuple[np.ndarray, ...]:
-        """Controller setpoints of every vehicle for its current mode (NaN = axis not commanded)."""
+    def _mode_setpoints(self, limits: Limits) -> tuple[Limits, tuple[np.ndarray, ...]]:
+        """Controller setpoints of every vehicle for its current mode (NaN = axis not commanded), and the
+        limits with the mode-specific caps applied (a copy when a mode caps them)."""
         n = self.n
+        mode = self.mode
+        counts = np.bincount(mode, minlength=len(px4.MODES))
+        offboard = MODE_INDEX[Mode.OFFBOARD]
+        if counts[offboard] == n:
+            # The whole swarm flies offboard (the formation): no mode mask is needed.
+            return limits, (self.sp_pos.copy(), self.sp_vel.copy(), self.sp_acc.copy(), self.sp_yaw.copy(),
+                            self.sp_yaw_rate.copy())
         pos = np.full((n, 3), np.nan)
         vel = np.full((n, 3), np.nan)
         acc = np.full((n, 3), np.nan)
         yaw = np.full(n, np.nan)
         yaw_rate = np.zeros(n)
-        mode = self.mode
         prm = self.params
 
-        m = mode == MODE_INDEX[Mode.HOLD]
-        pos[m] = self.hold_pt[m]
-        vel[m] = 0.0
+        if counts[MODE_INDEX[Mode.HOLD]]:
+            m = mode == MODE_INDEX[Mode.HOLD]
+            pos[m] = self.hold_pt[m]
+            vel[m] = 0.0
 
-        m = mode == MODE_INDEX[Mode.TAKEOFF]
-        pos[m] = self.takeoff_target[m]
-        limits.vel_up[m] = np.minimum(limits.vel_up[m], prm.column("MPC_TKO_SPEED")[m])
+        if counts[MODE_INDEX[Mode.TAKEOFF]]:
+            m = mode == MODE_INDEX[Mode.TAKEOFF]
+            pos[m] = self.takeoff_target[m]
+            vel_up = limits.vel_up.copy()
+            vel_up[m] = np.minimum(vel_up[m], prm.column("MPC_TKO_SPEED")[m])
+            limits = replace(limits, vel_up=vel_up)
 
-        land = (mode == MODE_INDEX[Mode.LAND]) | ((mode == MODE_INDEX[Mode.RTL]) & (self.rtl_phase == 2))
-        pos[land, :2] = self.land_xy[land]
-        vel[land, 2] = prm.column("MPC_LAND_SPEED")[land]
+        rtl_count = counts[MODE_INDEX[Mode.RTL]]
+        if counts[MODE_INDEX[Mode.LAND]] or rtl_count:
+            land = (mode == MODE_INDEX[Mode.LAND]) | ((mode == MODE_INDEX[Mode.RTL]) & (self.rtl_phase == 2))
+            pos[land, :2] = self.land_xy[land]
+            vel[land, 2] = prm.column("MPC_LAND_SPEED")[land]
 
-        rtl = mode == MODE_INDEX[Mode.RTL]
-        climb = rtl & (self.rtl_phase == 0)
-        pos[climb, :2] = self.phys.p[climb, :2]
-        pos[climb, 2] = self.rtl_z[climb]
-        ret = rtl & (self.rtl_phase == 1)
-        pos[ret, :2] = 0.0
-        pos[ret, 2] = self.rtl_z[ret]
-        limits.vel_xy[rtl] = np.minimum(limits.vel_xy[rtl], prm.column("MPC_XY_CRUISE")[rtl])
+        if rtl_count:
+            rtl = mode == MODE_INDEX[Mode.RTL]
+            climb = rtl & (self.rtl_phase == 0)
+            pos[climb, :2] = self.phys.p[climb, :2]
+            pos[climb, 2] = self.rtl_z[climb]
+            ret = rtl & (self.rtl_phase == 1)
+            pos[ret, :2] = 0.0
+            pos[ret, 2] = self.rtl_z[ret]
+            vel_xy = limits.vel_xy.copy()
+            vel_xy[rtl] = np.minimum(vel_xy[rtl], prm.column("MPC_XY_CRUISE")[rtl])
+            limits = replace(limits, vel_xy=vel_xy)
 
-        m = mode == MODE_INDEX[Mode.OFFBOARD]
-        pos[m] = self.sp_pos[m]
-        vel[m] = self.sp_vel[m]
-        acc[m] = self.sp_acc[m]
-        yaw[m] = self.sp_yaw[m]
-        yaw_rate[m] = self.sp_yaw_rate[m]
-        return pos, vel, acc, yaw, yaw_rate
+        if counts[offboard]:
+            m = mode == offboard
+            pos[m] = self.sp_pos[m]
+            vel[m] = self.sp_vel[m]
+            acc[m] = self.sp_acc[m]
+            yaw[m] = self.sp_yaw[m]
+            yaw_rate[m] = self.sp_yaw_rate[m]
+        return limits, (pos, vel, acc, yaw, yaw_rate)
+
+    def _do_ticks(self, max_ticks: int) -> tuple[int, bool]:
+        """Lockstep: run up to ``max_ticks`` ticks (at least one); returns (ticks run, step boundary reached).
+
+        With the compiled kernels, quiet ticks (nothing due, no rule of the state machine can fire, no
+        vehicle returning home) run as one batch: the same physics and rules, tick by tick, without the
+        Python overhead in between. Traffic that arrives meanwhile is handled after the batch (in
+        lockstep the clients speak at step boundaries, where every batch ends).
+        """
+        if _quiet_ticks is None or max_ticks < 2 or self.phys._kernel is None or (self.mode == _RTL).any():
+            return 1, self._do_tick()
+        ticks, now, quiet = self._do_ticks_batch(max_ticks)
+        if not quiet:
+            self._update_state_machine(now)
+        return ticks, self._after_tick(now)
+
+    def _do_ticks_batch(self, max_ticks: int) -> tuple[int, int, bool]:
+        limits, (pos, vel, acc, yaw, yaw_rate) = self._mode_setpoints(self._limits())
+        controlled = self.armed & ~self.terminated
+        frozen = ~controlled | self.landed
+        ph = self.phys
+        n = self.n
+        p, v, a, vel_cmd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        yaw_out, rate, ground = np.empty(n), np.empty(n), np.empty(n, dtype=bool)
+        ticks, now, quiet = _quiet_ticks(
+            ph.p, ph.v, ph.yaw, ph.on_ground, controlled, frozen, pos, vel, acc, yaw, yaw_rate,
+            limits.vel_xy, limits.vel_up, limits.vel_down, limits.acc_xy, limits.acc_up, limits.acc_down,
+            limits.pos_gain_xy, limits.pos_gain_z, limits.yaw_rate,
+            self._tick, self._t_us, self.period_us, self.substeps, max_ticks, self._min_due,
+            self.armed, self.landed, self.contact_since_us, self.mode, _TAKEOFF, _RTL, _OFFBOARD,
+            self.sp_time_us, self._loss_t_us(),
+            p, v, a, yaw_out, rate, ground, vel_cmd,
+        )
+        if ticks == 0:
+            return 0, self._t_us, True
+        ph.p, ph.v, ph.a, ph.yaw, ph.yaw_rate, ph.on_ground = p, v, a, yaw_out, rate, ground
+        self._tick += ticks
+        self._t_us = now
+        self.stats.ticks += ticks
+        self._vel_cmd = vel_cmd
+        self._ctl_pos, self._ctl_vel, self._ctl_acc = pos, vel, acc
+        self._ctl_yaw, self._ctl_yaw_rate = yaw, yaw_rate
+        return ticks, now, bool(quiet)
 
     def _do_tick(self) -> bool:
         """One physics tick plus mode logic and due output; True at a step boundary."""
@@ -1239,8 +1350,7 @@ class Emulator:
         dt = (now - t_prev) / 1e6
         self.stats.ticks += 1
 
-        limits = self._limits()
-        pos, vel, acc, yaw, yaw_rate = self._mode_setpoints(limits)
+        limits, (pos, vel, acc, yaw, yaw_rate) = self._mode_setpoints(self._limits())
         controlled = self.armed & ~self.terminated
         frozen = ~controlled | self.landed
         self._vel_cmd = self.phys.step(dt, controlled, frozen, pos, vel, acc, yaw, yaw_rate, limits)
@@ -1252,7 +1362,11 @@ class Emulator:
             yaw_rate,
         )
         self._update_state_machine(now)
-        self._refresh_derived()
+        return self._after_tick(now)
+
+    def _after_tick(self, now: int) -> bool:
+        """After the physics and rules of a tick: the due streams, and at a boundary the step's messages."""
+        self._derived_dirty = self._status_dirty = True  # recomputed when an encoder needs them
         self._emit_due_streams(now)
         boundary = self._tick % self.substeps == 0
         if boundary:
@@ -1265,43 +1379,63 @@ class Emulator:
         return boundary
 
     def _update_state_machine(self, now: int) -> None:
+        # Each block runs only when a vehicle could be affected, so a steady formation flight costs a
+        # handful of array operations per tick; the blocks keep their order (later ones see earlier changes).
+        if _quiet_tick is not None and _quiet_tick(
+            now, self.armed, self.landed, self.phys.on_ground, self.contact_since_us, self.mode,
+            _TAKEOFF, _RTL, _OFFBOARD, self.sp_time_us, self._loss_t_us(),
+        ):
+            return  # nothing can happen this tick (the compiled guard updated the contact timers)
         p = self.phys.p
         prm = self.params
         contact = self.phys.on_ground
-        self.contact_since_us = np.where(contact, np.minimum(self.contact_since_us, now), now)
-        # A vehicle that left the ground restarts its contact timer.
-        self.contact_since_us[~contact] = now
+        any_contact = bool(contact.any())
+        if any_contact:
+            # A vehicle that left the ground restarts its contact timer.
+            self.contact_since_us = np.where(contact, np.minimum(self.contact_since_us, now), now)
+        else:
+            self.contact_since_us.fill(now)
 
-        for i in np.nonzero(self.armed & self.landed & (p[:, 2] < -TAKEOFF_DETECT_M))[0]:
-            self.landed[i] = False
-            self.airborne_since_arm[i] = True
-            self._statustext(int(i), "Takeoff detected")
-        touchdown = self.armed & ~self.landed & contact & (now - self.contact_since_us >= LAND_DETECT_S * 1e6)
-        for i in np.nonzero(touchdown)[0]:
-            self.landed[i] = True
-            self.landed_since_us[i] = now
-            self._statustext(int(i), "Landing detected")
-        # Without motors the vehicle is landed exactly when it rests on the ground.
-        idle = ~self.armed
-        self.landed[idle] = contact[idle]
+        if (self.armed & self.landed).any():
+            for i in np.nonzero(self.armed & self.landed & (p[:, 2] < -TAKEOFF_DETECT_M))[0]:
+                self.landed[i] = False
+                self.airborne_since_arm[i] = True
+                self._statustext(int(i), "Takeoff detected")
+        if any_contact:
+            settled = now - self.contact_since_us >= LAND_DETECT_S * 1e6
+            touchdown = self.armed & ~self.landed & contact & settled
+            for i in np.nonzero(touchdown)[0]:
+                self.landed[i] = True
+                self.landed_since_us[i] = now
+                self._statustext(int(i), "Landing detected")
+        if not self.armed.all():
+            # Without motors the vehicle is landed exactly when it rests on the ground.
+            idle = ~self.armed
+            self.landed[idle] = contact[idle]
 
-        done = (self.mode == MODE_INDEX[Mode.TAKEOFF]) & self.armed & ~self.landed
-        done &= np.abs(p[:, 2] - self.takeoff_target[:, 2]) < TAKEOFF_DONE_M
-        for i in np.nonzero(done)[0]:
-            self._enter_mode(int(i), Mode.HOLD)
-            self.hold_pt[i, 2] = self.takeoff_target[i, 2]
+        counts = np.bincount(self.mode, minlength=len(px4.MODES))
+        if counts[MODE_INDEX[Mode.TAKEOFF]]:
+            done = (self.mode == MODE_INDEX[Mode.TAKEOFF]) & self.armed & ~self.landed
+            done &= np.abs(p[:, 2] - self.takeoff_target[:, 2]) < TAKEOFF_DONE_M
+            for i in np.nonzero(done)[0]:
+                self._enter_mode(int(i), Mode.HOLD)
+                self.hold_pt[i, 2] = self.takeoff_target[i, 2]
 
-        rtl = (self.mode == MODE_INDEX[Mode.RTL]) & self.armed
-        to_return = rtl & (self.rtl_phase == 0) & (np.abs(p[:, 2] - self.rtl_z) < 0.3)
-        self.rtl_phase[to_return] = 1
-        to_land = rtl & (self.rtl_phase == 1) & (np.hypot(p[:, 0], p[:, 1]) < 0.5)
-        self.rtl_phase[to_land] = 2
+        if counts[MODE_INDEX[Mode.RTL]]:
+            rtl = (self.mode == MODE_INDEX[Mode.RTL]) & self.armed
+            to_return = rtl & (self.rtl_phase == 0) & (np.abs(p[:, 2] - self.rtl_z) < 0.3)
+            self.rtl_phase[to_return] = 1
+            to_land = rtl & (self.rtl_phase == 1) & (np.hypot(p[:, 0], p[:, 1]) < 0.5)
+            self.rtl_phase[to_land] = 2
 
-        loss_t = prm.column("COM_OF_LOSS_T") * 1e6
-        lost = (self.mode == MODE_INDEX[Mode.OFFBOARD]) & self.armed & (now - self.sp_time_us > loss_t)
-        for i in np.nonzero(lost)[0]:
-            self._offboard_lost(int(i))
+        if counts[MODE_INDEX[Mode.OFFBOARD]]:
+            loss_t = prm.column("COM_OF_LOSS_T") * 1e6
+            lost = (self.mode == MODE_INDEX[Mode.OFFBOARD]) & self.armed & (now - self.sp_time_us > loss_t)
+            for i in np.nonzero(lost)[0]:
+                self._offboard_lost(int(i))
 
+        if not (self.armed & self.landed).any():
+            return
         t_land = prm.column("COM_DISARM_LAND")
         t_prflt = prm.column("COM_DISARM_PRFLT")
         after_landing = self.armed & self.landed & self.airborne_since_arm & (t_land > 0)
@@ -1313,6 +1447,12 @@ class Emulator:
         for i in np.nonzero(preflight)[0]:
             self._disarm(int(i), "Disarmed by auto preflight disarming")
 
+    def _loss_t_us(self) -> np.ndarray:
+        if self._loss_version != self.params.version:
+            self._loss_cache = (self.params.column("COM_OF_LOSS_T") * 1e6).astype(np.int64)
+            self._loss_version = self.params.version
+        return self._loss_cache
+
     def _landed_state(self) -> np.ndarray:
         ls = np.full(self.n, int(px4.LandedState.IN_AIR), dtype=np.uint8)
         mode = self.mode
@@ -1322,8 +1462,28 @@ class Emulator:
         ls[self.landed] = px4.LandedState.ON_GROUND
         return ls
 
+    def _ensure_derived(self) -> None:
+        if self._derived_dirty:
+            self._refresh_derived()
+
+    def _ensure_status(self) -> None:
+        if self._status_dirty:
+            self._refresh_status()
+
+    def _refresh_status(self) -> None:
+        """Landed state and MAV_STATE of every vehicle (HEARTBEAT, EXTENDED_SYS_STATE)."""
+        self._status_dirty = False
+        self._ls = self._landed_state()
+        status = np.full(self.n, int(SystemStatus.STANDBY), dtype=np.uint8)
+        status[self.armed] = SystemStatus.ACTIVE
+        status[self.armed & self.failsafe] = SystemStatus.CRITICAL
+        status[self.terminated] = SystemStatus.FLIGHT_TERMINATION
+        self._status = status
+
     def _refresh_derived(self) -> None:
         """Per-tick quantities shared by several encoders (all vehicles at once)."""
+        self._derived_dirty = False
+        self._refresh_status()
         p = self.phys.p
         world = p + self.spawn
         self._lat = self.config.ref_lat_deg + world[:, 0] / self._m_per_deg_lat
@@ -1345,24 +1505,26 @@ class Emulator:
             ],
             axis=1,
         )
-        self._ls = self._landed_state()
-        status = np.full(self.n, int(SystemStatus.STANDBY), dtype=np.uint8)
-        status[self.armed] = SystemStatus.ACTIVE
-        status[self.armed & self.failsafe] = SystemStatus.CRITICAL
-        status[self.terminated] = SystemStatus.FLIGHT_TERMINATION
-        self._status = status
 
     # ================================================================== output
 
+    def _update_min_due(self) -> None:
+        active = self._interval > 0
+        self._min_due = int(self._next_due[active].min()) if active.any() else 1 << 62
+
     def _emit_due_streams(self, now: int) -> None:
+        if now < self._min_due:
+            return  # nothing is due before the earliest stream (one comparison on most ticks)
         due = (self._next_due <= now) & (self._interval > 0)
         if not due.any():
+            self._update_min_due()
             return
         s_idx, l_idx = np.nonzero(due)
         nxt = self._next_due[s_idx, l_idx] + self._interval[s_idx, l_idx]
         # Behind by more than one interval (rate above the tick rate, or a new interval): no burst.
         nxt = np.where(nxt <= now, now + self._interval[s_idx, l_idx], nxt)
         self._next_due[s_idx, l_idx] = nxt
+        self._update_min_due()
         for s in np.unique(s_idx).tolist():
             self._emit_stream(s, l_idx[s_idx == s])
 
@@ -1374,6 +1536,10 @@ class Emulator:
             links, vehicles = links[keep], vehicles[keep]
         if len(links) == 0:
             return
+        if s in _STATUS_STREAMS:
+            self._ensure_status()
+        elif s not in _PLAIN_STREAMS:
+            self._ensure_derived()
         rows = self._encoders[s](vehicles)
         seq = self._seq[links] & 0xFF
         self._seq[links] += 1
@@ -1401,54 +1567,46 @@ class Emulator:
     def _emit_sensors(self, frame: SwarmSensorFrame) -> None:
         if len(frame.ranges) != self.n:
             raise ValueError(f"sensor frame has {len(frame.ranges)} vehicles, emulator {self.n}")
-        api = [lk for lk in self._links if lk.kind == API]
+        api = self._api_links
+        t_us = self._t_us
+        sysids = self._sysid_list
+        # Rows are built as tuples in the payload's wire order (one array call, not one per column).
+        spec = self.codec.spec("UWB_RANGE")
+        fields = {"time_usec": t_us, "rssi": 127, "flags": 1}  # rssi INT8_MAX: unknown
         src: list[int] = []
-        peers: list[int] = []
-        values: list[tuple[float, float]] = []
+        rows: list[tuple[Any, ...]] = []
         for i, meas in enumerate(frame.ranges):
             for peer, rng, std in meas:
+                fields["peer_sysid"], fields["peer_node_id"] = sysids[int(peer)], int(peer)
+                fields["range"], fields["range_std"] = float(rng), float(std)
+                rows.append(tuple(fields[name] for name in spec.dtype.names))  # type: ignore[union-attr]
                 src.append(i)
-                peers.append(int(peer))
-                values.append((float(rng), float(std)))
-        if src:
-            spec = self.codec.spec("UWB_RANGE")
-            src_a = np.array(src, dtype=np.int64)
-            peer_a = np.array(peers, dtype=np.int64)
-            rows = np.zeros(len(src), dtype=spec.dtype)
-            rows["time_usec"] = self._t_us
-            rows["peer_sysid"] = self.sysids[peer_a]
-            rows["peer_node_id"] = peer_a
-            vals = np.array(values, dtype=np.float64)
-            rows["range"] = vals[:, 0]
-            rows["range_std"] = vals[:, 1]
-            rows["rssi"] = 127  # INT8_MAX: unknown
-            rows["flags"] = 1
-            self._queue_rows(spec, rows, src_a, api)
-        valid = np.nonzero(np.asarray(frame.target_valid, dtype=bool))[0]
+        if rows:
+            self._queue_rows(spec, np.array(rows, dtype=spec.dtype), np.array(src, dtype=np.int64), api)
+        valid = np.flatnonzero(np.asarray(frame.target_valid, dtype=bool))
         if len(valid):
             spec = self.codec.spec("TARGET_DETECTION")
-            rows = np.zeros(len(valid), dtype=spec.dtype)
-            rows["time_usec"] = self._t_us
-            rel = np.asarray(frame.target_ned, dtype=np.float64)[valid]
-            rows["x"], rows["y"], rows["z"] = rel[:, 0], rel[:, 1], rel[:, 2]
-            rows["position_std"] = np.asarray(frame.target_std, dtype=np.float64)[valid]
-            rows["flags"] = 1
-            self._queue_rows(spec, rows, valid.astype(np.int64), api)
+            rel = np.asarray(frame.target_ned, dtype=np.float64)[valid].tolist()
+            std = np.asarray(frame.target_std, dtype=np.float64)[valid].tolist()
+            fields = {"time_usec": t_us, "flags": 1}
+            rows = []
+            for (x, y, z), sd in zip(rel, std, strict=True):
+                fields["x"], fields["y"], fields["z"], fields["position_std"] = x, y, z, sd
+                rows.append(tuple(fields[name] for name in spec.dtype.names))  # type: ignore[union-attr]
+            self._queue_rows(spec, np.array(rows, dtype=spec.dtype), valid.astype(np.int64), api)
 
     def _queue_rows(
         self, spec: MessageSpec, rows: np.ndarray, vehicles: np.ndarray, links: list[_Link]
     ) -> None:
-        """Queue rows that may hold several messages per vehicle (sequence numbers in row order)."""
-        link_idx = np.array([links[v].index for v in vehicles.tolist()], dtype=np.int64)
-        order = np.argsort(link_idx, kind="stable")
-        link_idx, rows, vehicles = link_idx[order], rows[order], vehicles[order]
-        starts = np.searchsorted(link_idx, link_idx, side="left")
-        rank = np.arange(len(link_idx)) - starts
-        seq = (self._seq[link_idx] + rank) & 0xFF
-        counts = np.bincount(link_idx, minlength=len(self._seq))
-        self._seq += counts
+        """Queue rows that may hold several messages per vehicle (sequence numbers in row order per link)."""
+        link_idx = [links[v].index for v in vehicles.tolist()]
+        counter = self._seq
+        seq = np.empty(len(link_idx), dtype=np.int64)
+        for r, li in enumerate(link_idx):
+            seq[r] = counter[li] & 0xFF
+            counter[li] += 1
         packets = self.codec.frame_batch(spec, rows, seq, self.sysids[vehicles], 1)
-        for li, pkt in zip(link_idx.tolist(), packets, strict=True):
+        for li, pkt in zip(link_idx, packets, strict=True):
             self._links[li].outbox.append(pkt)
 
     # ------------------------------------------------------------------ encoders (vehicles -> rows)

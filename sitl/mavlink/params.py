@@ -96,6 +96,8 @@ class ParamTable:
         per_vehicle: Sequence[Mapping[str, float] | None] | None = None,
     ) -> None:
         self.defs = PARAM_DEFS
+        self.version = 0
+        """Bumped by every change, so per-tick consumers can cache what they derive from the values."""
         self.values = np.array([[p.default for p in PARAM_DEFS]] * n, dtype=np.float64).reshape(
             n, len(PARAM_DEFS)
         )
@@ -133,6 +135,7 @@ class ParamTable:
         """Set a value (clamped to the parameter's range); returns the stored value."""
         stored = self.clamp(name, value)
         self.values[vehicle, self.index(name)] = stored
+        self.version += 1
         return stored
 
     def set_from_wire(self, vehicle: int, name: str, wire_value: float) -> float | None:

@@ -7,6 +7,7 @@ zero means hover), yaw radians from north. Integration is semi-implicit Euler; t
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,10 +54,28 @@ def _limit_xy(vec: np.ndarray, limit: np.ndarray) -> np.ndarray:
     return out
 
 
-class PointMassSwarm:
-    """State of n point-mass vehicles and their controllers."""
+def _kernel() -> Callable[..., None] | None:
+    """The compiled twin of :meth:`PointMassSwarm.step` (None without numba)."""
+    try:
+        from sitl.mavlink.physics_kernel import step_kernel
+    except ImportError:
+        return None
+    return step_kernel  # type: ignore[no-any-return]
 
-    def __init__(self, n: int, yaw: np.ndarray | None = None) -> None:
+
+class PointMassSwarm:
+    """State of n point-mass vehicles and their controllers.
+
+    ``engine``: ``numpy`` (the reference), ``compiled`` (:mod:`sitl.mavlink.physics_kernel`, needs
+    numba) or ``auto`` (compiled when numba is installed); both give the same numbers.
+    """
+
+    def __init__(self, n: int, yaw: np.ndarray | None = None, engine: str = "auto") -> None:
+        if engine not in ("auto", "numpy", "compiled"):
+            raise ValueError(f"engine must be auto, numpy or compiled, got {engine!r}")
+        self._kernel = None if engine == "numpy" else _kernel()
+        if engine == "compiled" and self._kernel is None:
+            raise ImportError("the compiled physics needs numba (pip install 'swarmctl[fast]')")
         self.n = n
         self.p = np.zeros((n, 3))
         self.v = np.zeros((n, 3))
@@ -64,6 +83,17 @@ class PointMassSwarm:
         self.yaw = np.zeros(n) if yaw is None else wrap_pi(np.asarray(yaw, dtype=np.float64).copy())
         self.yaw_rate = np.zeros(n)
         self.on_ground = np.ones(n, dtype=bool)
+        if self._kernel is not None:
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load the compiled kernel now (a few hundred ms from numba's cache), not in the first tick."""
+        one = PointMassSwarm(1, engine="numpy")
+        one._kernel = self._kernel
+        lim = Limits(*(np.ones(1) for _ in range(9)))
+        nan3 = np.full((1, 3), np.nan)
+        one.step(0.01, np.ones(1, dtype=bool), np.zeros(1, dtype=bool), nan3, nan3, nan3, np.full(1, np.nan),
+                 np.zeros(1), lim)
 
     def control(
         self,
@@ -111,6 +141,10 @@ class PointMassSwarm:
         ``controlled`` (n,) selects vehicles whose motors run (armed, not terminated); the others fall
         under gravity. ``frozen`` (n,) marks vehicles held by ground friction (landed and not climbing).
         """
+        if self._kernel is not None:
+            return self._step_compiled(
+                dt, controlled, frozen, pos_sp, vel_sp, acc_sp, yaw_sp, yaw_rate_sp, limits
+            )
         acc, vel_cmd = self.control(pos_sp, vel_sp, acc_sp, limits)
         gravity = np.array([0.0, 0.0, GRAVITY])
         acc = np.where(controlled[:, None], acc, gravity[None, :])
@@ -149,6 +183,20 @@ class PointMassSwarm:
         rate = np.where(controlled & ~hold, np.clip(rate, -limits.yaw_rate, limits.yaw_rate), 0.0)
         self.yaw_rate = rate
         self.yaw = wrap_pi(self.yaw + rate * dt)
+        return vel_cmd
+
+    def _step_compiled(self, dt: float, controlled: np.ndarray, frozen: np.ndarray, pos_sp: np.ndarray,
+                       vel_sp: np.ndarray, acc_sp: np.ndarray, yaw_sp: np.ndarray, yaw_rate_sp: np.ndarray,
+                       limits: Limits) -> np.ndarray:
+        n = self.n
+        p, v, a, vel_cmd = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        yaw, rate, ground = np.empty(n), np.empty(n), np.empty(n, dtype=bool)
+        assert self._kernel is not None
+        self._kernel(self.p, self.v, self.yaw, self.on_ground, float(dt), controlled, frozen, pos_sp, vel_sp,
+                     acc_sp, yaw_sp, yaw_rate_sp, limits.vel_xy, limits.vel_up, limits.vel_down,
+                     limits.acc_xy, limits.acc_up, limits.acc_down, limits.pos_gain_xy, limits.pos_gain_z,
+                     limits.yaw_rate, p, v, a, yaw, rate, ground, vel_cmd)
+        self.p, self.v, self.a, self.yaw, self.yaw_rate, self.on_ground = p, v, a, yaw, rate, ground
         return vel_cmd
 
     def attitude(self) -> tuple[np.ndarray, np.ndarray]:

@@ -53,7 +53,11 @@ class SwarmSensorFrame:
 
 @runtime_checkable
 class SwarmSensorProvider(Protocol):
-    """Anything with a ``sense`` method; plugged into :class:`sitl.mavlink.Emulator`."""
+    """Anything with a ``sense`` method; plugged into :class:`sitl.mavlink.Emulator`.
+
+    A provider that also has an ``attach(emulator)`` method is handed the emulator at construction
+    (e.g. :class:`sitl.mavlink.world_sensors.WorldSensors` reads the vehicles' modes and velocities).
+    """
 
     def sense(self, step: int, positions_world: np.ndarray) -> SwarmSensorFrame: ...
 

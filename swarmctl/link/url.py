@@ -16,8 +16,13 @@ LinkKind = Literal["udpin", "udpout", "tcp", "serial"]
 DEFAULT_BAUD = 57600
 """Telemetry radio default (SiK); USB links to PX4 ignore the rate."""
 
-_ALIASES: dict[str, LinkKind] = {"udpin": "udpin", "udp": "udpin", "udpout": "udpout", "tcp": "tcp",
-                                 "serial": "serial"}
+_ALIASES: dict[str, LinkKind] = {
+    "udpin": "udpin",
+    "udp": "udpin",
+    "udpout": "udpout",
+    "tcp": "tcp",
+    "serial": "serial",
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,8 +54,10 @@ def parse_url(text: str) -> LinkUrl:
         raw = "serial:" + raw
     scheme, sep, rest = raw.partition(":")
     if not sep or scheme.lower() not in _ALIASES:
-        raise ValueError(f"unknown link URL {text!r} (expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT "
-                         "or serial:DEVICE[:BAUD])")
+        raise ValueError(
+            f"unknown link URL {text!r} (expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT "
+            "or serial:DEVICE[:BAUD])"
+        )
     kind = _ALIASES[scheme.lower()]
     if rest.startswith("//"):
         rest = rest[2:]

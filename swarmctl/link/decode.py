@@ -1,0 +1,192 @@
+"""Pure decoders: pymavlink messages -> small measurement and state records.
+
+The samples that arrive every step are NamedTuples (immutable, and about four times cheaper to
+build than frozen dataclasses). Times are the vehicle's clock in integer microseconds (``time_boot_ms`` / ``time_usec``; integers so that
+samples of one instant compare equal); positions and velocities
+are the vehicle's local NED frame (m, m/s), origin at its home.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+from .commands import MAV_MODE_FLAG_SAFETY_ARMED, px4_mode_name
+
+Vec3 = tuple[float, float, float]
+
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_NED = 8
+MAV_FRAME_BODY_FRD = 12
+UWB_VALID = 1
+TARGET_VALID = 1
+
+LANDED_STATES = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """HEARTBEAT of an autopilot: identity, PX4 mode name, armed flag, MAV_STATE."""
+
+    autopilot: int
+    vehicle_type: int
+    mode: str
+    armed: bool
+    system_status: int
+
+
+class PositionSample(NamedTuple):
+    """Position (m) and velocity (m/s) in the local NED frame at vehicle time ``t_us``."""
+
+    t_us: int
+    ned: Vec3
+    vel: Vec3
+
+
+class RangeSample(NamedTuple):
+    """A UWB range to the vehicle ``peer_sysid``, m (std m, NaN unknown)."""
+
+    t_us: int
+    peer_sysid: int
+    range_m: float
+    std_m: float
+    valid: bool
+
+
+class TargetSample(NamedTuple):
+    """The target relative to the vehicle (target minus vehicle), NED axes, m."""
+
+    t_us: int
+    ned: Vec3
+    std_m: float
+    valid: bool
+
+
+@dataclass(frozen=True, slots=True)
+class CommandAck:
+    command: int
+    result: int
+    target_system: int
+    target_component: int
+
+
+@dataclass(frozen=True, slots=True)
+class SysStatus:
+    """SYS_STATUS sensor bit fields and the battery (voltage V, remaining %, -1 unknown)."""
+
+    present: int
+    enabled: int
+    health: int
+    voltage_v: float
+    remaining_pct: int
+
+
+@dataclass(frozen=True, slots=True)
+class HomePosition:
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class BatteryStatus:
+    remaining_pct: int
+    """-1: unknown."""
+    voltage_v: float
+    """First cell group, V (NaN unknown)."""
+
+
+@dataclass(frozen=True, slots=True)
+class StatusText:
+    severity: int
+    text: str
+
+
+class SwarmStep(NamedTuple):
+    """Lockstep tick of the emulator: step ``step`` ended at simulated time ``t_us``."""
+
+    step: int
+    t_us: int
+
+
+def decode_heartbeat(msg: Any) -> Heartbeat:
+    return Heartbeat(
+        autopilot=int(msg.autopilot),
+        vehicle_type=int(msg.type),
+        mode=px4_mode_name(msg.custom_mode),
+        armed=bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
+        system_status=int(msg.system_status),
+    )
+
+
+def decode_local_position(msg: Any) -> PositionSample:
+    """LOCAL_POSITION_NED."""
+    return PositionSample(int(msg.time_boot_ms) * 1000, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz))
+
+
+def _rotate(q: tuple[float, ...], v: Vec3) -> Vec3:
+    """Rotate ``v`` by the unit quaternion ``q`` = (w, x, y, z) (body -> NED)."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    # v' = v + 2 w (u x v) + 2 u x (u x v), u = (x, y, z)
+    cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx
+    return (
+        vx + 2 * (w * cx + y * cz - z * cy),
+        vy + 2 * (w * cy + z * cx - x * cz),
+        vz + 2 * (w * cz + x * cy - y * cx),
+    )
+
+
+def decode_odometry(msg: Any) -> PositionSample | None:
+    """ODOMETRY in MAV_FRAME_LOCAL_NED (None for other pose frames); body-frame velocities become NED."""
+    if int(msg.frame_id) != MAV_FRAME_LOCAL_NED:
+        return None
+    vel: Vec3 = (msg.vx, msg.vy, msg.vz)
+    if int(msg.child_frame_id) in (MAV_FRAME_BODY_NED, MAV_FRAME_BODY_FRD):
+        vel = _rotate(tuple(msg.q), vel)
+    return PositionSample(int(msg.time_usec), (msg.x, msg.y, msg.z), vel)
+
+
+def decode_uwb_range(msg: Any) -> RangeSample:
+    valid = bool(msg.flags & UWB_VALID) and math.isfinite(msg.range) and msg.range >= 0
+    return RangeSample(int(msg.time_usec), int(msg.peer_sysid), float(msg.range), float(msg.range_std), valid)
+
+
+def decode_target_detection(msg: Any) -> TargetSample:
+    ned = (msg.x, msg.y, msg.z)
+    valid = bool(msg.flags & TARGET_VALID) and all(math.isfinite(c) for c in ned)
+    return TargetSample(int(msg.time_usec), ned, float(msg.position_std), valid)
+
+
+def decode_command_ack(msg: Any) -> CommandAck:
+    return CommandAck(int(msg.command), int(msg.result), int(msg.target_system), int(msg.target_component))
+
+
+def decode_sys_status(msg: Any) -> SysStatus:
+    volts = msg.voltage_battery / 1000.0 if msg.voltage_battery != 0xFFFF else math.nan
+    return SysStatus(
+        int(msg.onboard_control_sensors_present),
+        int(msg.onboard_control_sensors_enabled),
+        int(msg.onboard_control_sensors_health),
+        volts,
+        int(msg.battery_remaining),
+    )
+
+
+def decode_home_position(msg: Any) -> HomePosition:
+    return HomePosition(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+
+
+def decode_battery_status(msg: Any) -> BatteryStatus:
+    cell = msg.voltages[0]
+    return BatteryStatus(int(msg.battery_remaining), cell / 1000.0 if cell != 0xFFFF else math.nan)
+
+
+def decode_statustext(msg: Any) -> StatusText:
+    text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
+    return StatusText(int(msg.severity), text.rstrip("\0"))
+
+
+def decode_swarm_step(msg: Any) -> SwarmStep:
+    return SwarmStep(int(msg.step), int(msg.time_usec))

@@ -1,0 +1,179 @@
+"""The pymavlink implementation of :class:`~swarmctl.link.base.Link`.
+
+pymavlink's generated dialect (swarmctl, MAVLink 2) defines every packet: datagrams are framed by
+:mod:`.frames` from its layouts (pymavlink's parser handles byte streams and anything unusual); the
+byte transport below is UDP, TCP, a serial port or memory (:mod:`.transport`). The link keeps only the
+traffic of its vehicle: the system id is given, or learnt from the first autopilot HEARTBEAT (compid
+1, a real autopilot type), and packets of any other system are counted and dropped, so other
+simulators or vehicles on a shared port cannot leak in (notes G9, G15).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from .. import mavlink as swarm_mavlink
+from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, MessageSpec
+from .frames import FrameCodec
+from .tlog import TlogWriter
+from .transport import MAX_DATAGRAM, MemoryTransport, StreamTransport, Transport, open_transport
+from .url import LinkUrl, parse_url
+
+MAV_AUTOPILOT_INVALID = 8
+MAV_TYPE_GCS = 6
+
+
+class MavlinkLink:
+    """One vehicle over MAVLink 2 (pymavlink codec).
+
+    Parameters
+    ----------
+    transport
+        The byte transport (see :func:`open_link` to build one from a URL).
+    sysid
+        The vehicle's system id; None learns it from the first autopilot HEARTBEAT.
+    source
+        (sysid, compid) this side sends as.
+    tlog
+        Path of a ``.tlog`` that receives every packet sent and every packet of the vehicle.
+    wall_clock
+        Unix time in s for the tlog stamps.
+    name
+        For messages (the URL).
+    """
+
+    def __init__(
+        self,
+        transport: Transport,
+        *,
+        sysid: int | None = None,
+        source: tuple[int, int] = (GROUND_SYSID, GROUND_COMPID),
+        tlog: Path | None = None,
+        wall_clock: Callable[[], float] = time.time,
+        name: str = "link",
+    ) -> None:
+        self.transport = transport
+        self.sysid = sysid
+        self.source = source
+        self.name = name
+        self.stats = LinkStats()
+        self._dialect = swarm_mavlink.load()
+        self._mav = self._dialect.MAVLink(None, srcSystem=source[0], srcComponent=source[1])
+        self._mav.robust_parsing = True
+        self._frames = FrameCodec(self._dialect, source[0], source[1])
+        # Datagrams hold whole packets, so they can take the fast path; byte streams need pymavlink's
+        # parser, which keeps partial packets between reads.
+        self._datagrams = not isinstance(transport, StreamTransport)
+        self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
+
+    # ------------------------------------------------------------------ sending
+
+    def encode(self, spec: MessageSpec) -> bytes:
+        """One MAVLink 2 packet for ``spec`` with this link's source ids and next sequence number."""
+        return self._frames.encode(*spec)
+
+    def send(self, specs: Sequence[MessageSpec]) -> None:
+        packets = [self.encode(spec) for spec in specs]
+        if not packets:
+            return
+        if self._tlog is not None:
+            self._tlog.write_many(packets)
+        self.stats.packets_out += len(packets)
+        chunk: list[bytes] = []
+        size = 0
+        for packet in packets:
+            self.stats.bytes_out += len(packet)
+            if chunk and size + len(packet) > MAX_DATAGRAM:
+                self.transport.write(b"".join(chunk))
+                chunk, size = [], 0
+            chunk.append(packet)
+            size += len(packet)
+        if chunk:
+            self.transport.write(b"".join(chunk))
+
+    # ------------------------------------------------------------------ receiving
+
+    def _is_vehicle(self, msg: Any) -> bool:
+        src = msg.get_srcSystem()
+        if self.sysid is None:
+            if (
+                msg.get_type() == "HEARTBEAT"
+                and msg.get_srcComponent() == AUTOPILOT_COMPID
+                and msg.autopilot != MAV_AUTOPILOT_INVALID
+                and msg.type != MAV_TYPE_GCS
+            ):
+                self.sysid = src
+                return True
+            return False
+        return bool(src == self.sysid)
+
+    def drain(self) -> list[Any]:
+        out: list[Any] = []
+        parse = self._mav.parse_buffer
+        split = self._frames.split
+        for data, sender in self.transport.read():
+            msgs = (split(data) if self._datagrams else None) or parse(data)
+            if not msgs:
+                continue
+            kept: list[bytes] = []
+            sysid = self.sysid
+            for msg in msgs:
+                # The common case first: a known vehicle's own message (one comparison).
+                if sysid is None or msg.get_srcSystem() != sysid:
+                    if msg.get_type() == "BAD_DATA" or not self._is_vehicle(msg):
+                        self.stats.foreign += 1
+                        continue
+                    sysid = self.sysid
+                packet = msg.get_msgbuf()
+                kept.append(packet if isinstance(packet, bytes) else bytes(packet))
+                out.append(msg)
+            if kept:
+                self.stats.packets_in += len(kept)
+                self.stats.bytes_in += sum(map(len, kept))
+                self.transport.accept_from(sender)
+                if self._tlog is not None:
+                    self._tlog.write_many(kept)
+        return out
+
+    def fileno(self) -> int | None:
+        return self.transport.fileno()
+
+    def close(self) -> None:
+        self.transport.close()
+        if self._tlog is not None:
+            self._tlog.close()
+
+
+def open_link(
+    url: str | LinkUrl,
+    *,
+    sysid: int | None = None,
+    tlog: Path | None = None,
+    wall_clock: Callable[[], float] = time.time,
+    source: tuple[int, int] = (GROUND_SYSID, GROUND_COMPID),
+) -> MavlinkLink:
+    """A link to the vehicle at ``url`` (see :mod:`.url`); raises LinkError if the port cannot be opened."""
+    parsed = parse_url(url) if isinstance(url, str) else url
+    return MavlinkLink(
+        open_transport(parsed), sysid=sysid, source=source, tlog=tlog, wall_clock=wall_clock, name=str(parsed)
+    )
+
+
+def memory_link_pair(
+    vehicle_sysid: int, *, tlog: Path | None = None, wall_clock: Callable[[], float] = time.time
+) -> tuple[MavlinkLink, MavlinkLink]:
+    """An in-memory (swarm side, vehicle side) pair for tests: the swarm side filters on
+    ``vehicle_sysid``, the vehicle side sends as (``vehicle_sysid``, 1) and hears the ground process."""
+    a, b = MemoryTransport.pair()
+    swarm = MavlinkLink(a, sysid=vehicle_sysid, tlog=tlog, wall_clock=wall_clock, name="memory")
+    vehicle = MavlinkLink(
+        b,
+        sysid=GROUND_SYSID,
+        source=(vehicle_sysid, AUTOPILOT_COMPID),
+        wall_clock=wall_clock,
+        name="memory-vehicle",
+    )
+    return swarm, vehicle

@@ -1,0 +1,263 @@
+"""What the ground process knows about one vehicle, updated from its messages by a dispatch table.
+
+:class:`VehicleTelemetry` keeps the latest state (heartbeat, landed state, home, battery, sensor
+health), short histories of positions, UWB ranges and target detections (for sampling them at the
+control epochs), command acknowledgements and status texts. The receive path is a dictionary of
+handlers with an explicit ignore list: an unexpected message type is reported once, and a handler
+that fails is logged without stopping the others (skybrush's receive loop).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from . import decode as dec
+
+_log = logging.getLogger(__name__)
+
+IGNORED = frozenset(
+    {
+        "ATTITUDE",
+        "ATTITUDE_QUATERNION",
+        "GLOBAL_POSITION_INT",
+        "GPS_RAW_INT",
+        "GPS_GLOBAL_ORIGIN",
+        "ALTITUDE",
+        "VFR_HUD",
+        "POSITION_TARGET_LOCAL_NED",
+        "SYSTEM_TIME",
+        "TIMESYNC",
+        "PARAM_VALUE",
+        "AUTOPILOT_VERSION",
+        "PING",
+        "MISSION_COUNT",
+        "ESTIMATOR_STATUS",
+        "VIBRATION",
+        "HIGHRES_IMU",
+        "SCALED_IMU",
+        "RAW_IMU",
+        "SERVO_OUTPUT_RAW",
+        "ACTUATOR_OUTPUT_STATUS",
+        "ATTITUDE_TARGET",
+        "CURRENT_MODE",
+        "AVAILABLE_MODES",
+        "UTM_GLOBAL_POSITION",
+        "LINK_NODE_STATUS",
+        "OPEN_DRONE_ID_LOCATION",
+    }
+)
+"""Message types the flight does not use (PX4 streams them by default); dropped silently."""
+
+HISTORY = 64
+"""Samples kept per history: several seconds at the rates the flight asks for."""
+
+
+class VehicleTelemetry:
+    """State of one vehicle as seen through its link.
+
+    Parameters
+    ----------
+    name
+        For log messages (e.g. ``vehicle 2``).
+    own_ids
+        (sysid, compid) of this process: COMMAND_ACKs addressed elsewhere are not ours.
+    """
+
+    def __init__(self, name: str, own_ids: tuple[int, int]) -> None:
+        self.name = name
+        self.own_ids = own_ids
+        self.heartbeat: dec.Heartbeat | None = None
+        self.heartbeat_wall = -1.0
+        self.last_wall = -1.0
+        """Wall time (s) of the last message of any kind."""
+        self.landed_state: str | None = None
+        self.sys_status: dec.SysStatus | None = None
+        self.home: dec.HomePosition | None = None
+        self.battery: dec.BatteryStatus | None = None
+        self.step: dec.SwarmStep | None = None
+        """Latest lockstep tick heard."""
+        self.step_repeats = 0
+        """SWARM_STEPs heard again for the latest step (the emulator repeats it while an ack is missing)."""
+        self.positions: deque[dec.PositionSample] = deque(maxlen=HISTORY)
+        self.ranges: deque[dec.RangeSample] = deque(maxlen=HISTORY * 8)
+        self.detections: deque[dec.TargetSample] = deque(maxlen=HISTORY)
+        self.acks: list[dec.CommandAck] = []
+        """Unconsumed COMMAND_ACKs addressed to this process."""
+        self.statustexts: list[tuple[float, dec.StatusText]] = []
+        """(wall s, text) of every STATUSTEXT."""
+        self.clock_offset_us: float | None = None
+        """min(wall - vehicle time) over timestamped messages, µs: maps vehicle time to wall time."""
+        self.counts: dict[str, int] = {}
+        self._warned: set[str] = set()
+        self._wall = 0.0
+        self._handlers: dict[str, Callable[[Any], None]] = {
+            "HEARTBEAT": self._on_heartbeat,
+            "LOCAL_POSITION_NED": self._on_local_position,
+            "ODOMETRY": self._on_odometry,
+            "UWB_RANGE": self._on_uwb_range,
+            "TARGET_DETECTION": self._on_target,
+            "EXTENDED_SYS_STATE": self._on_extended_state,
+            "SYS_STATUS": self._on_sys_status,
+            "HOME_POSITION": self._on_home,
+            "BATTERY_STATUS": self._on_battery,
+            "COMMAND_ACK": self._on_command_ack,
+            "STATUSTEXT": self._on_statustext,
+            "SWARM_STEP": self._on_swarm_step,
+        }
+
+    # ------------------------------------------------------------------ intake
+
+    def ingest(self, msgs: Iterable[Any], wall_s: float) -> None:
+        """Apply messages that arrived at wall time ``wall_s`` (s)."""
+        self._wall = wall_s
+        handlers = self._handlers
+        for msg in msgs:
+            kind = msg.get_type()
+            self.last_wall = wall_s
+            self.counts[kind] = self.counts.get(kind, 0) + 1
+            handler = handlers.get(kind)
+            if handler is None:
+                if kind not in IGNORED and kind not in self._warned:
+                    self._warned.add(kind)
+                    _log.info("%s: ignoring %s messages", self.name, kind)
+                continue
+            try:
+                handler(msg)
+            except Exception:  # one malformed message must not stop the flight of the others
+                if kind not in self._warned:
+                    self._warned.add(kind)
+                    _log.exception("%s: cannot handle %s", self.name, kind)
+
+    def _stamp(self, t_us: int) -> None:
+        offset = self._wall * 1e6 - t_us
+        if self.clock_offset_us is None or offset < self.clock_offset_us:
+            self.clock_offset_us = offset
+
+    def _on_heartbeat(self, msg: Any) -> None:
+        self.heartbeat = dec.decode_heartbeat(msg)
+        self.heartbeat_wall = self._wall
+
+    def _add_position(self, sample: dec.PositionSample) -> None:
+        if self.positions and sample.t_us <= self.positions[-1].t_us:
+            if sample.t_us == self.positions[-1].t_us:
+                return  # the same instant twice (e.g. ODOMETRY and LOCAL_POSITION_NED)
+            self.positions.clear()  # the vehicle's clock went back: it rebooted
+        self.positions.append(sample)
+        self._stamp(sample.t_us)
+
+    def _on_local_position(self, msg: Any) -> None:
+        self._add_position(dec.decode_local_position(msg))
+
+    def _on_odometry(self, msg: Any) -> None:
+        sample = dec.decode_odometry(msg)
+        if sample is not None:
+            self._add_position(sample)
+
+    def _on_uwb_range(self, msg: Any) -> None:
+        sample = dec.decode_uwb_range(msg)
+        self.ranges.append(sample)
+        self._stamp(sample.t_us)
+
+    def _on_target(self, msg: Any) -> None:
+        sample = dec.decode_target_detection(msg)
+        self.detections.append(sample)
+        self._stamp(sample.t_us)
+
+    def _on_extended_state(self, msg: Any) -> None:
+        self.landed_state = dec.LANDED_STATES.get(int(msg.landed_state), "UNDEFINED")
+
+    def _on_sys_status(self, msg: Any) -> None:
+        self.sys_status = dec.decode_sys_status(msg)
+
+    def _on_home(self, msg: Any) -> None:
+        self.home = dec.decode_home_position(msg)
+
+    def _on_battery(self, msg: Any) -> None:
+        self.battery = dec.decode_battery_status(msg)
+
+    def _on_command_ack(self, msg: Any) -> None:
+        ack = dec.decode_command_ack(msg)
+        sysid, compid = self.own_ids
+        if ack.target_system in (0, sysid) and ack.target_component in (0, compid):
+            self.acks.append(ack)
+
+    def _on_statustext(self, msg: Any) -> None:
+        self.statustexts.append((self._wall, dec.decode_statustext(msg)))
+
+    def _on_swarm_step(self, msg: Any) -> None:
+        step = dec.decode_swarm_step(msg)
+        if self.step is None or step.step > self.step.step:
+            self.step = step
+        elif step.step == self.step.step:
+            self.step_repeats += 1
+
+    # ------------------------------------------------------------------ queries
+
+    def take_ack(self, command: int) -> dec.CommandAck | None:
+        """The oldest unconsumed ACK of ``command`` (removed), or None."""
+        for k, ack in enumerate(self.acks):
+            if ack.command == command:
+                return self.acks.pop(k)
+        return None
+
+    @property
+    def mode(self) -> str | None:
+        return None if self.heartbeat is None else self.heartbeat.mode
+
+    @property
+    def armed(self) -> bool:
+        return self.heartbeat is not None and self.heartbeat.armed
+
+    def position_at(self, t_us: int, max_extrapolation_us: int = 250_000) -> dec.PositionSample | None:
+        """Position and velocity at vehicle time ``t_us``: interpolated between the two samples around it,
+        or extrapolated with the last velocity up to ``max_extrapolation_us``; None if not known."""
+        hist = self.positions
+        if not hist or t_us < hist[0].t_us:
+            return None
+        last = hist[-1]
+        if t_us >= last.t_us:
+            dt = t_us - last.t_us
+            if dt == 0:
+                return last
+            if dt > max_extrapolation_us:
+                return None
+            h = dt * 1e-6
+            return dec.PositionSample(
+                t_us,
+                (last.ned[0] + h * last.vel[0], last.ned[1] + h * last.vel[1], last.ned[2] + h * last.vel[2]),
+                last.vel,
+            )
+        for k in range(len(hist) - 1, 0, -1):
+            a, b = hist[k - 1], hist[k]
+            if a.t_us <= t_us <= b.t_us:
+                if t_us == b.t_us:
+                    return b
+                w = (t_us - a.t_us) / (b.t_us - a.t_us)
+                ned = tuple(pa + w * (pb - pa) for pa, pb in zip(a.ned, b.ned, strict=True))
+                vel = tuple(va + w * (vb - va) for va, vb in zip(a.vel, b.vel, strict=True))
+                return dec.PositionSample(t_us, ned, vel)  # type: ignore[arg-type]
+        return hist[0] if hist[0].t_us == t_us else None
+
+    def ranges_at(self, t_us: int, period_us: int) -> dict[int, dec.RangeSample]:
+        """Per peer sysid, the newest valid range taken in (t_us - period_us, t_us]."""
+        out: dict[int, dec.RangeSample] = {}
+        lo = t_us - period_us
+        for r in reversed(self.ranges):
+            if r.t_us <= lo:
+                break
+            if r.t_us <= t_us and r.valid and r.peer_sysid not in out:
+                out[r.peer_sysid] = r
+        return out
+
+    def detection_at(self, t_us: int, period_us: int) -> dec.TargetSample | None:
+        """The newest valid detection taken in (t_us - period_us, t_us] (younger than one period)."""
+        lo = t_us - period_us
+        for d in reversed(self.detections):
+            if d.t_us <= lo:
+                return None
+            if d.t_us <= t_us and d.valid:
+                return d
+        return None

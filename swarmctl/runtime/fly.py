@@ -1,0 +1,774 @@
+"""``swarmctl fly``: the mission over MAVLink, one link per vehicle, every agent in this process.
+
+With no vehicle URLs in the mission the built-in emulator starts as a child process
+(:mod:`.sitl_child`) and the run is compared with its ground truth; otherwise the links of
+``vehicles.links`` / ``vehicles.base_port`` are used (real PX4 vehicles, or an emulator started
+with ``swarmctl sitl``).
+
+Two loops drive the flight sequence (:mod:`.flight`) once per period T:
+
+* **lockstep** (the built-in emulator's default): tick k is the emulator's SWARM_STEP(k); the run
+  reads that step's telemetry and sensors, sends the setpoints, then SWARM_STEP_ACK(k) on every
+  vehicle's link; the world waits for it, so the run is deterministic and as fast as both sides are.
+* **real time**: ticks every T on the (injected) wall clock; the formation samples each vehicle's
+  data at its own epochs, one period apart on the vehicle's clock.
+
+Measurement intake at mission step k, epoch tau_k: delta_i = p_i(tau_k) - p_i(tau_k - T) from the
+LOCAL_POSITION_NED history (x = north, y = east); d_ij from UWB_RANGE taken in (tau_k - T, tau_k];
+q_i0 = -(north, east) of TARGET_DETECTION, used only if younger than one period.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import selectors
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config.loader import LoadedMission
+from ..core.agent import Measurements
+from ..errors import ConfigError, LinkError, LinkTimeout, SwarmctlError
+from ..link import commands as cmds
+from ..link import setpoints as sp
+from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
+from ..link.mavlink_link import open_link
+from ..link.telemetry import VehicleTelemetry
+from .clock import Clock, MonotonicClock
+from .flight import Flight, FlightConfig, VehicleIO, stream_plan
+from .run import SwarmAgents, run_metrics, write_run
+from .sim import RunResult, seeds
+from .sitl_child import EmulatorProcess, open_child_link
+
+HEARTBEAT_S = 1.0
+"""Wall seconds between this process's HEARTBEATs."""
+LOCKSTEP_STEP_TIMEOUT_S = 10.0
+"""Wall seconds without a lockstep tick before the link counts as lost."""
+REALTIME_MARGIN_S = 0.025
+"""Real time: ticks run this long after the vehicles' sensor epoch, so the epoch's data has arrived."""
+SPIN_S = 0.002
+"""Lockstep: once one link has the next step, poll this long (wall s) for the others before sleeping."""
+
+
+@dataclass(frozen=True)
+class FlyStatus:
+    """What the progress line shows (called once per tick)."""
+
+    phase: str
+    flight_s: float
+    step: int
+    steps: int
+    realtime_factor: float
+    tracking_est_m: float
+    """|mean_i p_hat_i0|: the tracking error as the agents estimate it (the truth is the world's)."""
+    modes: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class FlyResult(RunResult):
+    """A run's outputs, plus how the flight ended (``error`` None: every phase completed)."""
+
+    error: SwarmctlError | None = None
+    interrupted: bool = False
+
+
+Progress = Callable[[FlyStatus], None]
+
+
+class _Loop:
+    """I/O of one tick: drain every link into its telemetry, send every outbox (+ heartbeats)."""
+
+    def __init__(self, vehicles: Sequence[VehicleIO], clock: Clock) -> None:
+        self.vehicles = vehicles
+        self.clock = clock
+        self.selector = selectors.DefaultSelector()
+        self.polled = False
+        for v in vehicles:
+            fd = v.link.fileno()
+            if fd is None:
+                self.polled = True
+            else:
+                self.selector.register(fd, selectors.EVENT_READ, v)
+        self.next_heartbeat = -math.inf
+        self.ticks = 0
+        self.tick_wall: list[float] = []
+        """Wall time spent in each tick's own work (ingest to send), s."""
+
+    def ingest(self) -> None:
+        """Drain every link into its telemetry."""
+        now = self.clock.now()
+        for v in self.vehicles:
+            msgs = v.link.drain()
+            if msgs:
+                v.tel.ingest(msgs, now)
+
+    def poll(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for data, then drain the links that have some (one system call)."""
+        if self.polled:
+            self.ingest()
+            return
+        events = self.selector.select(max(0.0, timeout_s))
+        if events:
+            now = self.clock.now()
+            for key, _ in events:
+                v: VehicleIO = key.data
+                msgs = v.link.drain()
+                if msgs:
+                    v.tel.ingest(msgs, now)
+
+    def wait(self, timeout_s: float) -> None:
+        self.poll(timeout_s)
+
+    def send(self, extra: Callable[[VehicleIO], list[Any]] | None = None) -> None:
+        now = self.clock.now()
+        heartbeat = now >= self.next_heartbeat
+        if heartbeat:
+            self.next_heartbeat = now + HEARTBEAT_S
+        for v in self.vehicles:
+            specs = v.outbox
+            v.outbox = []
+            if heartbeat:
+                specs.append(cmds.gcs_heartbeat())
+            if extra is not None:
+                specs.extend(extra(v))
+            if specs:
+                v.link.send(specs)
+
+    def close(self) -> None:
+        self.selector.close()
+
+
+def _ack_address(v: VehicleIO) -> VehicleAddress:
+    # Target 0/0 means "the vehicle of this link" to the emulator; used until the sysid is known.
+    return VehicleAddress(v.link.sysid, 1) if v.link.sysid is not None else VehicleAddress(0, 0)
+
+
+class LockstepLoop(_Loop):
+    """Ticks on the emulator's SWARM_STEP; acknowledges each step on every link after its setpoints."""
+
+    def __init__(
+        self,
+        vehicles: Sequence[VehicleIO],
+        clock: Clock,
+        alive: Callable[[], bool] | None = None,
+        step_timeout_s: float = LOCKSTEP_STEP_TIMEOUT_S,
+    ) -> None:
+        super().__init__(vehicles, clock)
+        self.alive = alive
+        self.step_timeout_s = step_timeout_s
+        self.step = -1
+        self.t_us = 0
+
+    def flight_time(self) -> float:
+        return self.t_us * 1e-6
+
+    def engage(self) -> int:
+        """Register with the emulator and wait until it waits for us; returns the step it waits at.
+
+        Any SWARM_STEP_ACK registers a client, but SWARM_STEPs sent before the registration took effect
+        come from a world that does not wait: acting on one would let commands land in the middle of a
+        step. A step heard twice on every link is the emulator repeating it because it waits for this
+        client (it repeats every 0.5 s), so from there on every step is ours.
+        """
+        tels = [v.tel for v in self.vehicles]
+        seen: list[tuple[int, int]] = [(-1, -1)] * len(tels)
+        deadline = self.clock.now() + self.step_timeout_s
+        next_ack = -math.inf
+        while True:
+            if self.clock.now() >= next_ack:
+                # Again and again: a udpin link can answer only once the vehicle has spoken.
+                next_ack = self.clock.now() + 0.2
+                for v in self.vehicles:
+                    v.link.send([cmds.step_ack(_ack_address(v), 0)])
+            self.ingest()
+            for i, t in enumerate(tels):
+                if t.step is not None and seen[i][0] != t.step.step:
+                    seen[i] = (t.step.step, t.step_repeats)  # a new step: count its repeats from here
+            steps = {t.step.step for t in tels if t.step is not None}
+            if (
+                len(steps) == 1
+                and all(t.step is not None for t in tels)
+                and all(t.step_repeats > seen[i][1] for i, t in enumerate(tels))
+            ):
+                return steps.pop()
+            if self.clock.now() > deadline:
+                raise LinkTimeout(
+                    f"the emulator did not wait for this client within {self.step_timeout_s:g} s; "
+                    "is it in lockstep mode? (use --realtime for real vehicles)"
+                )
+            self.wait(0.05)
+
+    def wait_step(self, last: int) -> int:
+        """Block until every link heard the same SWARM_STEP newer than ``last``; returns it."""
+        tels = [v.tel for v in self.vehicles]
+        repeats = [t.step_repeats for t in tels]
+        deadline = self.clock.now() + self.step_timeout_s
+        next_check = self.clock.now() + 0.5
+        spin_until: float | None = None
+        self.poll(0.0)
+        while True:
+            steps = [-1 if t.step is None else t.step.step for t in tels]
+            lo = min(steps)
+            if lo > last and lo == max(steps):
+                return lo
+            if max(steps) > last and spin_until is None:
+                # The emulator sends a step's datagrams back to back: poll for the rest instead of
+                # sleeping (a sleep and wake-up per datagram costs more than the wait itself).
+                spin_until = self.clock.now() + SPIN_S
+            if spin_until is not None and self.clock.now() < spin_until:
+                os.sched_yield()
+                self.poll(0.0)
+                continue
+            for i, t in enumerate(tels):
+                if t.step_repeats != repeats[i]:
+                    repeats[i] = t.step_repeats
+                    if t.step is not None and t.step.step == last:  # our ack was lost: send it again
+                        v = self.vehicles[i]
+                        v.link.send([cmds.step_ack(_ack_address(v), last)])
+            now = self.clock.now()
+            if now > deadline:
+                behind = [v.vid for v, s in zip(self.vehicles, steps, strict=True) if s <= last]
+                raise LinkTimeout(
+                    f"no lockstep tick (SWARM_STEP) for {self.step_timeout_s:g} s from vehicle(s) "
+                    f"{behind or [v.vid for v in self.vehicles]}; is the emulator in lockstep mode? "
+                    "(use --realtime for real vehicles)"
+                )
+            if now > next_check:
+                next_check = now + 0.5
+                if self.alive is not None and not self.alive():
+                    raise LinkError(
+                        "the built-in emulator exited (see sitl/emulator.log in the run directory)"
+                    )
+            self.poll(0.05)
+
+    def run(self, flight: Any, on_tick: Callable[[], None]) -> None:
+        s = self.engage()
+        while True:
+            start = self.clock.now()
+            self.step = s
+            tel0 = self.vehicles[0].tel
+            assert tel0.step is not None
+            self.t_us = tel0.step.t_us
+            try:
+                next(flight)
+            except StopIteration:
+                return
+            self.send(lambda v, s=s: [cmds.step_ack(_ack_address(v), s)])  # after the step's setpoints
+            self.ticks += 1
+            self.tick_wall.append(self.clock.now() - start)
+            on_tick()
+            s = self.wait_step(s)
+
+    def drain_until(self, done: Callable[[], bool], timeout_s: float) -> None:
+        """Keep acknowledging steps (the emulator finishes its step before it can exit) until ``done()``."""
+        last = self.step - 1  # the step that ended the flight was never acknowledged
+        tels = [v.tel for v in self.vehicles]
+        deadline = self.clock.now() + timeout_s
+        while not done() and self.clock.now() < deadline:
+            self.ingest()
+            for v, t in zip(self.vehicles, tels, strict=True):
+                if t.step is not None and t.step.step > last:
+                    v.link.send([cmds.step_ack(_ack_address(v), t.step.step)])
+            last = max([last] + [t.step.step for t in tels if t.step is not None])
+            self.wait(0.02)
+
+
+class RealtimeLoop(_Loop):
+    """Ticks every T on the wall clock; records how late each tick started."""
+
+    def __init__(self, vehicles: Sequence[VehicleIO], clock: Clock, period_s: float) -> None:
+        super().__init__(vehicles, clock)
+        self.period_s = period_s
+        self.t0 = clock.now()
+        self.lateness: list[float] = []
+        """Per tick: start - scheduled start, s."""
+        self.phase_of_tick: list[str] = []
+        self.realign: float | None = None
+        """Set by the formation: wall time of the next tick (aligns the ticks to the sensor epochs)."""
+
+    def flight_time(self) -> float:
+        return self.clock.now() - self.t0
+
+    def run(self, flight: Any, on_tick: Callable[[], None], phase: Callable[[], str]) -> None:
+        t_next = self.clock.now()
+        while True:
+            while True:
+                remaining = t_next - self.clock.now()
+                if remaining <= 0:
+                    break
+                self.wait(remaining)
+                self.ingest()
+            start = self.clock.now()
+            self.lateness.append(start - t_next)
+            self.ingest()
+            try:
+                next(flight)
+            except StopIteration:
+                return
+            self.phase_of_tick.append(phase())
+            self.send()
+            self.ticks += 1
+            self.tick_wall.append(self.clock.now() - start)
+            on_tick()
+            if self.realign is not None:
+                t_next, self.realign = self.realign, None
+            else:
+                t_next += self.period_s
+            if self.clock.now() - t_next > self.period_s:
+                t_next = self.clock.now()  # hopelessly behind (machine paused): restart the schedule here
+
+
+class Formation:
+    """The formation step of the flight: measurements from telemetry, the agents, the setpoints."""
+
+    def __init__(
+        self,
+        loaded: LoadedMission,
+        vehicles: Sequence[VehicleIO],
+        agents: SwarmAgents,
+        loop: LockstepLoop | RealtimeLoop,
+        clock: Clock,
+        child_cpu: Callable[[], float | None] | None = None,
+    ) -> None:
+        m = loaded.mission
+        self.steps = m.steps
+        self.period_us = int(round(m.period * 1e6))
+        self.kind = m.controller.setpoint or loaded.profile.setpoint
+        self.vehicles = vehicles
+        self.agents = agents
+        self.loop = loop
+        self.clock = clock
+        self.nbr, self.used = agents.params.nbr, agents.params.nbr_used
+        self.epoch0: list[int] = []
+        self.epochs: list[int] = []
+        """Vehicle 1's epoch of every step run, vehicle µs (the truth is looked up there)."""
+        self.peer: list[list[int | None]] = []
+        self.wall_start = math.nan
+        self.wall_end = math.nan
+        self.cpu_start = math.nan
+        self.cpu_end = math.nan
+        self.child_cpu = child_cpu
+        self.child_cpu_start: float | None = None
+        self.child_cpu_end: float | None = None
+        self.packets_start = 0
+        self.packets_end = 0
+        self.flight_t: list[float] = []
+        """Flight time of every step run, s."""
+        self.missing = {"delta": 0, "range": 0}
+        """Measurements that should have been there but were not (each counts one vehicle-step)."""
+
+    def start(self) -> None:
+        n = len(self.vehicles)
+        self.peer = [
+            [
+                self.vehicles[int(self.nbr[i, d])].link.sysid if self.used[i, d] else None
+                for d in range(self.nbr.shape[1])
+            ]
+            for i in range(n)
+        ]
+        if isinstance(self.loop, LockstepLoop):
+            self.epoch0 = [self.loop.t_us] * n
+        else:
+            self.epoch0 = [self._latest_epoch(v) for v in self.vehicles]
+            tel = self.vehicles[0].tel
+            if tel.clock_offset_us is not None:
+                # Tick when the epoch's data is in: a period after epoch 0 (on the wall clock) plus a margin.
+                self.loop.realign = (
+                    self.epoch0[0] + self.period_us + tel.clock_offset_us
+                ) * 1e-6 + REALTIME_MARGIN_S
+        self.wall_start = self.clock.now()
+        self.cpu_start = time.process_time()
+        self.packets_start = self._packets()
+        if self.child_cpu is not None:
+            self.child_cpu_start = self.child_cpu()
+
+    def _packets(self) -> int:
+        return sum(v.link.stats.packets_in + v.link.stats.packets_out for v in self.vehicles)
+
+    def _latest_epoch(self, v: VehicleIO) -> int:
+        tel = v.tel
+        if tel.ranges:
+            return tel.ranges[-1].t_us  # the sensors' epoch (the emulator's step boundary)
+        if tel.detections:
+            return tel.detections[-1].t_us
+        return tel.positions[-1].t_us
+
+    @property
+    def tracking_est_m(self) -> float:
+        """|mean_i p_hat_i0|, m: the tracking error as the agents see it (computed on demand)."""
+        if not self.epochs:
+            return math.nan
+        est = self.agents.state.x[:, 0:2].mean(axis=0)
+        return float(math.hypot(est[0], est[1]))
+
+    def measurements(self, epochs: Sequence[int]) -> Measurements:
+        n, d = self.nbr.shape
+        period = self.period_us
+        delta = np.full((n, 2), np.nan)
+        ranges = np.full((n, d), np.nan)
+        target = np.full((n, 2), np.nan)
+        valid = np.zeros(n, dtype=bool)
+        for i, v in enumerate(self.vehicles):
+            tel, t = v.tel, epochs[i]
+            a, b = tel.position_at(t), tel.position_at(t - period)
+            if a is not None and b is not None:
+                delta[i, 0] = a.ned[0] - b.ned[0]
+                delta[i, 1] = a.ned[1] - b.ned[1]
+            else:
+                self.missing["delta"] += 1
+            got = tel.ranges_at(t, period)
+            for j, peer in enumerate(self.peer[i]):
+                if peer is not None:
+                    r = got.get(peer)
+                    if r is None:
+                        self.missing["range"] += 1
+                    else:
+                        ranges[i, j] = r.range_m
+            det = tel.detection_at(t, period)
+            if det is not None:
+                target[i, 0] = -det.ned[0]  # the agents want p_i - p_0: minus the camera's vector
+                target[i, 1] = -det.ned[1]
+                valid[i] = True
+        return Measurements(delta=delta, ranges=ranges, target=target, target_valid=valid, proximity=None)
+
+    def step(self, k: int) -> None:
+        epochs = [t0 + k * self.period_us for t0 in self.epoch0]
+        meas = self.measurements(epochs)
+        cmd = self.agents.step(meas, visible=meas.target_valid)
+        self.epochs.append(epochs[0])
+        for i, v in enumerate(self.vehicles):
+            stamp = epochs[i] // 1000
+            if self.kind == "acceleration":
+                spec = sp.acceleration_setpoint(cmd.accel[i], v.z_down_m, stamp, v.address)
+            else:
+                spec = sp.velocity_setpoint(cmd.velocity[i], v.z_down_m, stamp, v.address)
+            v.outbox.append(spec)
+        self.flight_t.append(self.loop.flight_time())
+        self.wall_end = self.clock.now()
+        self.cpu_end = time.process_time()
+        self.packets_end = self._packets()
+        if k == self.steps - 1 and self.child_cpu is not None:
+            self.child_cpu_end = self.child_cpu()
+
+
+def _fill_truth(
+    agents: SwarmAgents, truth: dict[str, np.ndarray], epochs: Sequence[int], period_us: int
+) -> dict[str, Any]:
+    """Copy the world's truth at the recorded steps' epochs into the recorder; returns alignment facts."""
+    rec = agents.rec
+    count = rec.count
+    index = {int(s): r for r, s in enumerate(truth["step"])}
+    rows = [index.get(int(round(t / period_us))) for t in epochs[:count]]
+    if count == 0 or any(r is None for r in rows):
+        return {"ground_truth": False, "missing_steps": sum(r is None for r in rows)}
+    r = np.array(rows, dtype=np.int64)
+    p = truth["p"][r]
+    rec.arrays["p"][:count] = p[..., :2]  # world x = north, y = east
+    rec.arrays["alt"][:count] = -p[..., 2]
+    rec.arrays["v"][:count] = truth["v"][r][..., :2]
+    rec.arrays["p0"][:count] = truth["p0"][r]
+    rec.arrays["v0"][:count] = truth["v0"][r]
+    offset = truth["mission_step"][r] - np.arange(count)
+    seen = rec.arrays["visible"][:count] > 0.5
+    return {
+        "ground_truth": True,
+        "target_clock_offset_steps": sorted({int(x) for x in offset}),
+        "visibility_mismatches": int((seen != truth["visible"][r]).sum()),
+    }
+
+
+def _links_of(loaded: LoadedMission, run_dir: Path | None, clock: Clock) -> list[Link]:
+    v = loaded.mission.vehicles
+    n = v.count
+    urls: list[tuple[str, int | None]]
+    if v.base_port is not None:
+        urls = [(f"udpin:127.0.0.1:{v.base_port + i}", i + 1) for i in range(n)]
+    else:
+        assert v.links is not None
+        by_id = {link.id: link for link in v.links}
+        urls = [(by_id[i + 1].url, by_id[i + 1].sysid) for i in range(n)]
+    links: list[Link] = []
+    try:
+        for i, (url, sysid) in enumerate(urls):
+            tlog = None if run_dir is None else run_dir / f"vehicle{i + 1}.tlog"
+            links.append(open_link(url, sysid=sysid, tlog=tlog, wall_clock=clock.wall))
+    except LinkError as exc:
+        for link in links:
+            link.close()
+        raise LinkError(str(exc), vehicle=len(links) + 1) from None
+    return links
+
+
+class _EventLog:
+    """events.jsonl written as the flight goes (a crash or a kill leaves the story so far); the run's
+    final, complete list replaces it at the end."""
+
+    def __init__(self, path: Path | None) -> None:
+        self._fh = open(path, "w", encoding="utf-8") if path is not None else None  # closed in close()
+
+    def write(self, event: dict[str, Any]) -> None:
+        if self._fh is not None:
+            self._fh.write(json.dumps(event) + "\n")
+            self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+
+
+def _loop_stats(loop: LockstepLoop | RealtimeLoop, period_s: float) -> dict[str, Any]:
+    work = np.array(loop.tick_wall) if loop.tick_wall else np.zeros(1)
+    out: dict[str, Any] = {
+        "ticks": loop.ticks,
+        "mean_tick_work_s": round(float(work.mean()), 6),
+        "max_tick_work_s": round(float(work.max()), 6),
+    }
+    if isinstance(loop, RealtimeLoop) and loop.lateness:
+        late = np.array(loop.lateness[: len(loop.phase_of_tick)])
+        formation = (
+            late[np.array([ph == "formation" for ph in loop.phase_of_tick], dtype=bool)]
+            if len(late)
+            else late
+        )
+        for name, values in (("all", late), ("formation", formation)):
+            if values.size:
+                out[name] = {
+                    "ticks": int(values.size),
+                    "max_late_s": round(float(values.max()), 6),
+                    "p99_late_s": round(float(np.quantile(values, 0.99)), 6),
+                    "mean_late_s": round(float(values.mean()), 6),
+                    "later_than_period": int((values > period_s).sum()),
+                }
+    return out
+
+
+def _type_counts(vehicles: Sequence[VehicleIO]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in vehicles:
+        for kind, count in v.tel.counts.items():
+            out[kind] = out.get(kind, 0) + count
+    return dict(sorted(out.items()))
+
+
+def _merge_events(
+    flight: Flight, monitor: list[dict[str, Any]], formation: Formation
+) -> list[dict[str, Any]]:
+    """Flight events and the desired-separation monitor (its ``t`` becomes ``mission_t``), by flight time."""
+    out = list(flight.events)
+    for ev in monitor:
+        k = int(ev["step"])
+        moved = {
+            "t": round(formation.flight_t[k], 6) if k < len(formation.flight_t) else None,
+            "mission_t": ev["t"],
+            **{key: v for key, v in ev.items() if key != "t"},
+        }
+        out.append(moved)
+    return sorted(out, key=lambda e: (e["t"] is None, e["t"] or 0.0))
+
+
+def run_fly(
+    loaded: LoadedMission,
+    run_dir: Path | None = None,
+    *,
+    overrides: dict[str, Any] | None = None,
+    realtime: bool = False,
+    stop: threading.Event | None = None,
+    clock: Clock | None = None,
+    progress: Progress | None = None,
+    engine: str = "auto",
+    config: FlightConfig | None = None,
+    port_rng: random.Random | None = None,
+) -> FlyResult:
+    """Fly ``loaded`` over MAVLink (see the module docstring) and write the run directory.
+
+    ``stop`` (set it on Ctrl-C) lands every vehicle and ends the run early; ``clock`` is injected for
+    tests; ``config`` overrides the sequence's timeouts (its ``streams_hz`` empty: the default plan).
+    Returns the metrics and how the flight ended; raises ConfigError for settings fly cannot use and
+    LinkError when the links cannot be opened. A KeyboardInterrupt (second Ctrl-C) kills the
+    emulator child and propagates at once.
+    """
+    m = loaded.mission
+    n = m.vehicles.count
+    clock = clock or MonotonicClock()
+    stop = stop or threading.Event()
+    external = m.vehicles.links is not None or m.vehicles.base_port is not None
+    if loaded.profile.autopilot != "px4":
+        raise ConfigError(
+            f"swarmctl fly flies PX4 vehicles; profile {loaded.profile.name} is {loaded.profile.autopilot}",
+            source=str(loaded.path),
+            key="vehicles.profile",
+        )
+    tmp: tempfile.TemporaryDirectory[str] | None = None
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        work = run_dir / "sitl"
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="swarmctl-fly-")
+        work = Path(tmp.name)
+    child: EmulatorProcess | None = None
+    wall_start = clock.now()
+    if external:
+        links = _links_of(loaded, run_dir, clock)
+    else:
+        child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng)
+        links = child.start(open_child_link(run_dir, clock.wall))
+    own = (GROUND_SYSID, GROUND_COMPID)
+    altitudes = m.altitudes(loaded.profile.altitude)
+    vehicles = [
+        VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own), altitudes[i]) for i in range(n)
+    ]
+    _, rng_comms, agent_seed = seeds(m.seed)
+    agents = SwarmAgents(loaded, rng_comms, agent_seed, m.steps, engine)
+    d = agents.params.nbr.shape[1]
+    # A compiled engine loads in the first call: do it now, not in the first formation step.
+    agents.warm_up(
+        Measurements(
+            delta=np.zeros((n, 2)),
+            ranges=np.full((n, d), np.nan),
+            target=np.full((n, 2), np.nan),
+            target_valid=np.zeros(n, dtype=bool),
+            proximity=None,
+        )
+    )
+    cfg = config or FlightConfig()
+    if not cfg.streams_hz:
+        cfg = dataclasses.replace(cfg, streams_hz=stream_plan(50.0 if realtime else 10.0))
+    loop: LockstepLoop | RealtimeLoop
+    if realtime:
+        loop = RealtimeLoop(vehicles, clock, m.period)
+    else:
+        loop = LockstepLoop(vehicles, clock, alive=child.alive if child is not None else None)
+    formation = Formation(loaded, vehicles, agents, loop, clock, child_cpu=child.cpu_now if child else None)
+    live = _EventLog(run_dir / "events.jsonl" if run_dir is not None else None)
+    flight = Flight(vehicles, clock, loop.flight_time, formation, stop, cfg, on_event=live.write)
+    if m.controller.collision is not None:
+        flight.event(
+            "collision_term_off",
+            kind="warning",
+            message="no MAVLink message carries proximity vectors: the collision term is off",
+        )
+    sim0: list[float] = []
+    wall0: list[float] = []
+    """Flight and wall clocks at the first tick (the flight proper starts there)."""
+
+    def on_tick() -> None:
+        if not sim0:
+            sim0.append(loop.flight_time())
+            wall0.append(clock.now())
+        if progress is not None:
+            k = flight.formation_step
+            elapsed = clock.now() - formation.wall_start if k >= 0 else math.nan
+            rtf = (k + 1) * m.period / elapsed if k >= 0 and elapsed > 0 else math.nan
+            progress(
+                FlyStatus(
+                    flight.phase,
+                    loop.flight_time(),
+                    k,
+                    m.steps,
+                    rtf,
+                    formation.tracking_est_m,
+                    tuple(v.tel.mode or "?" for v in vehicles),
+                )
+            )
+
+    loop_error: SwarmctlError | None = None
+    try:
+        gen = flight.run()
+        try:
+            if isinstance(loop, LockstepLoop):
+                loop.run(gen, on_tick)
+            else:
+                loop.run(gen, on_tick, lambda: flight.phase)
+        except SwarmctlError as exc:  # the loop itself failed: no more ticks, nothing more can be flown
+            loop_error = exc
+            flight.event("error", kind="error", message=str(exc))
+            gen.close()
+        sim_end, wall_end = loop.flight_time(), clock.now()
+        if child is not None:
+            if isinstance(loop, LockstepLoop) and loop_error is None:
+                child.request_stop()
+                loop.drain_until(child.reap, timeout_s=10.0)
+            child.stop()
+    except KeyboardInterrupt:
+        if child is not None:
+            child.kill()
+        raise
+    finally:
+        for v in vehicles:
+            v.link.close()
+        loop.close()
+        live.close()
+    error = loop_error or flight.error
+    interrupted = stop.is_set()
+
+    truth_info: dict[str, Any] = {"ground_truth": False}
+    if child is not None and child.truth_path.exists():
+        from sitl.mavlink.world_sensors import load_truth
+
+        truth_info = _fill_truth(agents, load_truth(child.truth_path), formation.epochs, formation.period_us)
+    if tmp is not None:
+        tmp.cleanup()
+    steps = agents.rec.count
+    formation_wall = formation.wall_end - formation.wall_start if steps else 0.0
+    transport = "mavlink-realtime" if realtime else "mavlink-lockstep"
+    metrics, series, arrays, monitor = run_metrics(
+        loaded, agents, transport=transport, wall_s=formation_wall, ground_truth=truth_info["ground_truth"]
+    )
+    events = _merge_events(flight, monitor, formation)
+    sim_total = sim_end - (sim0[0] if sim0 else sim_end)
+    wall_total = wall_end - (wall0[0] if wall0 else wall_start)
+    packets_in = sum(v.link.stats.packets_in for v in vehicles)
+    packets_out = sum(v.link.stats.packets_out for v in vehicles)
+    metrics["ground_truth"] = truth_info.pop("ground_truth")
+    metrics["flight"] = {
+        "completed": error is None,
+        "error": None if error is None else str(error),
+        "interrupted": interrupted,
+        "phase": flight.phase,
+        "formation_steps": steps,
+        "sim_s": round(sim_total, 6),
+        "wall_s": round(wall_total, 6),
+        "realtime_factor": round(sim_total / wall_total, 3) if wall_total > 0 else None,
+        "missing_measurements": formation.missing,
+        **truth_info,
+    }
+    formation_packets = formation.packets_end - formation.packets_start
+    metrics["mavlink"] = {
+        "packets_in": packets_in,
+        "packets_out": packets_out,
+        "formation_packets_per_s": round(formation_packets / formation_wall, 1)
+        if formation_wall > 0
+        else None,
+        "foreign_dropped": sum(v.link.stats.foreign for v in vehicles),
+        "by_type": _type_counts(vehicles),
+    }
+    child_cpu = None
+    if formation.child_cpu_start is not None and formation.child_cpu_end is not None:
+        child_cpu = round(formation.child_cpu_end - formation.child_cpu_start, 6)
+    metrics["cpu"] = {
+        "swarmctl_formation_s": round(formation.cpu_end - formation.cpu_start, 6) if steps else None,
+        "emulator_formation_s": child_cpu,
+        "emulator_total_s": None if child is None or child.cpu_s is None else round(child.cpu_s, 6),
+    }
+    metrics["loop"] = _loop_stats(loop, m.period)
+    if run_dir is not None:
+        write_run(run_dir, loaded, overrides, metrics, series, arrays, events)
+    return FlyResult(
+        metrics=metrics,
+        series=series,
+        arrays=arrays,
+        events=events,
+        run_dir=run_dir,
+        error=error,
+        interrupted=interrupted,
+    )

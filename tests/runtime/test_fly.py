@@ -1,0 +1,374 @@
+"""``swarmctl fly`` over real MAVLink against the built-in emulator (a child process, private loopback ports).
+
+Lockstep runs meet the headless scenario bounds; the comparison with the headless run of the same seed
+is bounded (and explained in docs/flying.md); a real-time run keeps its 10 Hz loop; Ctrl-C lands.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from swarmctl.mavlink import dialect
+from swarmctl.runtime.fly import FlyResult, run_fly
+from swarmctl.runtime.sim import run_headless
+from tests.conftest import MISSIONS, ROOT, mission
+
+T = 0.1
+PER_VEHICLE = [
+    "connected",
+    "preflight_ok",
+    "arm",
+    "takeoff",
+    "at_altitude",
+    "offboard",
+    "land",
+    "landed",
+    "disarmed",
+]
+_cache: dict[str, FlyResult] = {}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """fly(name, **overrides): each distinct run once per module, in its own run directory."""
+    base = tmp_path_factory.mktemp("fly")
+
+    def fly(name: str, realtime: bool = False, **overrides: Any) -> FlyResult:
+        key = json.dumps([name, realtime, overrides], sort_keys=True)
+        if key not in _cache:
+            out = base / f"run{len(_cache)}"
+            _cache[key] = run_fly(mission(name, **overrides), out, overrides=overrides, realtime=realtime)
+        return _cache[key]
+
+    yield fly
+    _cache.clear()
+
+
+def _completed(r: FlyResult) -> None:
+    m = r.metrics
+    assert r.error is None and m["flight"]["completed"], m["flight"]
+    assert m["ground_truth"] and m["flight"]["missing_measurements"] == {"delta": 0, "range": 0}
+    assert m["flight"]["target_clock_offset_steps"] == [0] and m["flight"]["visibility_mismatches"] == 0
+
+
+def test_lockstep_track_meets_the_headless_bounds(runs: Any) -> None:
+    r = runs("track")
+    _completed(r)
+    e = r.metrics["errors"]
+    msg = json.dumps(e)
+    assert r.metrics["transport"] == "mavlink-lockstep" and r.metrics["duration_s"] == 150
+    assert e["tracking"]["tail_mean"] < 0.1, msg
+    assert e["formation"]["tail_mean"] < 0.35, msg
+    assert e["relative_localization"]["tail_mean"] < 0.4, msg
+    assert e["target_position"]["tail_mean"] < 0.25, msg
+    assert r.metrics["tail_min_separation_m"] > 4.0
+    assert r.metrics["phase_spread_error_rad"] < 1e-3
+    assert e["tracking"]["settle_s"] is not None and e["tracking"]["settle_s"] < 90
+
+
+def test_lockstep_track_varying_stays_bounded(runs: Any) -> None:
+    r = runs("track_varying")
+    _completed(r)
+    assert r.metrics["errors"]["tracking"]["tail_max"] < 1.0 and r.metrics["duration_s"] == 200
+
+
+def test_lockstep_track_occlusion_keeps_tracking_through_the_window(runs: Any) -> None:
+    r = runs("track_occlusion")
+    _completed(r)
+    t = np.arange(r.series["tracking"].shape[0]) * T
+    inside = (t >= 27.3) & (t < 34.2)
+    assert r.metrics["occluded_steps"] == int(inside.sum()) == 69
+    visible = r.arrays["visible"]
+    assert not visible[inside][:, 2:].any() and visible[inside][:, :2].all()
+    err = r.series["target_position"]
+    assert err[inside].max() < 1.0
+    assert err[(t >= 40) & (t < 60)].mean() < 0.25
+    assert r.metrics["errors"]["target_position"]["tail_mean"] < 0.25
+
+
+def test_the_run_directory_holds_events_and_a_tlog_per_vehicle(runs: Any) -> None:
+    r = runs("track")
+    run_dir = r.run_dir
+    assert run_dir is not None
+    for name in ("mission.yaml", "metrics.json", "timeseries.csv", "events.jsonl"):
+        assert (run_dir / name).is_file(), name
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["transport"] == "mavlink-lockstep" and set(metrics["errors"]) == set(r.metrics["errors"])
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    kinds = [e["event"] for e in events]
+    assert kinds.count("formation_start") == kinds.count("formation_end") == 1
+    for vid in range(1, 5):
+        mine = [e for e in events if e.get("vehicle") == vid]
+        assert [e["event"] for e in mine] == PER_VEHICLE
+        assert all(a["t"] <= b["t"] for a, b in zip(mine, mine[1:], strict=False))
+    start = next(e for e in events if e["event"] == "formation_start")
+    end = next(e for e in events if e["event"] == "formation_end")
+    assert end["t"] - start["t"] == pytest.approx(150.0, abs=1e-6)  # 1500 periods of the emulator clock
+    lines = (run_dir / "timeseries.csv").read_text().splitlines()
+    assert len(lines) == 1501 and "v4_target_x" in lines[0]
+    for vid in range(1, 5):
+        log = dialect.mavlink_connection(str(run_dir / f"vehicle{vid}.tlog"))
+        counts: dict[str, int] = {}
+        setpoints = 0
+        last = 0.0
+        while (m := log.recv_match()) is not None:
+            counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+            assert m._timestamp >= last
+            last = m._timestamp
+            if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and m.type_mask == 3387:
+                setpoints += 1
+                assert m.target_system == vid and m.z == pytest.approx(-15.0)
+            if m.get_type() == "HEARTBEAT" and m.autopilot == 12:
+                assert m.get_srcSystem() == vid
+        log.close()
+        assert setpoints == 1500 and counts["UWB_RANGE"] >= 2 * 1500 and counts["SWARM_STEP_ACK"] > 1500
+        assert counts["COMMAND_ACK"] >= 5 and counts["TARGET_DETECTION"] >= 1500
+
+
+def test_same_seed_as_headless_bounded_difference(runs: Any) -> None:
+    """The emulator has no process noise and exact odometry, so the MAVLink run is at least as good."""
+    h = run_headless(mission("track"))
+    f = runs("track")
+    for name, margin in (
+        ("tracking", 0.01),
+        ("relative_localization", 0.02),
+        ("target_position", 0.01),
+        ("target_velocity", 0.02),
+        ("formation", 0.02),
+    ):
+        assert f.metrics["errors"][name]["tail_mean"] <= h.metrics["errors"][name]["tail_mean"] + margin, name
+    # The oscillators only see relayed phases: they agree to the float32 of the first camera bearing.
+    assert np.abs(f.arrays["theta"] - h.arrays["theta"]).max() < 1e-6
+
+
+EMULATOR_NOISE = {
+    "sensors": {"odometry_noise": 0.0, "range_noise": 0.01, "target_noise": 0.01, "camera_fov_deg": 90},
+    "world": {"process_noise": 0.0},
+}
+
+
+def test_with_the_emulators_noise_model_only_the_physics_differs(runs: Any) -> None:
+    h = run_headless(mission("track", **EMULATOR_NOISE))
+    f = runs("track", **EMULATOR_NOISE)
+    _completed(f)
+    tail = slice(-375, None)
+
+    def diff(name: str) -> float:
+        return float(np.abs(h.series[name] - f.series[name])[tail].mean())
+
+    # Estimation sees the same ranges, camera and odometry: it agrees to a few millimetres.
+    assert diff("relative_localization") < 0.002 and diff("target_position") < 0.002
+    assert diff("target_velocity") < 0.005 and diff("tracking") < 0.005
+    # The formation itself differs by the emulator's integration (semi-implicit, 100 Hz, PX4 limits).
+    assert 0.005 < diff("formation") < 0.06
+    assert np.abs(f.arrays["theta"] - h.arrays["theta"]).max() < 1e-6
+    # Exactly: over a step the emulator moves T v + 0.55 T^2 u (ten 10 ms semi-implicit Euler ticks), the
+    # headless double integrator T v (eq. dynamic): a lead of 0.55 T^2 u that the agents' model leaves out.
+    p, v, u = f.arrays["p"], f.arrays["v"], f.arrays["accel"]
+    delta = p[1:] - p[:-1]
+    assert np.abs(delta - (T * v[:-1] + 0.55 * T * T * u[:-1])).max() < 1e-6
+    assert np.abs(delta - T * v[:-1]).max() > 2e-3
+
+
+def test_lockstep_runs_are_deterministic(runs: Any) -> None:
+    a, b = runs("track", duration=20), runs("track", duration=20, seed=1)  # two runs, same numbers
+    assert a.run_dir != b.run_dir
+    assert (a.run_dir / "timeseries.csv").read_bytes() == (b.run_dir / "timeseries.csv").read_bytes()  # type: ignore
+
+
+def test_realtime_keeps_its_10_hz_loop_and_converges_as_in_lockstep(runs: Any) -> None:
+    rt = runs("track", realtime=True, duration=20)
+    _completed(rt)
+    loop = rt.metrics["loop"]["formation"]
+    assert rt.metrics["transport"] == "mavlink-realtime" and loop["ticks"] == 200
+    assert loop["later_than_period"] == 0 and loop["max_late_s"] < T
+    ls = runs("track", duration=20)
+    for name, tol in (
+        ("tracking", 0.1),
+        ("formation", 0.15),
+        ("relative_localization", 0.05),
+        ("target_position", 0.05),
+    ):
+        assert abs(rt.metrics["errors"][name]["final"] - ls.metrics["errors"][name]["final"]) < tol, name
+    form = rt.series["formation"]
+    assert form[-20:].mean() < 0.5 * form[:20].mean()  # converging
+
+
+# ---------------------------------------------------------------------------- the command line
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _swarmctl(*args: str, **kw: Any) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "swarmctl", *args],
+        cwd=ROOT,
+        env=_env(),
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        **kw,
+    )
+
+
+def _wait_for_event(path: Path, event: str, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and any(
+            json.loads(line).get("event") == event for line in path.read_text().splitlines() if line.strip()
+        ):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"no {event} in {path} within {timeout_s} s")
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def test_ctrl_c_lands_every_vehicle_writes_the_outputs_and_exits_130(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = _swarmctl("fly", str(MISSIONS / "track.yaml"), "--duration", "3000", "--out", str(out))
+    try:
+        _wait_for_event(out / "events.jsonl", "formation_start")
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "landing every vehicle" in stderr and "interrupted: every vehicle landed" in stderr
+    assert "Traceback" not in stderr and "flight interrupted" in stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["flight"]["interrupted"] and 0 < metrics["flight"]["formation_steps"] < 30000
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    for vid in range(1, 5):
+        assert [e["event"] for e in events if e.get("vehicle") == vid][-3:] == ["land", "landed", "disarmed"]
+
+
+def test_a_second_ctrl_c_aborts_at_once(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = _swarmctl("fly", str(MISSIONS / "track.yaml"), "--duration", "3000", "--out", str(out))
+    try:
+        _wait_for_event(out / "events.jsonl", "formation_start")
+        child = _children(proc.pid)
+        assert len(child) == 1  # the emulator
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        start = time.monotonic()
+        _, stderr = proc.communicate(timeout=30)
+        took = time.monotonic() - start
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "swarmctl: interrupted" in stderr and took < 5.0
+    assert (
+        not Path(f"/proc/{child[0]}").exists() or "Z" in Path(f"/proc/{child[0]}/stat").read_text().split()[2]
+    )
+
+
+def test_fly_and_sitl_help_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from swarmctl.cli import main
+
+    for argv in (["fly", "--help"], ["sitl", "--help"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 0 and "usage: swarmctl" in capsys.readouterr().out
+    assert main(["sitl"]) == 2 and "give a MISSION or --vehicles N" in capsys.readouterr().err
+    doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())
+    doc["vehicles"]["links"] = [
+        {"id": i, "url": "udpin:127.0.0.1:14540" if i > 1 else "http://x"} for i in range(1, 5)
+    ]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    assert main(["fly", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "vehicles.links[0].url: unknown link URL 'http://x'" in err
+    doc["vehicles"]["profile"] = "crazyflie"
+    doc["vehicles"]["links"] = None
+    bad.write_text(yaml.safe_dump(doc))
+    assert main(["fly", str(bad), "--out", str(tmp_path / "r")]) == 2
+    assert "swarmctl fly flies PX4 vehicles; profile crazyflie is crazyflie" in capsys.readouterr().err
+
+
+def _free_block(n: int) -> int:
+    rng = random.Random()
+    for _ in range(100):
+        base = rng.randrange(20000, 31000)
+        socks = []
+        try:
+            for port in [*range(base, base + n), *range(base + 40, base + 40 + n)]:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port block")
+
+
+def test_sitl_serves_n_vehicles_until_ctrl_c() -> None:
+    base = _free_block(2)
+    proc = _swarmctl("sitl", "--vehicles", "2", "--base-port", str(base))
+    try:
+        assert proc.stdout is not None
+        lines = [proc.stdout.readline() for _ in range(3)]
+        assert "2 vehicle(s), real time" in lines[0]
+        assert f"udpin://127.0.0.1:{base + 1}" in lines[2] and f"vehicle at 127.0.0.1:{base + 41}" in lines[2]
+        listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        listener.bind(("127.0.0.1", base + 1))
+        listener.settimeout(5.0)
+        msgs = dialect.load().MAVLink(None).parse_buffer(listener.recv(65535))
+        listener.close()
+        assert msgs and {m.get_srcSystem() for m in msgs} == {2}
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0
+
+
+def test_fly_an_external_lockstep_emulator_by_base_port(tmp_path: Path) -> None:
+    base = _free_block(4)
+    doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())
+    doc["vehicles"]["base_port"] = base
+    doc["duration"] = 10
+    path = tmp_path / "external.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    sitl = _swarmctl(
+        "sitl", str(path), "--lockstep", "--base-port", str(base), "--truth", str(tmp_path / "t.npz")
+    )
+    try:
+        assert sitl.stdout is not None and "lockstep" in sitl.stdout.readline()
+        r = run_fly(mission("track", duration=10, vehicles={**doc["vehicles"]}), tmp_path / "run")
+        sitl.send_signal(signal.SIGINT)
+        sitl.communicate(timeout=20)
+    finally:
+        sitl.kill()
+    assert (
+        r.error is None and r.metrics["flight"]["completed"] and r.metrics["transport"] == "mavlink-lockstep"
+    )
+    assert r.metrics["ground_truth"] is False and r.metrics["errors"] is None  # the truth is the emulator's
+    assert r.metrics["flight"]["formation_steps"] == 100 and (tmp_path / "t.npz").is_file()
+    assert (tmp_path / "run" / "timeseries.csv").read_text().count("\n") == 101
