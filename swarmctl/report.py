@@ -11,6 +11,7 @@ from sitl.target import max_speed
 from .config.loader import LoadedMission
 from .core import graph, pattern
 from .runtime.metrics import SERIES
+from .runtime.params import agent_params
 
 LABELS = {
     "tracking": "tracking |e_t| (m)",
@@ -37,6 +38,14 @@ def check_lines(lm: LoadedMission) -> list[str]:
     v0 = max_speed(m.target, t, m.steps)
     need = v0 + vc
     gains = np.array(m.formation.coupling) if m.formation.coupling else pattern.default_coupling(n)
+    kind = c.setpoint or prof.setpoint
+    params = agent_params(m, prof)
+    lead = ""
+    if kind == "velocity":
+        lead = (f"; velocity setpoint = v_hat + {params.velocity_lead_s:.4g} s x u ("
+                + (f"compensating the profile's tau = {prof.velocity_time_constant:g} s"
+                   if c.velocity_compensation else "the paper's T; the vehicle realises "
+                   f"{params.accel_gain:.3g} of u") + ")")
     lines = [
         f"{lm.path}: valid ({m.name}: {n} x {prof.name} [{lm.profile_path}], {m.duration:g} s at T = {t:g} s, "
         f"seed {m.seed})",
@@ -59,12 +68,14 @@ def check_lines(lm: LoadedMission) -> list[str]:
         + ("OK" if need < prof.max_speed else "NOT ENOUGH"),
         f"phase graph: {m.formation.phase_graph}; coupling K = [{', '.join(f'{k:g}' for k in gains)}]"
         + (" (paper's rule)" if m.formation.coupling is None else ""),
-        f"setpoint: {c.setpoint or prof.setpoint}; U_trac = {c.u_max:g} m/s^2; collision term: "
+        f"setpoint: {kind}; U_trac = {c.u_max:g} m/s^2" + lead,
+        "collision term: "
         + (
             "off"
             if c.collision is None
             else f"k1 = {c.collision.k1:g}, k2 = {c.collision.k2:g}, d_safe = {c.collision.d_safe:g} m, "
-            f"U_safe = {c.collision.u_max:g} m/s^2"
+            f"U_safe = {c.collision.u_max:g} m/s^2; priority yield "
+            + (f"inside {c.collision.yield_distance * c.collision.d_safe:.3g} m" if c.collision.priority else "off")
         ),
     ]
     warnings = [f"warning: {key}: {msg}" for key, msg in lm.warnings]

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from sitl import sensors
 from sitl.mavlink.config import ClockMode, EmulatorConfig, PortLayout, VehicleProfile
 from sitl.mavlink.px4 import Mode
-from sitl.mavlink.sensing import RangeMeasurement, SwarmSensorFrame
+from sitl.mavlink.sensing import SwarmSensorFrame
 from sitl.target import Target
 from swarmctl.config.mission import Mission
 from swarmctl.config.vehicle import VehicleProfile as Airframe

@@ -1,9 +1,9 @@
 """Pure decoders: pymavlink messages -> small measurement and state records.
 
 The samples that arrive every step are NamedTuples (immutable, and about four times cheaper to
-build than frozen dataclasses). Times are the vehicle's clock in integer microseconds (``time_boot_ms`` / ``time_usec``; integers so that
-samples of one instant compare equal); positions and velocities
-are the vehicle's local NED frame (m, m/s), origin at its home.
+build than frozen dataclasses). Times are the vehicle's clock in integer microseconds
+(``time_boot_ms`` / ``time_usec``; integers so that samples of one instant compare equal); positions
+and velocities are the vehicle's local NED frame (m, m/s), origin at its home.
 """
 
 from __future__ import annotations

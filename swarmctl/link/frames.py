@@ -186,7 +186,7 @@ class FrameCodec:
             values = layout.unpack(body)
             frame = Frame(layout.name, msgid, data[i + 5], data[i + 6], data[i + 4], data[i:end])
             if layout.flat is not None:
-                frame.__dict__.update(zip(layout.flat, values))
+                frame.__dict__.update(zip(layout.flat, values, strict=True))
                 out.append(frame)
                 i = end
                 continue
