@@ -25,7 +25,6 @@ import os
 import platform
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -72,7 +71,8 @@ def fly_once(path: Path, out: Path) -> dict[str, Any]:
         "flight_realtime_factor": m["flight"]["realtime_factor"],
         "formation_wall_s": m["wall_s"],
         "swarmctl_ms_per_step": round(1e3 * cpu["swarmctl_formation_s"] / steps, 3),
-        "emulator_ms_per_step": None if cpu["emulator_formation_s"] is None
+        "emulator_ms_per_step": None
+        if cpu["emulator_formation_s"] is None
         else round(1e3 * cpu["emulator_formation_s"] / steps, 3),
         "packets_per_s": packets,
         "packets_per_step": round(packets * m["wall_s"] / steps, 1) if packets else None,
@@ -85,17 +85,22 @@ def emulator_alone(n: int, seconds: float) -> dict[str, Any]:
     from sitl.mavlink import ClockMode, Emulator, EmulatorConfig, PortLayout
 
     base = 20000 + (os.getpid() * 131 + n * 977) % 10000
-    cfg = EmulatorConfig.grid(n, ports=PortLayout(api_remote_base=base, api_bind_base=base + max(40, n)),
-                              clock=ClockMode.REALTIME)
-    stop = threading.Event()
+    cfg = EmulatorConfig.grid(
+        n, ports=PortLayout(api_remote_base=base, api_bind_base=base + max(40, n)), clock=ClockMode.REALTIME
+    )
     with Emulator(cfg) as emu:
         emu.run(duration_s=0.5)  # settle (first streams, compiled kernels loaded)
         start_cpu, start_wall = time.process_time(), time.monotonic()
-        emu.run(duration_s=seconds, stop_event=stop)
+        emu.run(duration_s=seconds)
         cpu, wall = time.process_time() - start_cpu, time.monotonic() - start_wall
         packets = emu.stats.packets_out
-    return {"n": n, "core_share": round(cpu / wall, 4), "packets_out_total": packets, "seconds": round(wall, 2),
-            "overruns": emu.stats.overruns}
+    return {
+        "n": n,
+        "core_share": round(cpu / wall, 4),
+        "packets_out_total": packets,
+        "seconds": round(wall, 2),
+        "overruns": emu.stats.overruns,
+    }
 
 
 def main() -> int:
@@ -120,22 +125,34 @@ def main() -> int:
             best["duration_s"] = duration
             best["realtime_factor_all_runs"] = [r["realtime_factor"] for r in runs]
             rows.append(best)
-            print(f"n={n:3d}  {best['realtime_factor']:7.1f}x real time (runs: "
-                  f"{', '.join(f'{r:.1f}' for r in best['realtime_factor_all_runs'])}; whole flight "
-                  f"{best['flight_realtime_factor']:.1f}x)  CPU per step: swarmctl {best['swarmctl_ms_per_step']} ms, "
-                  f"emulator {best['emulator_ms_per_step']} ms  {best['packets_per_s']:.0f} packets/s "
-                  f"({best['packets_per_step']} per step)", flush=True)
+            print(
+                f"n={n:3d}  {best['realtime_factor']:7.1f}x real time (runs: "
+                f"{', '.join(f'{r:.1f}' for r in best['realtime_factor_all_runs'])}; whole flight "
+                f"{best['flight_realtime_factor']:.1f}x)  CPU per step: swarmctl "
+                f"{best['swarmctl_ms_per_step']} ms, emulator {best['emulator_ms_per_step']} ms  "
+                f"{best['packets_per_s']:.0f} packets/s "
+                f"({best['packets_per_step']} per step)",
+                flush=True,
+            )
     alone: list[dict[str, Any]] = []
     if args.emulator_alone:
         for n in args.alone_sizes:
             row = emulator_alone(n, 10.0)
             alone.append(row)
-            print(f"emulator alone, real time, PX4 default streams, n={n:3d}: {100 * row['core_share']:.1f} % of one "
-                  f"core, {row['packets_out_total'] / row['seconds']:.0f} packets/s", flush=True)
+            print(
+                f"emulator alone, real time, PX4 default streams, n={n:3d}: "
+                f"{100 * row['core_share']:.1f} % of one core, "
+                f"{row['packets_out_total'] / row['seconds']:.0f} packets/s",
+                flush=True,
+            )
     doc = {
         "benchmark": "fly (lockstep, loopback UDP, built-in emulator as a child process)",
-        "machine": {"cpu": platform.machine(), "cores": os.cpu_count(), "python": platform.python_version(),
-                    "numpy": np.__version__},
+        "machine": {
+            "cpu": platform.machine(),
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+        },
         "rows": rows,
         "emulator_alone_realtime": alone,
     }

@@ -80,7 +80,7 @@ def _status_line(st: Any) -> str:
     from collections import Counter
 
     modes = " ".join(f"{mode} x{count}" for mode, count in Counter(st.modes).most_common())
-    if st.step >= 0:
+    if st.phase == "formation" and st.step >= 0:
         where = (f"step {st.step + 1}/{st.steps}, {st.realtime_factor:5.1f}x real time, "
                  f"|e_t| ~ {st.tracking_est_m:.3f} m")
     else:

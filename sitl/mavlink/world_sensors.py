@@ -141,11 +141,15 @@ class WorldSensors:
         rel[:, :2] = p0[None, :] - xy - s.target_noise * noise[:, 2:4]  # minus the headless q_i0 noise
         rel[:, 2] = alt  # the target is on the ground, z = 0
         std = s.range_noise
-        ranges = [[(j, r, std) for j, r in zip(peers, row, strict=True) if r == r]  # NaN: slot unused
-                  for peers, row in zip(self._peers, d.tolist(), strict=True)]
+        ranges = [
+            [(j, r, std) for j, r in zip(peers, row, strict=True) if r == r]  # NaN: slot unused
+            for peers, row in zip(self._peers, d.tolist(), strict=True)
+        ]
         vel = self._emulator.velocities() if self._emulator is not None else self._no_velocity
         self._rows.append((step, k, p3, vel, p0, self.target.velocity.copy(), visible))
-        return SwarmSensorFrame(ranges=ranges, target_ned=rel, target_valid=visible, target_std=self._target_std)
+        return SwarmSensorFrame(
+            ranges=ranges, target_ned=rel, target_valid=visible, target_std=self._target_std
+        )
 
     def truth(self) -> dict[str, np.ndarray]:
         """Per emulator step: ``step`` (S,), ``mission_step`` (S,; -1 before the start), ``p``/``v`` (S, n, 3)

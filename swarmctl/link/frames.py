@@ -119,8 +119,16 @@ class FrameCodec:
                 if par.default is not inspect.Parameter.empty
             }
             flat = None if any(n > 1 or is_char for _, n, is_char in fields) else tuple(f[0] for f in fields)
-            layout = _Layout(str(cls.msgname), int(cls.crc_extra), int(cls.unpacker.size), cls.unpacker.unpack,
-                             cls.unpacker.pack, fields, defaults, flat)
+            layout = _Layout(
+                str(cls.msgname),
+                int(cls.crc_extra),
+                int(cls.unpacker.size),
+                cls.unpacker.unpack,
+                cls.unpacker.pack,
+                fields,
+                defaults,
+                flat,
+            )
             self._layouts[msgid] = layout
         return layout
 

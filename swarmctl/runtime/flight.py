@@ -333,10 +333,12 @@ class Flight:
 
     def _configure(self, v: VehicleIO) -> Tick:
         for msg_id, hz in self.cfg.streams_hz:
-            result = yield from self.command(v, cmds.set_message_interval(msg_id, hz), accept=(0, 3))
+            # A stream the autopilot will not set is not fatal: the sequence works at any position rate.
+            result = yield from self.command(v, cmds.set_message_interval(msg_id, hz), accept=(0, 1, 2, 3, 4))
             if result != 0 and hz > 0:
                 self.event("stream_unsupported", v, kind="warning", message_id=msg_id)
-        yield from self.command(v, cmds.request_message(MSG_HOME_POSITION))
+        # PX4 streams HOME_POSITION too; the request only makes it come sooner (older PX4: UNSUPPORTED).
+        yield from self.command(v, cmds.request_message(MSG_HOME_POSITION), accept=(0, 1, 2, 3, 4))
         asked = self.flight_time()
         while v.tel.home is None:
             self._check_link(v)
@@ -445,9 +447,11 @@ class Flight:
         while tel.armed:
             self._check_link(v)
             if self.flight_time() - touchdown > self.cfg.disarm_wait_s:
+                # PX4 auto-disarms a couple of seconds after landing; if it did not, ask once.
                 yield from self.command(v, cmds.disarm())
                 self.event("disarm", v)
-                touchdown = math.inf
+                yield from self._wait(v, "still armed after disarming", lambda: not tel.armed, 5.0)
+                break
             yield
         self.event("disarmed", v)
 

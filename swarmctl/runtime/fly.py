@@ -602,7 +602,9 @@ def run_fly(
     clock = clock or MonotonicClock()
     stop = stop or threading.Event()
     external = m.vehicles.links is not None or m.vehicles.base_port is not None
-    if loaded.profile.autopilot != "px4":
+    if external and loaded.profile.autopilot != "px4":
+        # The built-in emulator flies any profile as a PX4 vehicle with that airframe's limits;
+        # real vehicles must speak PX4's offboard protocol.
         raise ConfigError(
             f"swarmctl fly flies PX4 vehicles; profile {loaded.profile.name} is {loaded.profile.autopilot}",
             source=str(loaded.path),
@@ -615,18 +617,6 @@ def run_fly(
     else:
         tmp = tempfile.TemporaryDirectory(prefix="swarmctl-fly-")
         work = Path(tmp.name)
-    child: EmulatorProcess | None = None
-    wall_start = clock.now()
-    if external:
-        links = _links_of(loaded, run_dir, clock)
-    else:
-        child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng)
-        links = child.start(open_child_link(run_dir, clock.wall))
-    own = (GROUND_SYSID, GROUND_COMPID)
-    altitudes = m.altitudes(loaded.profile.altitude)
-    vehicles = [
-        VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own), altitudes[i]) for i in range(n)
-    ]
     _, rng_comms, agent_seed = seeds(m.seed)
     agents = SwarmAgents(loaded, rng_comms, agent_seed, m.steps, engine)
     d = agents.params.nbr.shape[1]
@@ -640,49 +630,66 @@ def run_fly(
             proximity=None,
         )
     )
-    cfg = config or FlightConfig()
-    if not cfg.streams_hz:
-        cfg = dataclasses.replace(cfg, streams_hz=stream_plan(50.0 if realtime else 10.0))
-    loop: LockstepLoop | RealtimeLoop
-    if realtime:
-        loop = RealtimeLoop(vehicles, clock, m.period)
+    child: EmulatorProcess | None = None
+    wall_start = clock.now()
+    if external:
+        links = _links_of(loaded, run_dir, clock)
     else:
-        loop = LockstepLoop(vehicles, clock, alive=child.alive if child is not None else None)
-    formation = Formation(loaded, vehicles, agents, loop, clock, child_cpu=child.cpu_now if child else None)
-    live = _EventLog(run_dir / "events.jsonl" if run_dir is not None else None)
-    flight = Flight(vehicles, clock, loop.flight_time, formation, stop, cfg, on_event=live.write)
-    if m.controller.collision is not None:
-        flight.event(
-            "collision_term_off",
-            kind="warning",
-            message="no MAVLink message carries proximity vectors: the collision term is off",
-        )
-    sim0: list[float] = []
-    wall0: list[float] = []
-    """Flight and wall clocks at the first tick (the flight proper starts there)."""
-
-    def on_tick() -> None:
-        if not sim0:
-            sim0.append(loop.flight_time())
-            wall0.append(clock.now())
-        if progress is not None:
-            k = flight.formation_step
-            elapsed = clock.now() - formation.wall_start if k >= 0 else math.nan
-            rtf = (k + 1) * m.period / elapsed if k >= 0 and elapsed > 0 else math.nan
-            progress(
-                FlyStatus(
-                    flight.phase,
-                    loop.flight_time(),
-                    k,
-                    m.steps,
-                    rtf,
-                    formation.tracking_est_m,
-                    tuple(v.tel.mode or "?" for v in vehicles),
-                )
-            )
-
-    loop_error: SwarmctlError | None = None
+        child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng)
+        links = child.start(open_child_link(run_dir, clock.wall))
+    closers: list[Callable[[], None]] = [link.close for link in links]
     try:
+        own = (GROUND_SYSID, GROUND_COMPID)
+        altitudes = m.altitudes(loaded.profile.altitude)
+        vehicles = [
+            VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own), altitudes[i]) for i in range(n)
+        ]
+        cfg = config or FlightConfig()
+        if not cfg.streams_hz:
+            cfg = dataclasses.replace(cfg, streams_hz=stream_plan(50.0 if realtime else 10.0))
+        loop: LockstepLoop | RealtimeLoop
+        if realtime:
+            loop = RealtimeLoop(vehicles, clock, m.period)
+        else:
+            loop = LockstepLoop(vehicles, clock, alive=child.alive if child is not None else None)
+        closers.append(loop.close)
+        formation = Formation(
+            loaded, vehicles, agents, loop, clock, child_cpu=child.cpu_now if child else None
+        )
+        live = _EventLog(run_dir / "events.jsonl" if run_dir is not None else None)
+        closers.append(live.close)
+        flight = Flight(vehicles, clock, loop.flight_time, formation, stop, cfg, on_event=live.write)
+        if m.controller.collision is not None:
+            flight.event(
+                "collision_term_off",
+                kind="warning",
+                message="no MAVLink message carries proximity vectors: the collision term is off",
+            )
+        sim0: list[float] = []
+        wall0: list[float] = []
+        """Flight and wall clocks at the first tick (the flight proper starts there)."""
+
+        def on_tick() -> None:
+            if not sim0:
+                sim0.append(loop.flight_time())
+                wall0.append(clock.now())
+            if progress is not None:
+                k = flight.formation_step
+                elapsed = clock.now() - formation.wall_start if k >= 0 else math.nan
+                rtf = (k + 1) * m.period / elapsed if k >= 0 and elapsed > 0 else math.nan
+                progress(
+                    FlyStatus(
+                        flight.phase,
+                        loop.flight_time(),
+                        k,
+                        m.steps,
+                        rtf,
+                        formation.tracking_est_m,
+                        tuple(v.tel.mode or "?" for v in vehicles),
+                    )
+                )
+
+        loop_error: SwarmctlError | None = None
         gen = flight.run()
         try:
             if isinstance(loop, LockstepLoop):
@@ -699,15 +706,13 @@ def run_fly(
                 child.request_stop()
                 loop.drain_until(child.reap, timeout_s=10.0)
             child.stop()
-    except KeyboardInterrupt:
+    except BaseException:  # a second Ctrl-C, or a bug: stop the emulator now (it would go with us anyway)
         if child is not None:
             child.kill()
         raise
     finally:
-        for v in vehicles:
-            v.link.close()
-        loop.close()
-        live.close()
+        for close in reversed(closers):
+            close()
     error = loop_error or flight.error
     interrupted = stop.is_set()
 

@@ -46,6 +46,7 @@ class ScriptedPx4:
     received: list[tuple[str, Any]] = field(default_factory=list)
     landed_for: float = 0.0
     climb_m_s: float = 3.0
+    auto_disarm: bool = True
 
     def tick(self) -> None:
         out: list[tuple[str, dict[str, Any]]] = []
@@ -125,7 +126,7 @@ class ScriptedPx4:
             self.z = min(0.0, self.z + 3.0 * T)
             if self.z == 0.0:
                 self.landed_for += T
-                if self.landed_for >= 1.0:
+                if self.landed_for >= 1.0 and self.auto_disarm:
                     self.armed, self.mode = False, "HOLD"
 
     def _telemetry(self) -> list[tuple[str, dict[str, Any]]]:
@@ -268,6 +269,16 @@ def test_the_whole_sequence_in_order() -> None:
             before.append(c)
     assert len(before) >= 5 and all(mask == 3576 and z == -6.0 for mask, z in before)
     assert not px.armed and px.z == 0.0
+
+
+def test_without_the_auto_disarm_swarmctl_disarms_after_the_touchdown() -> None:
+    flight, (px,), _ = fly([{"auto_disarm": False}])
+    assert flight.error is None and not px.armed and px.commands()[-1] == 400
+    assert events(flight, 1)[-4:] == ["land", "landed", "disarm", "disarmed"]
+    landed, disarm = (
+        next(e["t"] for e in flight.events if e["event"] == name) for name in ("landed", "disarm")
+    )
+    assert disarm - landed == pytest.approx(5.1, abs=0.15)  # FlightConfig.disarm_wait_s, then one tick
 
 
 def test_vehicles_wait_for_each_other_before_the_formation() -> None:

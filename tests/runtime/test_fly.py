@@ -7,6 +7,7 @@ is bounded (and explained in docs/flying.md); a real-time run keeps its 10 Hz lo
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import signal
@@ -97,6 +98,25 @@ def test_lockstep_track_occlusion_keeps_tracking_through_the_window(runs: Any) -
     assert err[inside].max() < 1.0
     assert err[(t >= 40) & (t < 60)].mean() < 0.25
     assert r.metrics["errors"]["target_position"]["tail_mean"] < 0.25
+
+
+def test_a_lab_mission_flies_with_velocity_setpoints_and_no_collision_term(runs: Any) -> None:
+    """Crazyflie profile, 1 m altitude, velocity setpoints: the built-in emulator flies any profile as PX4."""
+    r = runs("lab_constant")
+    _completed(r)
+    e = r.metrics["errors"]
+    assert e["tracking"]["tail_mean"] < 0.1 and e["formation"]["tail_mean"] < 0.25, json.dumps(e)
+    assert e["relative_localization"]["tail_mean"] < 0.1 and e["target_position"]["tail_mean"] < 0.05
+    assert r.metrics["tail_min_separation_m"] > 0.3
+    assert any(ev["event"] == "collision_term_off" for ev in r.events)
+    log = dialect.mavlink_connection(str(r.run_dir / "vehicle2.tlog"))  # type: ignore[operator]
+    masks = set()
+    while (m := log.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
+        masks.add(m.type_mask)
+        if m.type_mask == 3523:
+            assert m.z == pytest.approx(-1.0) and m.vz == 0.0 and math.hypot(m.vx, m.vy) <= 1.0 + 1e-6
+    log.close()
+    assert masks == {3576, 3523}  # the hold before Offboard, then velocities (the profile's max 1 m/s)
 
 
 def test_the_run_directory_holds_events_and_a_tlog_per_vehicle(runs: Any) -> None:
@@ -304,6 +324,7 @@ def test_fly_and_sitl_help_and_bad_input(tmp_path: Path, capsys: pytest.CaptureF
     assert err.count("\n") == 0 and "vehicles.links[0].url: unknown link URL 'http://x'" in err
     doc["vehicles"]["profile"] = "crazyflie"
     doc["vehicles"]["links"] = None
+    doc["vehicles"]["base_port"] = 14540  # real vehicles: they must be PX4 (the built-in SITL flies any)
     bad.write_text(yaml.safe_dump(doc))
     assert main(["fly", str(bad), "--out", str(tmp_path / "r")]) == 2
     assert "swarmctl fly flies PX4 vehicles; profile crazyflie is crazyflie" in capsys.readouterr().err

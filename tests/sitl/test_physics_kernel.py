@@ -17,8 +17,6 @@ from sitl.mavlink.codec import Codec
 from sitl.mavlink.physics import Limits, PointMassSwarm
 from swarmctl.mavlink import dialect
 
-pytest.importorskip("numba")
-
 
 def _limits(rng: np.random.Generator, n: int) -> Limits:
     u = rng.uniform
