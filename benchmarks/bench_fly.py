@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -40,22 +39,10 @@ from swarmctl.runtime.fly import run_fly  # noqa: E402
 
 
 def scaled_mission(n: int, tmp: Path, duration: float) -> Path:
-    """``missions/track.yaml`` for n vehicles (n = 4: the file itself, with the duration)."""
-    doc = yaml.safe_load((ROOT / "missions" / "track.yaml").read_text())
-    doc["duration"] = duration
-    if n != 4:
-        rng = np.random.default_rng(n)
-        radius = max(4.0, 3.0 * n / (2 * np.pi))
-        doc["name"] = f"track-n{n}"
-        doc["vehicles"]["count"] = n
-        doc["vehicles"]["initial_positions"] = rng.uniform(-radius, radius, (n, 2)).round(3).tolist()
-        doc["topology"] = {"kind": "circulant", "offsets": [1, 2], "weight": 0.2, "target_weight": 0.2}
-        doc["formation"]["radius"] = float(radius)
-        doc["formation"]["phase_step"] = float(0.05 * 4.0 / radius)
-        doc["formation"]["phase_weight"] = 1.0 / (n - 1)
-    path = tmp / f"track_n{n}.yaml"
-    path.write_text(yaml.safe_dump(doc))
-    return path
+    """``missions/track.yaml`` for n vehicles, as bench_headless.py scales it, with the duration."""
+    from bench_headless import scaled_mission as scale
+
+    return scale(n, tmp, duration)
 
 
 def fly_once(path: Path, out: Path) -> dict[str, Any]:

@@ -28,10 +28,17 @@ from swarmctl.runtime.params import agent_params  # noqa: E402
 from swarmctl.runtime.sim import run_headless, seeds  # noqa: E402
 
 
-def scaled_mission(n: int, tmp: Path) -> Path:
-    if n == 4:
-        return ROOT / "missions" / "track.yaml"
+def scaled_mission(n: int, tmp: Path, duration: float | None = None) -> Path:
+    """``missions/track.yaml`` for n vehicles (n = 4: the file itself), optionally with another duration."""
     doc = yaml.safe_load((ROOT / "missions" / "track.yaml").read_text())
+    if duration is not None:
+        doc["duration"] = duration
+    if n == 4:
+        if duration is None:
+            return ROOT / "missions" / "track.yaml"
+        path = tmp / "track_n4.yaml"
+        path.write_text(yaml.safe_dump(doc))
+        return path
     rng = np.random.default_rng(n)
     radius = max(4.0, 3.0 * n / (2 * np.pi))
     doc["name"] = f"track-n{n}"

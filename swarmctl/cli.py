@@ -160,24 +160,23 @@ def cmd_sitl(args: argparse.Namespace) -> int:
                       exit_with_parent=args.exit_with_parent, out=lambda line: print(line, flush=True))
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a port number, got {text!r}") from None
-    if not 1024 <= value <= 65000:
-        raise argparse.ArgumentTypeError(f"must be within 1024..65000, got {value}")
-    return value
+def _int_in(low: int, high: int, what: str) -> Callable[[str], int]:
+    """An argparse type: a whole number in low..high (``what`` names it in the error)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be within {low}..{high}, got {value}")
+        return value
+
+    return parse
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
-    if not 1 <= value <= 250:
-        raise argparse.ArgumentTypeError(f"must be within 1..250, got {value}")
-    return value
+_port = _int_in(1024, 65000, "a port number")
+_count = _int_in(1, 250, "a whole number")
 
 
 def _positive_float(text: str) -> float:
