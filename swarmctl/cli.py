@@ -47,17 +47,24 @@ def cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_sim(args: argparse.Namespace) -> int:
+def _start_run(args: argparse.Namespace) -> tuple[Any, dict[str, Any], Path, bool]:
+    """What ``sim`` and ``fly`` do first: load the mission with the overrides, print its warnings,
+    pick the run directory, and decide whether to show progress (a terminal, not --quiet/--json)."""
     from .config import load_mission
-    from .report import metrics_lines
-    from .runtime.sim import run_headless
 
     overrides = _overrides(args)
     lm = load_mission(args.mission, overrides)
     for key, msg in lm.warnings:
         print(f"swarmctl: warning: {lm.path}: {key}: {msg}", file=sys.stderr)
     run_dir = _run_dir(args.out, lm.mission.name)
-    show = not args.quiet and not args.json and sys.stderr.isatty()
+    return lm, overrides, run_dir, not args.quiet and not args.json and sys.stderr.isatty()
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from .report import metrics_lines
+    from .runtime.sim import run_headless
+
+    lm, overrides, run_dir, show = _start_run(args)
 
     def progress(step: int, steps: int) -> None:
         print(f"\r  t = {step * lm.mission.period:7.1f} s / {lm.mission.duration:g} s", end="", file=sys.stderr)
@@ -92,16 +99,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from .config import load_mission
     from .report import fly_lines
     from .runtime.fly import run_fly
 
-    overrides = _overrides(args)
-    lm = load_mission(args.mission, overrides)
-    for key, msg in lm.warnings:
-        print(f"swarmctl: warning: {lm.path}: {key}: {msg}", file=sys.stderr)
-    run_dir = _run_dir(args.out, lm.mission.name)
-    show = not args.quiet and not args.json and sys.stderr.isatty()
+    lm, overrides, run_dir, show = _start_run(args)
     stop = threading.Event()
     presses = [0]
 
