@@ -64,6 +64,10 @@ class Link(Protocol):
         """A descriptor that becomes readable when data arrives (None: in-memory, always polled)."""
         ...
 
+    def flush(self) -> None:
+        """Push the tlog's buffer to the operating system (it then survives a kill of this process)."""
+        ...
+
     def close(self) -> None:
         """Release the transport and flush the tlog."""
         ...

@@ -174,6 +174,16 @@ def decode_sys_status(msg: Any) -> SysStatus:
     )
 
 
+EARTH_RADIUS_M = 6378137.0
+"""WGS84 equatorial radius: the tangent-plane approximation PX4's local frame and the emulator use."""
+
+
+def local_offset_m(lat_deg: float, lon_deg: float, ref_lat_deg: float, ref_lon_deg: float) -> tuple[float, float]:
+    """(north, east) in m of a point from a reference point, on the reference's tangent plane."""
+    per_deg = math.radians(1.0) * EARTH_RADIUS_M
+    return ((lat_deg - ref_lat_deg) * per_deg, (lon_deg - ref_lon_deg) * per_deg * math.cos(math.radians(ref_lat_deg)))
+
+
 def decode_home_position(msg: Any) -> HomePosition:
     return HomePosition(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
 

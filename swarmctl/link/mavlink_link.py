@@ -141,6 +141,10 @@ class MavlinkLink:
     def fileno(self) -> int | None:
         return self.transport.fileno()
 
+    def flush(self) -> None:
+        if self._tlog is not None:
+            self._tlog.flush()
+
     def close(self) -> None:
         self.transport.close()
         if self._tlog is not None:

@@ -39,6 +39,10 @@ class TlogWriter:
         self._fh.write(b"".join(stamp + packet for packet in packets))
         self.packets += len(packets)
 
+    def flush(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+
     def close(self) -> None:
         if not self._fh.closed:
             self._fh.close()

@@ -21,7 +21,6 @@ q_i0 = -(north, east) of TARGET_DETECTION, used only if younger than one period.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import random
@@ -36,17 +35,21 @@ from typing import Any
 
 import numpy as np
 
+from sitl.mavlink.config import EmulatorConfig
+
 from ..config.loader import LoadedMission
 from ..core.agent import Measurements
+from ..dashboard import DashboardOptions
 from ..errors import ConfigError, LinkError, LinkTimeout, SwarmctlError
 from ..link import commands as cmds
 from ..link import setpoints as sp
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
+from ..link.decode import local_offset_m
 from ..link.mavlink_link import open_link
 from ..link.telemetry import VehicleTelemetry
 from .clock import Clock, MonotonicClock
-from .flight import Flight, FlightConfig, VehicleIO, stream_plan
-from .run import SwarmAgents, run_metrics, write_run
+from .flight import Flight, FlightConfig, VehicleIO, preflight_problems, stream_plan
+from .run import RunOutput, SwarmAgents, run_metrics
 from .sim import RunResult, seeds
 from .sitl_child import EmulatorProcess, open_child_link
 
@@ -61,6 +64,20 @@ SPIN_S = 0.002
 
 
 @dataclass(frozen=True)
+class VehicleRow:
+    """One vehicle in the preflight table and the dashboard's status view."""
+
+    vid: int
+    link: str
+    """``ok``, ``waiting`` (nothing heard yet) or ``silent 2.1 s`` (heartbeat age)."""
+    mode: str
+    armed: bool
+    estimator: str
+    """``ok``, or the first failing preflight check."""
+    packets: int
+
+
+@dataclass(frozen=True)
 class FlyStatus:
     """What the progress line shows (called once per tick)."""
 
@@ -72,6 +89,37 @@ class FlyStatus:
     tracking_est_m: float
     """|mean_i p_hat_i0|: the tracking error as the agents estimate it (the truth is the world's)."""
     modes: tuple[str, ...]
+    vehicles: tuple[VehicleRow, ...] = ()
+    eta_s: float = math.nan
+    """Wall seconds to the end of the formation at the current pace."""
+
+    @property
+    def offboard(self) -> int:
+        return sum(1 for mode in self.modes if mode == "OFFBOARD")
+
+
+def vehicle_rows(vehicles: Sequence[VehicleIO], now_wall: float, cfg: FlightConfig) -> tuple[VehicleRow, ...]:
+    """The state of every vehicle as its telemetry shows it at wall time ``now_wall`` (s)."""
+    rows = []
+    for v in vehicles:
+        tel = v.tel
+        if tel.heartbeat is None:
+            link = "waiting"
+        else:
+            age = now_wall - tel.heartbeat_wall
+            link = "ok" if age < 1.5 else f"silent {age:.1f} s"
+        problems = preflight_problems(tel, cfg) if tel.sys_status is not None else [("status", "no status")]
+        rows.append(VehicleRow(v.vid, link, tel.mode or "?", tel.armed, "ok" if not problems else problems[0][0],
+                               v.link.stats.packets_in))
+    return tuple(rows)
+
+
+def status_markdown(rows: Sequence[VehicleRow]) -> str:
+    """The vehicle table of the dashboard's status view."""
+    lines = ["| vehicle | link | mode | armed | estimator | packets in |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r.vid} | {r.link} | {r.mode} | {'yes' if r.armed else 'no'} | {r.estimator} | {r.packets} |"
+              for r in rows]
+    return "\n".join(lines)
 
 
 @dataclass(frozen=True)
@@ -339,7 +387,10 @@ class Formation:
         loop: LockstepLoop | RealtimeLoop,
         clock: Clock,
         child_cpu: Callable[[], float | None] | None = None,
+        reference: tuple[float, float] | None = None,
     ) -> None:
+        """``reference``: latitude and longitude (deg) of the display frame's origin (the built-in
+        emulator's world origin); None: vehicle 1's home."""
         m = loaded.mission
         self.steps = m.steps
         self.period_us = int(round(m.period * 1e6))
@@ -366,9 +417,21 @@ class Formation:
         """Flight time of every step run, s."""
         self.missing = {"delta": 0, "range": 0}
         """Measurements that should have been there but were not (each counts one vehicle-step)."""
+        self.reference = reference
+        n = len(vehicles)
+        self.home_ne = np.full((n, 2), np.nan)
+        """Each vehicle's home in the display frame (north, east), m, from HOME_POSITION."""
+        self._pos = np.full((n, 2), np.nan)
+        self._vel = np.full((n, 2), np.nan)
+        self._alt = np.full(n, np.nan)
 
     def start(self) -> None:
         n = len(self.vehicles)
+        homes = [v.tel.home for v in self.vehicles]
+        ref = self.reference or ((homes[0].lat_deg, homes[0].lon_deg) if homes[0] is not None else None)
+        for i, home in enumerate(homes):
+            if home is not None and ref is not None:
+                self.home_ne[i] = local_offset_m(home.lat_deg, home.lon_deg, *ref)
         self.peer = [
             [
                 self.vehicles[int(self.nbr[i, d])].link.sysid if self.used[i, d] else None
@@ -426,6 +489,13 @@ class Formation:
                 delta[i, 1] = a.ned[1] - b.ned[1]
             else:
                 self.missing["delta"] += 1
+            if a is not None:  # where the vehicle says it is, for the dashboard (the truth comes later)
+                self._pos[i] = (self.home_ne[i, 0] + a.ned[0], self.home_ne[i, 1] + a.ned[1])
+                self._vel[i] = a.vel[0:2]
+                self._alt[i] = -a.ned[2]
+            else:
+                self._pos[i] = self._vel[i] = np.nan
+                self._alt[i] = np.nan
             got = tel.ranges_at(t, period)
             for j, peer in enumerate(self.peer[i]):
                 if peer is not None:
@@ -444,7 +514,8 @@ class Formation:
     def step(self, k: int) -> None:
         epochs = [t0 + k * self.period_us for t0 in self.epoch0]
         meas = self.measurements(epochs)
-        cmd = self.agents.step(meas, visible=meas.target_valid)
+        cmd = self.agents.step(meas, visible=meas.target_valid, p=self._pos, v=self._vel, alt=self._alt,
+                               p0=np.nan, v0=np.nan, wall=self.clock.wall())
         self.epochs.append(epochs[0])
         for i, v in enumerate(self.vehicles):
             stamp = epochs[i] // 1000
@@ -509,23 +580,6 @@ def _links_of(loaded: LoadedMission, run_dir: Path | None, clock: Clock) -> list
     return links
 
 
-class _EventLog:
-    """events.jsonl written as the flight goes (a crash or a kill leaves the story so far); the run's
-    final, complete list replaces it at the end."""
-
-    def __init__(self, path: Path | None) -> None:
-        self._fh = open(path, "w", encoding="utf-8") if path is not None else None  # closed in close()
-
-    def write(self, event: dict[str, Any]) -> None:
-        if self._fh is not None:
-            self._fh.write(json.dumps(event) + "\n")
-            self._fh.flush()
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-
-
 def _loop_stats(loop: LockstepLoop | RealtimeLoop, period_s: float) -> dict[str, Any]:
     work = np.array(loop.tick_wall) if loop.tick_wall else np.zeros(1)
     out: dict[str, Any] = {
@@ -588,11 +642,13 @@ def run_fly(
     engine: str = "auto",
     config: FlightConfig | None = None,
     port_rng: random.Random | None = None,
+    dashboard: DashboardOptions | None = None,
 ) -> FlyResult:
     """Fly ``loaded`` over MAVLink (see the module docstring) and write the run directory.
 
     ``stop`` (set it on Ctrl-C) lands every vehicle and ends the run early; ``clock`` is injected for
-    tests; ``config`` overrides the sequence's timeouts (its ``streams_hz`` empty: the default plan).
+    tests; ``config`` overrides the sequence's timeouts (its ``streams_hz`` empty: the default plan);
+    ``dashboard`` says where the rerun dashboard goes (default: ``dashboard.rrd`` in ``run_dir``).
     Returns the metrics and how the flight ended; raises ConfigError for settings fly cannot use and
     LinkError when the links cannot be opened. A KeyboardInterrupt (second Ctrl-C) kills the
     emulator child and propagates at once.
@@ -619,6 +675,8 @@ def run_fly(
         work = Path(tmp.name)
     _, rng_comms, agent_seed = seeds(m.seed)
     agents = SwarmAgents(loaded, rng_comms, agent_seed, m.steps, engine)
+    out = RunOutput(loaded, agents, run_dir, overrides, dashboard or DashboardOptions(), clock.wall, mavlink=True,
+                    realtime=realtime)
     d = agents.params.nbr.shape[1]
     # A compiled engine loads in the first call: do it now, not in the first formation step.
     agents.warm_up(
@@ -632,12 +690,18 @@ def run_fly(
     )
     child: EmulatorProcess | None = None
     wall_start = clock.now()
-    if external:
-        links = _links_of(loaded, run_dir, clock)
-    else:
-        child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng)
-        links = child.start(open_child_link(run_dir, clock.wall))
+    try:
+        if external:
+            links = _links_of(loaded, run_dir, clock)
+        else:
+            child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng)
+            links = child.start(open_child_link(run_dir, clock.wall))
+    except BaseException:
+        out.close()
+        raise
     closers: list[Callable[[], None]] = [link.close for link in links]
+    for link in links:
+        out.add_flusher(link.flush)
     try:
         own = (GROUND_SYSID, GROUND_COMPID)
         altitudes = m.altitudes(loaded.profile.altitude)
@@ -654,11 +718,10 @@ def run_fly(
             loop = LockstepLoop(vehicles, clock, alive=child.alive if child is not None else None)
         closers.append(loop.close)
         formation = Formation(
-            loaded, vehicles, agents, loop, clock, child_cpu=child.cpu_now if child else None
+            loaded, vehicles, agents, loop, clock, child_cpu=child.cpu_now if child else None,
+            reference=None if external else (EmulatorConfig.ref_lat_deg, EmulatorConfig.ref_lon_deg),
         )
-        live = _EventLog(run_dir / "events.jsonl" if run_dir is not None else None)
-        closers.append(live.close)
-        flight = Flight(vehicles, clock, loop.flight_time, formation, stop, cfg, on_event=live.write)
+        flight = Flight(vehicles, clock, loop.flight_time, formation, stop, cfg, on_event=out.event)
         if m.controller.collision is not None:
             flight.event(
                 "collision_term_off",
@@ -669,25 +732,25 @@ def run_fly(
         wall0: list[float] = []
         """Flight and wall clocks at the first tick (the flight proper starts there)."""
 
+        rows: list[Any] = [(), -math.inf]
+        """The vehicle table and the wall time it was made (rebuilt twice a second)."""
+
         def on_tick() -> None:
+            now = clock.now()
             if not sim0:
                 sim0.append(loop.flight_time())
-                wall0.append(clock.now())
+                wall0.append(now)
+            out.poll()
+            if now - rows[1] >= 0.5:
+                rows[:] = [vehicle_rows(vehicles, now, cfg), now]
+                out.status(status_markdown(rows[0]), max(0, out.sent - 1))
             if progress is not None:
                 k = flight.formation_step
-                elapsed = clock.now() - formation.wall_start if k >= 0 else math.nan
+                elapsed = now - formation.wall_start if k >= 0 else math.nan
                 rtf = (k + 1) * m.period / elapsed if k >= 0 and elapsed > 0 else math.nan
-                progress(
-                    FlyStatus(
-                        flight.phase,
-                        loop.flight_time(),
-                        k,
-                        m.steps,
-                        rtf,
-                        formation.tracking_est_m,
-                        tuple(v.tel.mode or "?" for v in vehicles),
-                    )
-                )
+                eta = (m.steps - k - 1) * m.period / rtf if k >= 0 and rtf > 0 else math.nan
+                progress(FlyStatus(flight.phase, loop.flight_time(), k, m.steps, rtf, formation.tracking_est_m,
+                                   tuple(v.tel.mode or "?" for v in vehicles), rows[0], eta))
 
         loop_error: SwarmctlError | None = None
         gen = flight.run()
@@ -709,6 +772,7 @@ def run_fly(
     except BaseException:  # a second Ctrl-C, or a bug: stop the emulator now (it would go with us anyway)
         if child is not None:
             child.kill()
+        out.close()  # what was recorded so far stays readable
         raise
     finally:
         for close in reversed(closers):
@@ -766,8 +830,10 @@ def run_fly(
         "emulator_total_s": None if child is None or child.cpu_s is None else round(child.cpu_s, 6),
     }
     metrics["loop"] = _loop_stats(loop, m.period)
-    if run_dir is not None:
-        write_run(run_dir, loaded, overrides, metrics, series, arrays, events)
+    if metrics["ground_truth"]:
+        out.finish(metrics, series=series, arrays=arrays, events=events)
+    else:
+        out.finish(metrics, events=events)
     return FlyResult(
         metrics=metrics,
         series=series,

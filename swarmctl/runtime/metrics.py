@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.distance import pdist
 
 from ..core.pattern import spread_error
 from ..core.target_filter import V0, P
@@ -40,18 +39,21 @@ def desired_separation(theta: FloatArray, radius_m: float) -> FloatArray:
     return 2.0 * radius_m * np.sin(0.5 * gaps.min(axis=1))
 
 
-def separation_events(theta: FloatArray, radius_m: float, safe_m: float, period_s: float) -> list[dict[str, Any]]:
+def separation_events(theta: FloatArray, radius_m: float, safe_m: float, period_s: float, *, k0: int = 0,
+                      was_close: bool = False) -> list[dict[str, Any]]:
     """The monitor of desired positions: a warning each time two come closer than ``safe_m``, and an
-    info event when they part again (``theta`` (steps, n), the phases the agents used)."""
+    info event when they part again (``theta`` (steps, n), the phases the agents used at steps k0, ...;
+    ``was_close``: the state before k0, for a run fed in pieces)."""
     gap = desired_separation(theta, radius_m)
     close = gap < safe_m
     events = []
-    changes = np.flatnonzero(np.diff(np.concatenate([[False], close]).astype(np.int8)))
-    for k in changes:
-        on = bool(close[k])
-        events.append({"t": round(float(k * period_s), 6), "step": int(k), "kind": "warning" if on else "info",
+    changes = np.flatnonzero(np.diff(np.concatenate([[was_close], close]).astype(np.int8)))
+    for j in changes:
+        on = bool(close[j])
+        k = k0 + int(j)
+        events.append({"t": round(float(k * period_s), 6), "step": k, "kind": "warning" if on else "info",
                        "event": "desired_positions_too_close" if on else "desired_positions_clear",
-                       "distance_m": round(float(gap[k]), 4), "safe_distance_m": safe_m})
+                       "distance_m": round(float(gap[j]), 4), "safe_distance_m": safe_m})
     return events
 
 
@@ -70,7 +72,7 @@ class Recorder:
         shapes = {
             "p": (s, n, 2), "v": (s, n, 2), "alt": (s, n), "p0": (s, 2), "v0": (s, 2), "x_hat": (s, n, 6),
             "p_hat": (s, n, d, 2), "theta": (s, n), "accel": (s, n, 2), "vel_sp": (s, n, 2),
-            "u_trac": (s, n, 2), "visible": (s, n),
+            "u_trac": (s, n, 2), "visible": (s, n), "wall": (s,),
         }
         self.arrays = {k: np.zeros(shape) for k, shape in shapes.items()}
 
@@ -96,8 +98,7 @@ def error_series(a: dict[str, FloatArray], nbr: NDArray[np.int64], used: NDArray
     rel = np.where(used[None], rel, 0.0).max(axis=(1, 2)) if used.any() else np.zeros(p.shape[0])
     p_i0 = p - p0[:, None, :]
     star = radius_m * np.stack([np.cos(a["theta"]), np.sin(a["theta"])], axis=-1)
-    p3 = np.concatenate([p, a["alt"][..., None]], axis=-1)
-    sep = np.array([pdist(q).min() if q.shape[0] > 1 else np.inf for q in p3])
+    sep = min_separation(np.concatenate([p, a["alt"][..., None]], axis=-1))
     return {
         "tracking": np.linalg.norm(e_t, axis=1),
         "relative_localization": rel,
@@ -106,6 +107,19 @@ def error_series(a: dict[str, FloatArray], nbr: NDArray[np.int64], used: NDArray
         "formation": np.linalg.norm(p_i0 - star, axis=-1).max(axis=1),
         "min_separation": sep,
     }
+
+
+def min_separation(p3: FloatArray, block: int = 256) -> FloatArray:
+    """Smallest distance between two vehicles per step (m), for positions (steps, n, 3)."""
+    steps, n = p3.shape[:2]
+    if n < 2:
+        return np.full(steps, np.inf)
+    i, j = np.triu_indices(n, 1)
+    out = np.empty(steps)
+    for s in range(0, steps, block):  # blocks bound the (steps, pairs, 3) temporary
+        d = p3[s:s + block, i] - p3[s:s + block, j]
+        out[s:s + block] = np.sqrt(np.einsum("kpc,kpc->kp", d, d).min(axis=1))
+    return out
 
 
 def settle_time(series: FloatArray, threshold: float, period_s: float) -> float | None:

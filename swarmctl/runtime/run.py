@@ -8,6 +8,8 @@ the paper's error series over the recorded steps (:mod:`.metrics`).
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,13 +20,15 @@ from ..config.loader import LoadedMission
 from ..core import agent as agent_module
 from ..core.agent import Command, Measurements
 from ..core.pattern import spread_error
+from ..dashboard import Dashboard, DashboardOptions, Scene
+from ..rundir.writer import FLUSH_S, RunWriter
 from . import metrics as mx
-from . import output
 from .bus import Bus
 from .params import agent_params
 
-TRUTH = ("p", "v", "alt", "p0", "v0")
-"""Recorder arrays that only the world knows."""
+TRUTH = ("p0", "v0")
+"""Recorder arrays that only the world knows (a flight records the vehicles' own position reports in
+``p``, ``v`` and ``alt``, which the world's truth replaces when it has one)."""
 
 
 class SwarmAgents:
@@ -134,19 +138,119 @@ def run_metrics(
     return metrics, series, arrays, events
 
 
-def write_run(
-    run_dir: Path,
-    loaded: LoadedMission,
-    overrides: dict[str, Any] | None,
-    metrics: dict[str, Any],
-    series: dict[str, np.ndarray],
-    arrays: dict[str, np.ndarray],
-    events: list[dict[str, Any]],
-) -> None:
-    """Write mission.yaml, timeseries.csv, events.jsonl and metrics.json (last: it marks a complete run)."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    output.write_mission(run_dir, output.resolved_mission(loaded, overrides or {}))
-    names, table = output.timeseries_table(arrays, series, loaded.mission.period)
-    output.write_timeseries(run_dir, names, table)
-    output.write_events(run_dir, events)
-    output.write_metrics(run_dir, metrics)
+class RunOutput:
+    """Hands the recorded steps to the run directory and the dashboard while the run goes.
+
+    :meth:`poll` (call it after every step; it is cheap) sends the steps recorded since the last
+    send every ``interval_s`` of wall time: their rows of timeseries.csv, the separation monitor's
+    events and the dashboard's columns, then flushes every file. :meth:`finish` writes what only
+    the end knows (metrics.json, the figures). Either half may be off: ``run_dir`` None writes no
+    files, a disabled ``dashboard`` builds nothing.
+    """
+
+    def __init__(
+        self,
+        loaded: LoadedMission,
+        agents: SwarmAgents,
+        run_dir: Path | None,
+        overrides: dict[str, Any] | None,
+        dashboard: DashboardOptions,
+        wall_clock: Callable[[], float],
+        *,
+        mavlink: bool = False,
+        realtime: bool = False,
+    ) -> None:
+        m = loaded.mission
+        self.loaded, self.agents, self.run_dir = loaded, agents, run_dir
+        self.radius, self.safe = m.formation.radius, m.safe_distance()
+        self.wall_clock = wall_clock
+        self.realtime = realtime
+        self.writer = RunWriter(run_dir, loaded, overrides, wall_clock) if run_dir is not None else None
+        self.dashboard: Dashboard | None = None
+        live = bool(dashboard.urls)
+        if live or (dashboard.record and run_dir is not None):
+            scene = Scene.of(loaded, agents.params.nbr, agents.params.nbr_used, mavlink)
+            self.dashboard = Dashboard(scene, dashboard, run_dir / "dashboard.rrd" if run_dir is not None else None)
+        self.interval_s = 0.1 if live else FLUSH_S
+        self.sent = 0
+        self._close = False
+        self._last = -math.inf
+
+    def event(self, ev: dict[str, Any]) -> None:
+        """One event of the run, written through at once."""
+        if self.writer is not None:
+            self.writer.event(ev)
+        if self.dashboard is not None:
+            self.dashboard.event(ev)
+
+    def poll(self, force: bool = False) -> None:
+        """Send the new steps if ``interval_s`` has passed (or ``force``)."""
+        if self.writer is None and self.dashboard is None:
+            return
+        now = self.wall_clock()
+        if not force and now - self._last < self.interval_s:
+            return
+        self._last = now
+        rec, k0 = self.agents.rec, self.sent
+        if rec.count > k0:
+            a = {k: v[k0:rec.count] for k, v in rec.arrays.items()}
+            params = self.agents.params
+            series = mx.error_series(a, params.nbr, params.nbr_used, self.radius)
+            events = mx.separation_events(a["theta"], self.radius, self.safe, self.loaded.mission.period, k0=k0,
+                                          was_close=self._close)
+            self._close = bool(mx.desired_separation(a["theta"][-1:], self.radius)[0] < self.safe)
+            if self.writer is not None:
+                self.writer.rows(a, series)
+            for ev in events:
+                self.event(ev)
+            if self.dashboard is not None:
+                self.dashboard.steps(a, series, k0, a["wall"] if self.realtime else None)
+            self.sent = rec.count
+        if self.writer is not None:
+            self.writer.flush()
+
+    def status(self, markdown: str, step: int) -> None:
+        """The dashboard's vehicle table (MAVLink runs), from step ``step`` on."""
+        if self.dashboard is not None:
+            self.dashboard.status(markdown, step)
+
+    def add_flusher(self, flush: Callable[[], None]) -> None:
+        if self.writer is not None:
+            self.writer.add_flusher(flush)
+
+    def finish(
+        self,
+        metrics: dict[str, Any],
+        *,
+        series: dict[str, np.ndarray] | None = None,
+        arrays: dict[str, np.ndarray] | None = None,
+        events: list[dict[str, Any]] | None = None,
+    ) -> None:
+        """Send the rest; with ``arrays``/``series`` (the ground truth became known at the end) rewrite
+        timeseries.csv and send the errors again; with ``events`` rewrite events.jsonl; then
+        metrics.json and the figures."""
+        self.poll(force=True)
+        if arrays is not None and series is not None:
+            if self.writer is not None:
+                self.writer.replace_timeseries(arrays, series)
+            if self.dashboard is not None:
+                self.dashboard.truth(arrays, series)
+        if events is not None and self.writer is not None:
+            self.writer.replace_events(events)
+        if self.writer is not None:
+            self.writer.finish(metrics)
+        self.close()
+        if self.run_dir is not None:
+            from ..report.figures import render_figures
+            from ..rundir import load_run
+
+            render_figures(load_run(self.run_dir), self.run_dir / "figures")
+
+    def close(self) -> None:
+        """Close the files and the dashboard (also after a failure: what was sent stays readable)."""
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        if self.dashboard is not None:
+            self.dashboard.close()
+            self.dashboard = None

@@ -13,7 +13,8 @@ import numpy as np
 from sitl.world import World
 
 from ..config.loader import LoadedMission
-from .run import SwarmAgents, run_metrics, write_run
+from ..dashboard import DashboardOptions
+from .run import RunOutput, SwarmAgents, run_metrics
 
 Progress = Callable[[int, int], None]
 """Called as ``progress(step, steps)`` every few hundred steps."""
@@ -37,12 +38,16 @@ def seeds(seed: int) -> tuple[np.random.Generator, np.random.Generator, int]:
 
 
 def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, overrides: dict[str, Any] | None = None,
-                 progress: Progress | None = None, engine: str = "auto") -> RunResult:
+                 progress: Progress | None = None, engine: str = "auto",
+                 dashboard: DashboardOptions | None = None,
+                 wall_clock: Callable[[], float] = time.time) -> RunResult:
     """Fly ``loaded`` in the simulated world with every agent in this process.
 
-    ``run_dir`` (created if needed) receives mission.yaml, metrics.json, timeseries.csv and
-    events.jsonl; None writes nothing. ``engine`` picks the agents' implementation
+    ``run_dir`` (created if needed) receives the run directory (:mod:`swarmctl.rundir`) as the run
+    goes; None writes nothing. ``engine`` picks the agents' implementation
     (:func:`swarmctl.fast.engine`: ``auto``, ``numpy`` or ``compiled``); both give the same numbers.
+    ``dashboard`` says where the rerun dashboard goes (default: ``dashboard.rrd`` in ``run_dir``).
+    ``progress(step, steps)`` is called every 250 steps.
     """
     m, prof = loaded.mission, loaded.profile
     rng_world, rng_comms, agent_seed = seeds(m.seed)
@@ -52,17 +57,20 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
     velocity_kind = world.kind == "velocity"
     first = world.sense()
     agents.warm_up(first)
-    start = time.perf_counter()
-    for k in range(steps):
-        meas = first if k == 0 else world.sense()
-        cmd = agents.step(meas, p=world.position, v=world.velocity, alt=world.altitude,
-                          p0=world.target.position, v0=world.target.velocity, visible=world.visible)
-        world.step(cmd.velocity if velocity_kind else cmd.accel)
-        if progress is not None and k % 250 == 0:
-            progress(k, steps)
-    wall = time.perf_counter() - start
-
-    metrics, series, arrays, events = run_metrics(loaded, agents, transport="headless", wall_s=wall)
-    if run_dir is not None:
-        write_run(run_dir, loaded, overrides, metrics, series, arrays, events)
+    out = RunOutput(loaded, agents, run_dir, overrides, dashboard or DashboardOptions(), wall_clock)
+    try:
+        start = time.perf_counter()
+        for k in range(steps):
+            meas = first if k == 0 else world.sense()
+            cmd = agents.step(meas, p=world.position, v=world.velocity, alt=world.altitude,
+                              p0=world.target.position, v0=world.target.velocity, visible=world.visible)
+            world.step(cmd.velocity if velocity_kind else cmd.accel)
+            out.poll()
+            if progress is not None and k % 250 == 0:
+                progress(k, steps)
+        wall = time.perf_counter() - start
+        metrics, series, arrays, events = run_metrics(loaded, agents, transport="headless", wall_s=wall)
+        out.finish(metrics)
+    finally:
+        out.close()
     return RunResult(metrics=metrics, series=series, arrays=arrays, events=events, run_dir=run_dir)

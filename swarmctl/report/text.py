@@ -8,10 +8,10 @@ import numpy as np
 
 from sitl.target import max_speed
 
-from .config.loader import LoadedMission
-from .core import graph, pattern
-from .runtime.metrics import SERIES
-from .runtime.params import agent_params
+from ..config.loader import LoadedMission
+from ..core import graph, pattern
+from ..runtime.metrics import SERIES
+from ..runtime.params import agent_params
 
 LABELS = {
     "tracking": "tracking |e_t| (m)",

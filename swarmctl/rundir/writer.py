@@ -1,0 +1,190 @@
+"""Writing the run directory as the run goes (see :mod:`swarmctl.rundir`).
+
+A run that is killed (even with SIGKILL) leaves a readable directory: ``mission.yaml`` is written
+first, ``timeseries.csv`` and ``events.jsonl`` are appended and flushed at least every
+:data:`FLUSH_S` of wall time, and ``metrics.json`` is written last, atomically, so its absence means
+the run was cut short.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from ..config.loader import LoadedMission
+from ..runtime.metrics import SERIES
+
+FloatArray = NDArray[np.float64]
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def resolved_mission(loaded: LoadedMission, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The mission with every default filled in (a valid mission file), its profile and its origin."""
+    doc = loaded.mission.model_dump(mode="json")
+    doc["vehicles"]["profile"] = loaded.profile.name
+    return {"mission": doc, "profile": loaded.profile.model_dump(mode="json", exclude_none=True),
+            "source": str(loaded.path), "profile_source": str(loaded.profile_path), "overrides": overrides}
+
+
+def write_mission(run_dir: Path, doc: dict[str, Any]) -> None:
+    """``mission.yaml`` (runnable again: ``swarmctl sim RUN_DIR/mission.yaml``) and the profile it used in
+    ``vehicles/<name>.yaml`` beside it, where the profile lookup finds it (after ``$SWARMCTL_VEHICLES``)."""
+    header = (f"# Resolved from {doc['source']} (overrides: {json.dumps(doc['overrides'])}); vehicle profile "
+              f"{doc['profile']['name']} from {doc['profile_source']}, copied to vehicles/.\n")
+    vehicles = run_dir / "vehicles"
+    vehicles.mkdir(exist_ok=True)
+    _atomic_write(vehicles / f"{doc['profile']['name']}.yaml", yaml.safe_dump(doc["profile"], sort_keys=False))
+    _atomic_write(run_dir / "mission.yaml", header + yaml.safe_dump(doc["mission"], sort_keys=False))
+
+
+def write_metrics(run_dir: Path, metrics: dict[str, Any]) -> None:
+    _atomic_write(run_dir / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+
+
+PER_VEHICLE = ("x", "y", "vx", "vy", "target_x", "target_y", "target_vx", "target_vy", "theta", "ax_cmd", "ay_cmd",
+               "vx_cmd", "vy_cmd", "visible")
+"""The columns of vehicle i in timeseries.csv, named ``v<i>_<column>`` (i from 1)."""
+
+
+def timeseries_names(n: int) -> list[str]:
+    """The header of timeseries.csv for ``n`` vehicles."""
+    names = ["step", "t", *(f"err_{s}" for s in (*SERIES, "min_separation"))]
+    names += ["target_true_x", "target_true_y", "target_true_vx", "target_true_vy"]
+    return names + [f"v{i + 1}_{key}" for i in range(n) for key in PER_VEHICLE]
+
+
+def timeseries_table(a: dict[str, FloatArray], series: dict[str, FloatArray], period_s: float, k0: int = 0
+                     ) -> FloatArray:
+    """The (steps, columns) rows of timeseries.csv for recorded steps ``k0``, ``k0 + 1``, ...
+
+    Per vehicle i (id from 1): true ``x, y, vx, vy`` (world frame), the target estimate
+    ``target_x, target_y`` (world frame: p_i - p_hat_i0) and ``target_vx, target_vy``, the phase
+    ``theta``, the commands ``ax_cmd, ay_cmd, vx_cmd, vy_cmd`` and ``visible``.
+    """
+    steps, n = a["p"].shape[:2]
+    k = np.arange(k0, k0 + steps)
+    cols: list[FloatArray] = [k.astype(float), k * period_s]
+    cols += [series[s] for s in (*SERIES, "min_separation")]
+    cols += [a["p0"][:, 0], a["p0"][:, 1], a["v0"][:, 0], a["v0"][:, 1]]
+    est_target = a["p"] - a["x_hat"][..., 0:2]
+    for i in range(n):
+        per = {
+            "x": a["p"][:, i, 0], "y": a["p"][:, i, 1], "vx": a["v"][:, i, 0], "vy": a["v"][:, i, 1],
+            "target_x": est_target[:, i, 0], "target_y": est_target[:, i, 1],
+            "target_vx": a["x_hat"][:, i, 2], "target_vy": a["x_hat"][:, i, 3],
+            "theta": a["theta"][:, i], "ax_cmd": a["accel"][:, i, 0], "ay_cmd": a["accel"][:, i, 1],
+            "vx_cmd": a["vel_sp"][:, i, 0], "vy_cmd": a["vel_sp"][:, i, 1], "visible": a["visible"][:, i],
+        }
+        cols += [per[key] for key in PER_VEHICLE]
+    return np.column_stack(cols)
+
+
+FLUSH_S = 0.5
+"""Wall seconds between two flushes of the incremental files (a kill loses at most this much)."""
+
+
+def _format_rows(table: FloatArray) -> str:
+    # One format string per row: savetxt's per-value Python loop is several times slower.
+    if table.shape[0] == 0:
+        return ""
+    fmt = ",".join(["%.9g"] * table.shape[1]) + "\n"
+    return "".join(fmt % tuple(row) for row in table.tolist())
+
+
+class RunWriter:
+    """The files of one run directory, written as the run goes.
+
+    Parameters
+    ----------
+    run_dir
+        Created if needed.
+    loaded, overrides
+        The mission as run (``mission.yaml`` is written at once).
+    wall_clock
+        Unix time, s (injected): stamps each event's ``wall`` field and paces :meth:`due`.
+    """
+
+    def __init__(self, run_dir: Path, loaded: LoadedMission, overrides: dict[str, Any] | None,
+                 wall_clock: Callable[[], float]) -> None:
+        self.run_dir = run_dir
+        self.period_s = loaded.mission.period
+        self._wall = wall_clock
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for stale in ("metrics.json", "timeseries.csv", "events.jsonl"):
+            (run_dir / stale).unlink(missing_ok=True)  # a reused directory must not look complete
+        write_mission(run_dir, resolved_mission(loaded, overrides or {}))
+        self.names = timeseries_names(loaded.mission.vehicles.count)
+        # Closed in close(); line buffering would flush every row, so flush() paces the writes instead.
+        self._csv = open(run_dir / "timeseries.csv", "w", encoding="utf-8")  # noqa: SIM115
+        self._csv.write(",".join(self.names) + "\n")
+        self._events = open(run_dir / "events.jsonl", "w", encoding="utf-8")  # noqa: SIM115
+        self.rows_written = 0
+        self._flushers: list[Callable[[], None]] = []
+        self._last_flush = -math.inf
+        self.flush()
+
+    def add_flusher(self, flush: Callable[[], None]) -> None:
+        """Also call ``flush`` (a tlog's, the dashboard's) on every :meth:`flush`."""
+        self._flushers.append(flush)
+
+    def event(self, ev: dict[str, Any]) -> None:
+        """Append one event (adds its Unix ``wall`` time, s, if it has none) and write it through."""
+        ev.setdefault("wall", round(self._wall(), 3))
+        self._events.write(json.dumps(ev) + "\n")
+        self._events.flush()
+
+    def rows(self, arrays: dict[str, FloatArray], series: dict[str, FloatArray]) -> None:
+        """Append the next recorded steps (arrays and series cut to those steps)."""
+        table = timeseries_table(arrays, series, self.period_s, self.rows_written)
+        self._csv.write(_format_rows(table))
+        self.rows_written += table.shape[0]
+
+    def due(self) -> bool:
+        """True when the last flush is :data:`FLUSH_S` old."""
+        return self._wall() - self._last_flush >= FLUSH_S
+
+    def flush(self) -> None:
+        """Push every file's buffer to the operating system (it survives the death of this process)."""
+        self._csv.flush()
+        self._events.flush()
+        for flush in self._flushers:
+            flush()
+        self._last_flush = self._wall()
+
+    def replace_timeseries(self, arrays: dict[str, FloatArray], series: dict[str, FloatArray]) -> None:
+        """Rewrite timeseries.csv whole (atomically), e.g. once the ground truth of a flight is known."""
+        self._csv.close()
+        table = timeseries_table(arrays, series, self.period_s)
+        _atomic_write(self.run_dir / "timeseries.csv", ",".join(self.names) + "\n" + _format_rows(table))
+        self.rows_written = table.shape[0]
+        self._csv = open(self.run_dir / "timeseries.csv", "a", encoding="utf-8")  # noqa: SIM115
+
+    def replace_events(self, events: list[dict[str, Any]]) -> None:
+        """Rewrite events.jsonl whole (atomically), e.g. merged and sorted at the end of a flight."""
+        self._events.close()
+        for ev in events:
+            ev.setdefault("wall", round(self._wall(), 3))
+        _atomic_write(self.run_dir / "events.jsonl", "".join(json.dumps(ev) + "\n" for ev in events))
+        self._events = open(self.run_dir / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+
+    def finish(self, metrics: dict[str, Any]) -> None:
+        """Flush everything, then write metrics.json: the mark of a complete run."""
+        self.flush()
+        write_metrics(self.run_dir, metrics)
+
+    def close(self) -> None:
+        self._csv.close()
+        self._events.close()
