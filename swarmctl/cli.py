@@ -47,102 +47,161 @@ def cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _start_run(args: argparse.Namespace) -> tuple[Any, dict[str, Any], Path, bool]:
+def _start_run(args: argparse.Namespace) -> tuple[Any, dict[str, Any], Path, Any]:
     """What ``sim`` and ``fly`` do first: load the mission with the overrides, print its warnings,
-    pick the run directory, and decide whether to show progress (a terminal, not --quiet/--json)."""
+    pick the run directory, and set up the terminal."""
     from .config import load_mission
+    from .terminal import Terminal
 
     overrides = _overrides(args)
     lm = load_mission(args.mission, overrides)
     for key, msg in lm.warnings:
         print(f"swarmctl: warning: {lm.path}: {key}: {msg}", file=sys.stderr)
     run_dir = _run_dir(args.out, lm.mission.name)
-    return lm, overrides, run_dir, not args.quiet and not args.json and sys.stderr.isatty()
+    return lm, overrides, run_dir, Terminal(quiet=args.quiet, json_out=args.json)
+
+
+def _viewers(args: argparse.Namespace, term: Any, rrd: Path | None = None) -> Any:
+    """The viewer processes the dashboard flags ask for (their messages go to the terminal)."""
+    from .dashboard import Viewers
+
+    viewers = Viewers(viewer=args.viewer, serve=args.serve, connect=getattr(args, "connect", None),
+                      grpc_port=args.viewer_port, web_port=args.web_port, rrd=rrd)
+    for message in viewers.messages:
+        term.note(f"swarmctl: {message}")
+    return viewers
+
+
+def _serve_until_interrupted(viewers: Any, term: Any) -> None:
+    """Keep a web viewer up after the run until Ctrl-C or SIGTERM (it holds the recording for the browser)."""
+    import signal
+    import threading
+
+    if not viewers.serving:
+        return
+    term.note(f"swarmctl: serving the dashboard at {viewers.web_url} until Ctrl-C")
+    done = threading.Event()
+    handlers = {sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while viewers.serving and not done.wait(0.2):
+            pass
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
+def _dashboard_options(args: argparse.Namespace, viewers: Any) -> Any:
+    from .dashboard import DashboardOptions
+
+    return DashboardOptions(record=not args.no_record, urls=tuple(viewers.urls))
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from .report import metrics_lines
     from .runtime.sim import run_headless
 
-    lm, overrides, run_dir, show = _start_run(args)
-
-    def progress(step: int, steps: int) -> None:
-        print(f"\r  t = {step * lm.mission.period:7.1f} s / {lm.mission.duration:g} s", end="", file=sys.stderr)
-
-    result = run_headless(lm, run_dir, overrides=overrides, progress=progress if show else None,
-                          engine=args.engine)
-    if show:
-        print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
-    if args.json:
-        print(json.dumps(result.metrics, indent=2))
-    elif not args.quiet:
-        for line in metrics_lines(result.metrics):
-            print(line)
-        print(f"run directory: {run_dir}")
+    lm, overrides, run_dir, term = _start_run(args)
+    viewers = _viewers(args, term)
+    try:
+        with term.sim_progress(lm.mission.name, lm.mission.duration) as progress:
+            result = run_headless(lm, run_dir, overrides=overrides, progress=progress, engine=args.engine,
+                                  dashboard=_dashboard_options(args, viewers))
+        term.summary(result.metrics, run_dir)
+        _serve_until_interrupted(viewers, term)
+    finally:
+        viewers.close()
     return EXIT_OK
-
-
-def _status_line(st: Any) -> str:
-    """One progress line of ``swarmctl fly`` (a FlyStatus)."""
-    from collections import Counter
-
-    modes = " ".join(f"{mode} x{count}" for mode, count in Counter(st.modes).most_common())
-    if st.phase == "formation" and st.step >= 0:
-        where = (f"step {st.step + 1}/{st.steps}, {st.realtime_factor:5.1f}x real time, "
-                 f"|e_t| ~ {st.tracking_est_m:.3f} m")
-    else:
-        where = st.phase
-    return f"  t = {st.flight_s:7.1f} s  {where}  [{modes}]"
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from .report import fly_lines
     from .runtime.fly import run_fly
 
-    lm, overrides, run_dir, show = _start_run(args)
+    lm, overrides, run_dir, term = _start_run(args)
     stop = threading.Event()
     presses = [0]
 
-    def on_sigint(signum: int, frame: Any) -> None:
+    def on_signal(signum: int, frame: Any) -> None:
         presses[0] += 1
         if presses[0] > 1:
             raise KeyboardInterrupt  # a second Ctrl-C: abort at once
         stop.set()
         print("\nswarmctl: landing every vehicle (Ctrl-C again aborts at once)", file=sys.stderr)
 
-    shown = [0.0, 0]
-
-    def progress(st: Any) -> None:
-        now = time.monotonic()
-        if now - shown[0] >= 0.2:
-            shown[0] = now
-            line = _status_line(st)
-            print("\r" + line.ljust(shown[1]), end="", file=sys.stderr, flush=True)
-            shown[1] = len(line)
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    viewers = _viewers(args, term)
+    previous = signal.signal(signal.SIGINT, on_signal)
     try:
-        result = run_fly(lm, run_dir, overrides=overrides, realtime=args.realtime, stop=stop,
-                         progress=progress if show else None, engine=args.engine)
+        with term.fly_progress(lm.mission.name) as progress:
+            result = run_fly(lm, run_dir, overrides=overrides, realtime=args.realtime, stop=stop,
+                             progress=progress, engine=args.engine, dashboard=_dashboard_options(args, viewers))
+        signal.signal(signal.SIGINT, previous)
+        term.summary(result.metrics, run_dir, fly=True)
+        _serve_until_interrupted(viewers, term)
     finally:
         signal.signal(signal.SIGINT, previous)
-        if show:
-            print("\r" + " " * shown[1] + "\r", end="", file=sys.stderr)
-    if args.json:
-        print(json.dumps(result.metrics, indent=2))
-    elif not args.quiet:
-        for line in fly_lines(result.metrics):
-            print(line)
-        print(f"run directory: {run_dir}")
+        viewers.close()
     if result.interrupted:
         print("swarmctl: interrupted: every vehicle landed", file=sys.stderr)
         return EXIT_INTERRUPTED
     if result.error is not None:
         print(f"swarmctl: error: {result.error}", file=sys.stderr)
         return EXIT_FAILED
+    return EXIT_OK
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report.compare import report_lines
+    from .report.figures import render_figures
+    from .rundir import load_run
+
+    run = load_run(args.run_dir)
+    paths = [] if args.no_figures else render_figures(run, run.path / "figures")
+    if args.json:
+        print(json.dumps({**run.metrics, "complete": run.complete, "notes": run.notes,
+                          "figures": [str(p) for p in paths]}, indent=2))
+        return EXIT_OK
+    for line in report_lines(run):
+        print(line)
+    for path in paths:
+        print(f"figure: {path}")
+    return EXIT_OK
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .dashboard.viewer import has_display
+    from .terminal import Terminal
+
+    rrd = args.run_dir / "dashboard.rrd"
+    if not rrd.is_file():
+        raise ConfigError("no dashboard.rrd (the run was made with --no-record?)", source=str(args.run_dir))
+    if not args.serve and not has_display():
+        print("swarmctl replay: error: no display (DISPLAY and WAYLAND_DISPLAY are unset); use --serve to open "
+              "the dashboard in a browser", file=sys.stderr)
+        return EXIT_FAILED
+    term = Terminal()
+    viewers = _viewers(argparse.Namespace(viewer=not args.serve, serve=args.serve, viewer_port=args.viewer_port,
+                                          web_port=args.web_port), term, rrd=rrd.resolve())
+    try:
+        _serve_until_interrupted(viewers, term)
+    finally:
+        viewers.close()
+    return EXIT_OK
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .report.compare import compare_lines
+    from .report.figures import render_comparison
+    from .rundir import load_run
+
+    runs = [load_run(path) for path in args.run_dirs]
+    labels = args.labels.split(",") if args.labels else [path.name or str(path) for path in args.run_dirs]
+    if len(labels) != len(runs):
+        print(f"swarmctl compare: error: --labels: {len(labels)} labels for {len(runs)} runs", file=sys.stderr)
+        return EXIT_INPUT
+    for line in compare_lines(runs, labels):
+        print(line)
+    print(f"figure: {render_comparison(runs, labels, args.figure)}")
     return EXIT_OK
 
 
@@ -200,6 +259,28 @@ def _seed(text: str) -> int:
     return value
 
 
+def _viewer_ports(p: argparse.ArgumentParser) -> None:
+    from .dashboard.viewer import DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT
+
+    p.add_argument("--viewer-port", type=_port, default=DEFAULT_GRPC_PORT, metavar="P",
+                   help=f"loopback port of the viewer's gRPC server (default {DEFAULT_GRPC_PORT})")
+    p.add_argument("--web-port", type=_port, default=DEFAULT_WEB_PORT, metavar="P",
+                   help=f"loopback port of the web viewer with --serve (default {DEFAULT_WEB_PORT})")
+
+
+def _dashboard_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("dashboard", "the live rerun dashboard (docs/dashboard.md); every run also records "
+                                          "dashboard.rrd in its run directory")
+    g.add_argument("--viewer", action="store_true", help="open the native rerun viewer (needs a display)")
+    g.add_argument("--serve", action="store_true",
+                   help="serve the web viewer on 127.0.0.1 and print its URL; it stays up after the run until "
+                        "Ctrl-C")
+    g.add_argument("--connect", metavar="URL",
+                   help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    g.add_argument("--no-record", action="store_true", help="do not write dashboard.rrd")
+    _viewer_ports(g)  # type: ignore[arg-type]
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="swarmctl",
@@ -230,6 +311,7 @@ def parser() -> argparse.ArgumentParser:
     out = s.add_mutually_exclusive_group()
     out.add_argument("--quiet", action="store_true", help="print nothing on success")
     out.add_argument("--json", action="store_true", help="print metrics.json on stdout")
+    _dashboard_args(s)
     s.set_defaults(func=cmd_sim)
 
     f = sub.add_parser("fly", help="fly a mission over MAVLink (the built-in SITL, or the vehicles it names)",
@@ -253,7 +335,34 @@ def parser() -> argparse.ArgumentParser:
     fout = f.add_mutually_exclusive_group()
     fout.add_argument("--quiet", action="store_true", help="print nothing on success")
     fout.add_argument("--json", action="store_true", help="print metrics.json on stdout")
+    _dashboard_args(f)
     f.set_defaults(func=cmd_fly)
+
+    r = sub.add_parser("report", help="regenerate a run's figures and print its metrics",
+                       description="Read RUN_DIR (complete, or cut short by a crash or a kill), write "
+                                   "figures/paths.png and figures/errors.png and print the metrics table. A run "
+                                   "without metrics.json is reported from the rows it recorded.")
+    r.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    r.add_argument("--no-figures", action="store_true", help="print the table only")
+    r.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    r.set_defaults(func=cmd_report)
+
+    rp = sub.add_parser("replay", help="open a run's recorded dashboard",
+                        description="Open RUN_DIR/dashboard.rrd in the native rerun viewer, or with --serve in "
+                                    "the web viewer on 127.0.0.1 (until Ctrl-C).")
+    rp.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    rp.add_argument("--serve", action="store_true", help="serve the web viewer and print its URL")
+    _viewer_ports(rp)
+    rp.set_defaults(func=cmd_replay)
+
+    cp = sub.add_parser("compare", help="compare the metrics and error curves of several runs",
+                        description="Print the metrics of RUN_DIRs side by side and overlay their five error "
+                                    "curves in one figure (for parameter studies).")
+    cp.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
+    cp.add_argument("--labels", metavar="A,B,...", help="column labels (default: the directory names)")
+    cp.add_argument("--figure", type=Path, default=Path("compare.png"), metavar="PNG",
+                    help="where to write the overlay figure (default compare.png)")
+    cp.set_defaults(func=cmd_compare)
 
     t = sub.add_parser("sitl", help="run the built-in PX4-compatible emulator alone",
                        description="Serve a MISSION's vehicles (spawned at its initial positions, with its "

@@ -275,17 +275,18 @@ class Dashboard:
     # ------------------------------------------------------------------ text
 
     def event(self, ev: dict[str, Any]) -> None:
-        """One line of the event log, at the event's step (or flight time)."""
+        """One line of the event log, at the event's step (events of a flight's other phases: at the
+        latest step sent)."""
         rr, rec = self._rr, self.rec
-        step = ev.get("step")
-        t = ev.get("mission_t", ev.get("t"))
-        if step is not None:
-            rec.set_time("step", sequence=int(step))
-        if t is not None and math.isfinite(float(t)):
-            rec.set_time("sim_time", duration=float(t))
+        step = int(ev.get("step", max(0, self.steps_sent - 1)))
+        rec.set_time("step", sequence=step)
+        rec.set_time("sim_time", duration=step * self.scene.period_s)
         who = f"vehicle {ev['vehicle']}: " if "vehicle" in ev else ""
-        extra = {k: v for k, v in ev.items() if k not in ("t", "wall", "wall_s", "kind", "event", "vehicle", "step")}
-        text = f"{who}{ev.get('event', '?')}" + (f" {extra}" if extra else "")
+        skip = ("t", "wall", "wall_s", "kind", "event", "vehicle", "step", "mission_t")
+        extra = " ".join(f"{k}={v}" for k, v in ev.items() if k not in skip)
+        t = ev.get("t")
+        when = f"[t={float(t):.1f} s] " if isinstance(t, int | float) and math.isfinite(t) else ""
+        text = f"{when}{who}{ev.get('event', '?')}" + (f" ({extra})" if extra else "")
         rec.log("status/events", rr.TextLog(text, level=_LEVELS.get(str(ev.get("kind")), "INFO")))
 
     def status(self, markdown: str, step: int) -> None:

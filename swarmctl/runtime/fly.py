@@ -73,7 +73,7 @@ class VehicleRow:
     mode: str
     armed: bool
     estimator: str
-    """``ok``, or the first failing preflight check."""
+    """``ok``, or why the vehicle's state estimate is not usable (no status, a sensor, no home)."""
     packets: int
 
 
@@ -108,8 +108,8 @@ def vehicle_rows(vehicles: Sequence[VehicleIO], now_wall: float, cfg: FlightConf
         else:
             age = now_wall - tel.heartbeat_wall
             link = "ok" if age < 1.5 else f"silent {age:.1f} s"
-        problems = preflight_problems(tel, cfg) if tel.sys_status is not None else [("status", "no status")]
-        rows.append(VehicleRow(v.vid, link, tel.mode or "?", tel.armed, "ok" if not problems else problems[0][0],
+        problems = [why for check, why in preflight_problems(tel, cfg) if check in ("status", "estimator", "home")]
+        rows.append(VehicleRow(v.vid, link, tel.mode or "?", tel.armed, problems[0] if problems else "ok",
                                v.link.stats.packets_in))
     return tuple(rows)
 

@@ -16,8 +16,9 @@ from ..config.loader import LoadedMission
 from ..dashboard import DashboardOptions
 from .run import RunOutput, SwarmAgents, run_metrics
 
-Progress = Callable[[int, int], None]
-"""Called as ``progress(step, steps)`` every few hundred steps."""
+Progress = Callable[[int, int, float], None]
+"""Called as ``progress(step, steps, tracking_m)`` every few hundred steps (``tracking_m``: the
+tracking error ||e_t|| at that step, m)."""
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
     goes; None writes nothing. ``engine`` picks the agents' implementation
     (:func:`swarmctl.fast.engine`: ``auto``, ``numpy`` or ``compiled``); both give the same numbers.
     ``dashboard`` says where the rerun dashboard goes (default: ``dashboard.rrd`` in ``run_dir``).
-    ``progress(step, steps)`` is called every 250 steps.
+    ``progress(step, steps, tracking_m)`` is called every 250 steps.
     """
     m, prof = loaded.mission, loaded.profile
     rng_world, rng_comms, agent_seed = seeds(m.seed)
@@ -67,7 +68,8 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
             world.step(cmd.velocity if velocity_kind else cmd.accel)
             out.poll()
             if progress is not None and k % 250 == 0:
-                progress(k, steps)
+                e_t = world.position.mean(axis=0) - world.target.position
+                progress(k, steps, float(np.hypot(e_t[0], e_t[1])))
         wall = time.perf_counter() - start
         metrics, series, arrays, events = run_metrics(loaded, agents, transport="headless", wall_s=wall)
         out.finish(metrics)

@@ -1,0 +1,109 @@
+"""The recorded dashboard of a real run, read back with rerun's own reader."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+
+from swarmctl.dashboard.blueprint import vehicle_colors
+from swarmctl.dashboard.recording import TRAIL_EVERY
+from swarmctl.rundir import load_run
+from swarmctl.runtime.sim import run_headless
+from tests.conftest import mission
+
+DURATION = 20.0
+
+
+def read_rrd(path: Path) -> dict[str, pa.Table]:
+    """Entity path (``#static`` for static data) -> its rows, concatenated over chunks, by step."""
+    parts: dict[str, list[pa.Table]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        key = chunk.entity_path + ("#static" if chunk.is_static else "")
+        parts[key].append(pa.Table.from_batches([chunk.to_record_batch()]))
+    out = {}
+    for key, tables in parts.items():
+        table = pa.concat_tables(tables, promote_options="permissive")
+        out[key] = table.sort_by("step") if "step" in table.column_names else table
+    return out
+
+
+@pytest.fixture(scope="module")
+def occlusion_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run_dir = tmp_path_factory.mktemp("dash") / "run"
+    # The occlusion window (27.3 s to 34.2 s) must fall inside the run: blocked lines of sight get drawn.
+    run_headless(mission("track_occlusion", duration=40.0), run_dir)
+    return run_dir
+
+
+def test_entities_and_rows_per_timeline(occlusion_run: Path) -> None:
+    data = read_rrd(occlusion_run / "dashboard.rrd")
+    steps = 400
+    per_step = [
+        "/world/vehicles", "/world/target/true", "/world/target/estimates", "/world/formation/circle",
+        "/world/formation/desired", "/world/setpoints", "/world/links", "/world/blocked",
+        "/errors/tracking", "/errors/relative_localization", "/errors/target_position", "/errors/target_velocity",
+        "/errors/formation", "/errors/min_separation", "/vehicles/relative_localization",
+        "/vehicles/control_effort", "/vehicles/saturation",
+    ]
+    for entity in per_step:
+        table = data[entity]
+        assert table.num_rows == steps, entity
+        assert np.array_equal(table["step"].to_numpy(), np.arange(steps)), entity
+        # sim_time is a duration timeline: k T in nanoseconds
+        assert table["sim_time"].type == pa.duration("ns"), entity
+        assert np.array_equal(table["sim_time"].cast(pa.int64()).to_numpy(), np.arange(steps) * 100_000_000)
+    trails = data["/world/trails"]
+    assert np.array_equal(trails["step"].to_numpy(), np.arange(0, steps, TRAIL_EVERY))
+    assert "wall" not in data["/world/vehicles"].column_names  # a headless run has no wall clock
+    labels = data["/world/vehicles#static"]["Points2D:labels"].combine_chunks().flatten().to_pylist()
+    assert labels == ["1", "2", "3", "4"]
+    colors = data["/world/vehicles#static"]["Points2D:colors"].combine_chunks().flatten().to_numpy()
+    expected = vehicle_colors(4).astype(np.uint32)
+    packed = (expected[:, 0] << 24) | (expected[:, 1] << 16) | (expected[:, 2] << 8) | 255
+    assert np.array_equal(colors, packed)
+
+
+def test_positions_and_errors_match_the_time_series(occlusion_run: Path) -> None:
+    data = read_rrd(occlusion_run / "dashboard.rrd")
+    run = load_run(occlusion_run)
+    xy = data["/world/vehicles"]["Points2D:positions"].combine_chunks().flatten().flatten().to_numpy()
+    xy = xy.reshape(run.steps, run.n, 2)
+    # The .rrd stores float32; the CSV 9 significant digits.
+    np.testing.assert_allclose(xy, run.positions, atol=1e-4)
+    target = data["/world/target/true"]["Points2D:positions"].combine_chunks().flatten().flatten().to_numpy()
+    np.testing.assert_allclose(target.reshape(run.steps, 2), run.target, atol=1e-4)
+    est = data["/world/target/estimates"]["Points2D:positions"].combine_chunks().flatten().flatten().to_numpy()
+    np.testing.assert_allclose(est.reshape(run.steps, run.n, 2), run.target_estimates, atol=1e-4)
+    for name, series in run.series.items():
+        logged = data[f"/errors/{name}"]["Scalars:scalars"].combine_chunks().flatten().to_numpy()
+        np.testing.assert_allclose(logged, series, rtol=1e-7, atol=1e-9, err_msg=name)
+    # Blocked lines of sight: one 2-point strip per vehicle that cannot see the target, from it to p_0.
+    blocked = data["/world/blocked"]["LineStrips2D:strips"]
+    counts = np.array([len(row) if row is not None else 0 for row in blocked.to_pylist()])
+    assert np.array_equal(counts, (~run.visible).sum(axis=1))
+    assert counts[273:342].min() == 2 and counts[:270].max() == 0  # vehicles 3 and 4, 27.3 s to 34.2 s
+
+
+def test_blueprint_views(occlusion_run: Path) -> None:
+    reader = RrdReader(occlusion_run / "dashboard.rrd")
+    (bp,) = reader.blueprints()
+    classes = []
+    names = []
+    for chunk in reader.stream(store=bp):
+        table = chunk.to_record_batch()
+        for col in table.schema.names:
+            if col.endswith(":class_identifier"):
+                classes += [v for v in table.column(col).to_pylist() if v is not None]
+            if col.endswith("ViewBlueprint:display_name"):
+                names += [v for v in table.column(col).to_pylist() if v is not None]
+    flat = [c for row in classes for c in (row if isinstance(row, list) else [row])]
+    assert sorted(flat) == sorted(["2D", "TimeSeries", "TimeSeries", "TimeSeries", "TimeSeries", "TimeSeries",
+                                   "TextLog"])
+    flat_names = [n for row in names for n in (row if isinstance(row, list) else [row])]
+    assert any(n.startswith("Swarm (top view") for n in flat_names)
+    assert "Paper errors (m, m/s)" in flat_names
