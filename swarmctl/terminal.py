@@ -50,9 +50,9 @@ class Terminal:
         self.show = not quiet and not json_out and self.err.is_terminal
 
     def note(self, message: str) -> None:
-        """A line for the user on stderr (unless ``--quiet``/``--json``)."""
-        if not self.quiet and not self.json:
-            print(message, file=sys.stderr, flush=True)  # unwrapped: it may be a URL to copy
+        """A line for the user on stderr, even with ``--quiet``: it answers a flag they gave (where the
+        dashboard is served, why the viewer did not open)."""
+        print(message, file=sys.stderr, flush=True)  # unwrapped: it may be a URL to copy
 
     @contextmanager
     def sim_progress(self, name: str, duration_s: float) -> Iterator[Callable[[int, int, float], None] | None]:

@@ -96,3 +96,96 @@ def test_console_script_runs():
         [sys.executable, "-m", "swarmctl", "--version"], capture_output=True, text=True, timeout=60
     )
     assert proc.returncode == 0 and proc.stdout.strip() == f"swarmctl {__version__}"
+
+
+def _listening(port: int) -> list[str]:
+    """Local addresses (hex, as in /proc/net/tcp) listening on ``port``."""
+    out = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as fh:
+            for line in fh.readlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                if state == "0A" and int(local.rsplit(":", 1)[1], 16) == port:
+                    out.append(local.rsplit(":", 1)[0])
+    return out
+
+
+def test_report_and_compare_read_run_directories(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["sim", str(MISSIONS / "track.yaml"), "--duration", "15", "--out", str(a), "--quiet"]) == 0
+    assert main(["sim", str(MISSIONS / "track.yaml"), "--duration", "15", "--seed", "2", "--out", str(b),
+                 "--quiet", "--no-record"]) == 0
+    assert (a / "dashboard.rrd").stat().st_size > 10_000 and not (b / "dashboard.rrd").exists()
+    first = (a / "figures" / "errors.png").read_bytes()
+    capsys.readouterr()
+    assert main(["report", str(a)]) == 0
+    out = capsys.readouterr().out
+    assert "tracking |e_t| (m)" in out and f"figure: {a / 'figures' / 'paths.png'}" in out
+    assert (a / "figures" / "errors.png").read_bytes() == first  # report regenerates the same figure
+    assert main(["report", str(a), "--json", "--no-figures"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["complete"] is True and doc["errors"]["tracking"]["tail_mean"] > 0
+    figure = tmp_path / "cmp.png"
+    assert main(["compare", str(a), str(b), "--labels", "seed1,seed2", "--figure", str(figure)]) == 0
+    table = capsys.readouterr().out
+    assert "seed1" in table and "seed2" in table and figure.stat().st_size > 10_000
+    assert main(["compare", str(a), str(b), "--labels", "one"]) == 2
+    assert "2 runs" in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a run directory" in err
+    assert main(["replay", str(b)]) == 2  # recorded with --no-record
+    assert "no dashboard.rrd" in capsys.readouterr().err
+
+
+def test_viewer_without_display_spawns_nothing_and_never_waits(tmp_path, monkeypatch):
+    env = {k: v for k, v in __import__("os").environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    run = tmp_path / "run"
+    start = __import__("time").monotonic()
+    proc = subprocess.run([sys.executable, "-m", "swarmctl", "sim", str(MISSIONS / "track.yaml"), "--duration", "10",
+                           "--out", str(run), "--viewer"], capture_output=True, text=True, timeout=60, env=env)
+    elapsed = __import__("time").monotonic() - start
+    assert proc.returncode == 0, proc.stderr
+    assert "no display" in proc.stderr and "native viewer was not started" in proc.stderr
+    assert elapsed < 30 and (run / "dashboard.rrd").is_file()
+    replay = subprocess.run([sys.executable, "-m", "swarmctl", "replay", str(run)], capture_output=True, text=True,
+                            timeout=60, env=env)
+    assert replay.returncode == 1 and "use --serve" in replay.stderr
+
+
+def test_serve_binds_loopback_and_stops_on_sigterm(tmp_path):
+    import signal
+    import socket
+    import time
+    import urllib.request
+
+    def free() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    grpc, web = free(), free()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "swarmctl", "sim", str(MISSIONS / "track.yaml"), "--duration", "20", "--out",
+         str(tmp_path / "run"), "--quiet", "--serve", "--viewer-port", str(grpc), "--web-port", str(web)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        assert proc.stderr is not None
+        url = proc.stderr.readline().strip()  # printed when the server is up, before the run
+        assert url == f"swarmctl: dashboard: open http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as page:
+            assert page.status == 200 and b"<html" in page.read().lower()
+        assert _listening(grpc) == ["0100007F"] and _listening(web) == ["0100007F"]  # 127.0.0.1 only
+        waiting = proc.stderr.readline()
+        assert "until Ctrl-C" in waiting  # the run is over; the viewer keeps serving it
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+        deadline = time.monotonic() + 10
+        while (_listening(web) or _listening(grpc)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _listening(web) and not _listening(grpc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()

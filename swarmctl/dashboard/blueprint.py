@@ -1,6 +1,8 @@
 """The dashboard's layout: which entity goes in which view (a rerun blueprint), and the colours.
 
-Entity tree (world frame: x north, y east, m; drawn as the paper's x-y plane):
+Entity tree (world frame: x north, y east, m). The entities hold world coordinates; ``world``
+carries a mirror transform (y -> -y) because rerun's 2-D views point y down, and the paper's plots
+(and ``figures/``) point it up:
 
 - ``world/vehicles`` (points, labelled with the vehicle id), ``world/trails`` (the last seconds of
   each path), ``world/setpoints`` (arrows: the commanded acceleration, or velocity, from each vehicle),
@@ -11,7 +13,8 @@ Entity tree (world frame: x north, y east, m; drawn as the paper's x-y plane):
   (each vehicle's p_i^*);
 - ``errors/<name>``: the paper's five errors and ``errors/min_separation``;
 - ``vehicles/relative_localization`` (||p~_ij|| per edge), ``vehicles/control_effort`` (||u_i||),
-  ``vehicles/saturation`` (||U_trac term|| / U_trac);
+  ``vehicles/saturation`` (||u_trac,i|| / U_trac of the tracking term before it is saturated: above 1
+  the bound U_trac acts);
 - ``status/events`` (a text log) and ``status/vehicles`` (a table, MAVLink runs).
 """
 
@@ -26,20 +29,19 @@ from ..runtime.metrics import SERIES
 APP_ID = "swarmctl"
 
 PALETTE = np.array(
-    [
-        [230, 25, 75], [60, 180, 75], [0, 130, 200], [245, 130, 48], [145, 30, 180], [70, 240, 240],
-        [240, 50, 230], [210, 245, 60], [250, 190, 212], [0, 128, 128], [220, 190, 255], [170, 110, 40],
-    ],
+    [[31, 119, 180], [255, 127, 14], [214, 39, 40], [148, 103, 189], [140, 86, 75], [227, 119, 194],
+     [188, 189, 34], [23, 190, 207]],
     dtype=np.uint8,
 )
-"""Vehicle colours (Sasha Trubetskoy's distinct set), repeated for larger swarms."""
+"""Vehicle colours (matplotlib's tab10 without its green, kept for occlusions as in the paper, and its
+grey), repeated for larger swarms; the figures use the same."""
 
 TARGET_COLOR = (255, 215, 0)
 ESTIMATE_COLOR = (255, 0, 255)
 CIRCLE_COLOR = (160, 160, 160)
 BLOCKED_COLOR = (255, 60, 60)
 LINK_COLOR = (90, 90, 110)
-OBSTACLE_COLOR = (40, 140, 40)
+OBSTACLE_COLOR = (160, 160, 160)
 
 ERROR_NAMES = {
     "tracking": "tracking |e_t| (m)",
@@ -60,26 +62,30 @@ def vehicle_colors(n: int) -> np.ndarray:
     return PALETTE[np.arange(n) % len(PALETTE)]
 
 
-def blueprint(extent_m: float, mavlink: bool) -> Any:
+def blueprint(mavlink: bool) -> Any:
     """The default layout: the top view left; the errors, the per-vehicle series and the status right.
 
-    ``extent_m`` is the half-width of the top view's initial bounds around the origin.
+    The top view fits itself to the swarm at the time cursor (fixed bounds would lose a target that
+    drives away).
     """
     import rerun.blueprint as rrb
 
-    top = rrb.Spatial2DView(
-        origin="world",
-        name="Swarm (top view, x north / y east, m)",
-        visual_bounds=rrb.VisualBounds2D(x_range=[-extent_m, extent_m], y_range=[-extent_m, extent_m]),
+    legend = rrb.PlotLegend(corner=rrb.Corner2D.RightTop)
+    top = rrb.Spatial2DView(origin="/", contents=["world/**"], name="Swarm (top view, x-y plane, m)")
+    position = rrb.TimeSeriesView(
+        origin="errors", contents=[f"errors/{s}" for s in SERIES if s != "target_velocity"],
+        name="Paper errors (m)", plot_legend=legend,
     )
-    paper = rrb.TimeSeriesView(
-        origin="errors", contents=[f"errors/{s}" for s in SERIES], name="Paper errors (m, m/s)"
-    )
-    separation = rrb.TimeSeriesView(origin="errors", contents=["errors/min_separation"], name="Min separation (m)")
+    velocity = rrb.TimeSeriesView(origin="errors", contents=["errors/target_velocity"],
+                                  name="Target velocity error (m/s)", plot_legend=legend)
+    separation = rrb.TimeSeriesView(origin="errors", contents=["errors/min_separation"], name="Min separation (m)",
+                                    plot_legend=legend)
     per_vehicle = rrb.Tabs(
-        rrb.TimeSeriesView(origin="vehicles/relative_localization", name="||p~_ij|| per edge (m)"),
-        rrb.TimeSeriesView(origin="vehicles/control_effort", name="||u_i|| (m/s^2)"),
-        rrb.TimeSeriesView(origin="vehicles/saturation", name="U_trac saturation (0..1)"),
+        rrb.TimeSeriesView(origin="vehicles/relative_localization", name="||p~_ij|| per edge (m)",
+                           plot_legend=legend),
+        rrb.TimeSeriesView(origin="vehicles/control_effort", name="||u_i|| (m/s^2)", plot_legend=legend),
+        rrb.TimeSeriesView(origin="vehicles/saturation", name="||u_trac,i|| / U_trac (> 1: saturated)",
+                           plot_legend=legend),
     )
     status: list[Any] = [rrb.TextLogView(origin="status/events", name="Events")]
     if mavlink:
@@ -87,7 +93,8 @@ def blueprint(extent_m: float, mavlink: bool) -> Any:
     return rrb.Blueprint(
         rrb.Horizontal(
             top,
-            rrb.Vertical(paper, separation, per_vehicle, rrb.Tabs(*status), row_shares=[3, 1, 2, 2]),
+            rrb.Vertical(position, rrb.Horizontal(velocity, separation), per_vehicle, rrb.Tabs(*status),
+                         row_shares=[3, 2, 2, 2]),
             column_shares=[3, 2],
         ),
         rrb.TimePanel(state="collapsed"),

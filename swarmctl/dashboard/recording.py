@@ -65,15 +65,12 @@ class Scene:
     u_max: float
     obstacles: tuple[tuple[tuple[float, float], float], ...]
     setpoint: str
-    extent_m: float
     mavlink: bool
 
     @staticmethod
     def of(loaded: Any, nbr: NDArray[np.int64], used: NDArray[np.bool_], mavlink: bool) -> Scene:
         """From a LoadedMission and the agents' neighbour table."""
         m = loaded.mission
-        start = np.asarray(m.vehicles.initial_positions or [[0.0, 0.0]], dtype=float)
-        extent = float(max(2.5 * m.formation.radius, np.abs(start).max() + m.formation.radius, 10.0))
         return Scene(
             n=m.vehicles.count,
             period_s=m.period,
@@ -83,7 +80,6 @@ class Scene:
             u_max=m.controller.u_max,
             obstacles=tuple(((float(o.center[0]), float(o.center[1])), float(o.radius)) for o in m.world.obstacles),
             setpoint=m.controller.setpoint or loaded.profile.setpoint,
-            extent_m=extent,
             mavlink=mavlink,
         )
 
@@ -119,7 +115,7 @@ class Dashboard:
         self.scene = scene
         self.live = bool(options.urls)
         self.rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4())
-        self.rec.set_sinks(*open_sinks(options, rrd_path), default_blueprint=blueprint(scene.extent_m, scene.mavlink))
+        self.rec.set_sinks(*open_sinks(options, rrd_path), default_blueprint=blueprint(scene.mavlink))
         trail_steps = max(1, int(round(TRAIL_S / scene.period_s)))
         self._history = np.full((trail_steps, scene.n, 2), np.nan)
         """The last positions (ring, oldest first after np.roll), for the trails."""
@@ -135,6 +131,7 @@ class Dashboard:
         rr, rec, s = self._rr, self.rec, self.scene
         colors = vehicle_colors(s.n)
         labels = [str(i + 1) for i in range(s.n)]
+        rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)  # y up, as in the paper
         rec.log("world/vehicles", rr.Points2D.from_fields(colors=colors, radii=0.45, labels=labels,
                                                           show_labels=True), static=True)
         rec.log("world/trails", rr.LineStrips2D.from_fields(colors=colors, radii=0.06), static=True)

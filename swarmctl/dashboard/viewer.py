@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -73,6 +74,13 @@ def _port_free(port: int) -> bool:
     return True
 
 
+def _signal_group(proc: subprocess.Popen[bytes], sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
 def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -82,7 +90,7 @@ def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float =
             if s.connect_ex(("127.0.0.1", port)) == 0:
                 return
         time.sleep(0.05)
-    proc.kill()
+    _signal_group(proc, signal.SIGKILL)
     raise DashboardError(f"the rerun viewer did not listen on 127.0.0.1:{port} within {timeout_s:g} s")
 
 
@@ -141,11 +149,13 @@ class Viewers:
     def close(self) -> None:
         """Stop the web server (the native viewer stays: it is the user's window)."""
         if self._server is not None:
-            self._server.terminate()
+            # The wheel's ``rerun`` is a Python shim that runs the real binary as its child: signal the
+            # whole process group (start_viewer made one), or the server would outlive us on its ports.
+            _signal_group(self._server, signal.SIGTERM)
             try:
                 self._server.wait(timeout=5.0)
             except subprocess.TimeoutExpired:
-                self._server.kill()
+                _signal_group(self._server, signal.SIGKILL)
                 self._server.wait()
             self._server = None
 

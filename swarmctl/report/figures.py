@@ -23,6 +23,7 @@ from matplotlib.patches import Circle, PathPatch
 from matplotlib.path import Path as MplPath
 from numpy.typing import NDArray
 
+from ..dashboard.blueprint import PALETTE as VEHICLE_PALETTE
 from ..rundir.reader import RunData
 from ..runtime.metrics import SERIES
 
@@ -44,8 +45,8 @@ SYMBOLS = {
 }
 """The y label of each paper error (matplotlib mathtext, no LaTeX needed)."""
 
-# tab10 without its green (reserved for occlusions, as in the paper) and its grey (the formation centre).
-PALETTE = ("#1f77b4", "#ff7f0e", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf")
+PALETTE = tuple("#{:02x}{:02x}{:02x}".format(*rgb) for rgb in VEHICLE_PALETTE.tolist())
+"""The dashboard's vehicle colours: a vehicle looks the same in both."""
 OCCLUSION_GREEN = "#2ca02c"
 TARGET_COLOUR = "#000000"
 CENTRE_COLOUR = "#7f7f7f"

@@ -57,6 +57,22 @@ def separation_events(theta: FloatArray, radius_m: float, safe_m: float, period_
     return events
 
 
+def visibility_events(visible: FloatArray, period_s: float, *, k0: int = 0,
+                      before: NDArray[np.bool_] | None = None) -> list[dict[str, Any]]:
+    """Each vehicle losing and regaining sight of the target (``visible`` (steps, n) at steps k0, ...;
+    ``before`` (n,): the state before k0, all seeing by default), in step order."""
+    seen = visible > 0.5
+    prev = np.ones(seen.shape[1], dtype=bool) if before is None else before
+    change = np.diff(np.concatenate([prev[None], seen]).astype(np.int8), axis=0)
+    events = []
+    for j, i in zip(*np.nonzero(change), strict=True):
+        k = k0 + int(j)
+        lost = change[j, i] < 0
+        events.append({"t": round(float(k * period_s), 6), "step": k, "kind": "warning" if lost else "info",
+                       "event": "target_lost" if lost else "target_seen", "vehicle": int(i) + 1})
+    return events
+
+
 @dataclass
 class Recorder:
     """Per-step truth and estimates of a run with ``n`` vehicles and ``d`` neighbour slots."""

@@ -104,6 +104,7 @@ def run_metrics(
     steps = agents.rec.count
     arrays = agents.rec.view()
     events = mx.separation_events(arrays["theta"], m.formation.radius, m.safe_distance(), m.period)
+    events = sorted(events + mx.visibility_events(arrays["visible"], m.period), key=lambda ev: ev["step"])
     params = agents.params
     if ground_truth and steps > 0:
         series = mx.error_series(arrays, params.nbr, params.nbr_used, m.formation.radius)
@@ -132,7 +133,7 @@ def run_metrics(
         **summary,
         "phase_spread_error_rad": spread_error(agents.state.theta),
         "occluded_steps": int((arrays["visible"] < 0.5).any(axis=1).sum()),
-        "desired_separation_warnings": sum(1 for e in events if e["kind"] == "warning"),
+        "desired_separation_warnings": sum(1 for e in events if e["event"] == "desired_positions_too_close"),
         "messages": {"sent": agents.bus.sent, "delivered": agents.bus.delivered},
     }
     return metrics, series, arrays, events
@@ -174,6 +175,7 @@ class RunOutput:
         self.interval_s = 0.1 if live else FLUSH_S
         self.sent = 0
         self._close = False
+        self._seen: np.ndarray | None = None
         self._last = -math.inf
 
     def event(self, ev: dict[str, Any]) -> None:
@@ -199,6 +201,9 @@ class RunOutput:
             events = mx.separation_events(a["theta"], self.radius, self.safe, self.loaded.mission.period, k0=k0,
                                           was_close=self._close)
             self._close = bool(mx.desired_separation(a["theta"][-1:], self.radius)[0] < self.safe)
+            events += mx.visibility_events(a["visible"], self.loaded.mission.period, k0=k0, before=self._seen)
+            self._seen = a["visible"][-1] > 0.5
+            events.sort(key=lambda ev: ev["step"])
             if self.writer is not None:
                 self.writer.rows(a, series)
             for ev in events:

@@ -102,8 +102,14 @@ def test_blueprint_views(occlusion_run: Path) -> None:
             if col.endswith("ViewBlueprint:display_name"):
                 names += [v for v in table.column(col).to_pylist() if v is not None]
     flat = [c for row in classes for c in (row if isinstance(row, list) else [row])]
-    assert sorted(flat) == sorted(["2D", "TimeSeries", "TimeSeries", "TimeSeries", "TimeSeries", "TimeSeries",
-                                   "TextLog"])
+    assert sorted(flat) == sorted(["2D", *["TimeSeries"] * 6, "TextLog"])
     flat_names = [n for row in names for n in (row if isinstance(row, list) else [row])]
     assert any(n.startswith("Swarm (top view") for n in flat_names)
-    assert "Paper errors (m, m/s)" in flat_names
+    assert {"Paper errors (m)", "Target velocity error (m/s)", "Min separation (m)"} <= set(flat_names)
+
+
+def test_top_view_points_y_up(occlusion_run: Path) -> None:
+    # rerun draws y down; the mirror on /world makes the top view read like the paper's x-y plots.
+    world = read_rrd(occlusion_run / "dashboard.rrd")["/world#static"]
+    scale = world["Transform3D:scale"].combine_chunks().flatten().flatten().to_numpy()
+    assert np.array_equal(scale, [1.0, -1.0, 1.0])
