@@ -158,54 +158,71 @@ class Dashboard:
 
     # ------------------------------------------------------------------ per step
 
+    def _emit(self, path: str, kind: Any, index: list[Any] | None, lengths: list[int], **fields: Any) -> None:
+        """Send one entity's data for the steps of ``index`` (``lengths``: instances per step) in
+        columns; with ``index`` None, for the single current step as one log call (in a real-time
+        flight a call per step: send_columns has the larger fixed cost, and its one-row chunks would
+        bloat the file)."""
+        if index is None:
+            self.rec.log(path, kind(**fields))
+        else:
+            self.rec.send_columns(path, indexes=index, columns=kind.columns(**fields).partition(lengths))
+
+    def _index(self, k: NDArray[np.int64], wall: FloatArray | None) -> list[Any] | None:
+        """The time columns of steps ``k``; for one step, sets the stream's time and returns None."""
+        rr, period = self._rr, self.scene.period_s
+        if k.size == 1:
+            self.rec.set_time("step", sequence=int(k[0]))
+            self.rec.set_time("sim_time", duration=float(k[0]) * period)
+            if wall is not None:
+                self.rec.set_time("wall", timestamp=float(wall[0]))
+            return None
+        index = [rr.TimeColumn("step", sequence=k), rr.TimeColumn("sim_time", duration=k * period)]
+        if wall is not None:
+            index.append(rr.TimeColumn("wall", timestamp=np.asarray(wall, dtype=float)))
+        return index
+
     def steps(self, a: dict[str, FloatArray], series: dict[str, FloatArray], k0: int,
               wall: FloatArray | None = None) -> None:
         """Send recorded steps k0 .. k0 + T - 1: ``a`` the recorder's arrays and ``series`` the error
         series cut to those steps, ``wall`` their Unix times (s) for real-time flights."""
-        rr, rec, s = self._rr, self.rec, self.scene
+        rr, s, emit = self._rr, self.scene, self._emit
         count, n = a["theta"].shape
         if count == 0:
             return
         k = np.arange(k0, k0 + count)
-        index = [rr.TimeColumn("step", sequence=k), rr.TimeColumn("sim_time", duration=k * s.period_s)]
-        if wall is not None:
-            index.append(rr.TimeColumn("wall", timestamp=np.asarray(wall, dtype=float)))
+        index = self._index(k, wall)
         p = a["p"]
         est = p - a["x_hat"][..., 0:2]  # each vehicle's estimate of the target, world frame
         per_n = [n] * count
 
-        def points(path: str, xy: FloatArray, lengths: list[int]) -> None:
-            rec.send_columns(path, indexes=index, columns=rr.Points2D.columns(
-                positions=xy.reshape(-1, 2)).partition(lengths))
+        def points(path: str, xy: FloatArray) -> None:
+            emit(path, rr.Points2D, index, [xy.size // (2 * count)] * count, positions=xy.reshape(-1, 2))
 
         def strips(path: str, lines: FloatArray, lengths: list[int]) -> None:
             # lines (strips, points, 2), every strip of every step in step order: one 3-D array takes
             # rerun's numpy fast path (a list of arrays is converted strip by strip)
-            rec.send_columns(path, indexes=index, columns=rr.LineStrips2D.columns(
-                strips=np.ascontiguousarray(lines, dtype=np.float64)).partition(lengths))
+            emit(path, rr.LineStrips2D, index, lengths, strips=np.ascontiguousarray(lines, dtype=np.float64))
 
         def scalars(path: str, values: FloatArray) -> None:
             table = values.reshape(count, -1)  # (T, series)
-            rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(
-                scalars=table.reshape(-1)).partition([table.shape[1]] * count))
+            emit(path, rr.Scalars, index, [table.shape[1]] * count, scalars=table.reshape(-1))
 
-        points("world/vehicles", p, per_n)
-        points("world/target/estimates", est, per_n)
+        points("world/vehicles", p)
+        points("world/target/estimates", est)
         if np.isfinite(a["p0"]).any():
-            points("world/target/true", a["p0"], [1] * count)
+            points("world/target/true", a["p0"])
         centre = est.mean(axis=1)  # (T, 2): the swarm's mean estimate of the target
         strips("world/formation/circle", centre[:, None, :] + s.radius_m * CIRCLE[None], [1] * count)
-        desired = est + s.radius_m * np.stack([np.cos(a["theta"]), np.sin(a["theta"])], axis=-1)
-        points("world/formation/desired", desired, per_n)
+        points("world/formation/desired", est + s.radius_m * np.stack([np.cos(a["theta"]), np.sin(a["theta"])], -1))
         vec = a["accel"] if s.setpoint == "acceleration" else a["vel_sp"]
-        rec.send_columns("world/setpoints", indexes=index, columns=rr.Arrows2D.columns(
-            origins=p.reshape(-1, 2), vectors=vec.reshape(-1, 2)).partition(per_n))
+        emit("world/setpoints", rr.Arrows2D, index, per_n, origins=p.reshape(-1, 2), vectors=vec.reshape(-1, 2))
         if len(self._edges):
             e = self._edges
             strips("world/links", np.stack([p[:, e[:, 0]], p[:, e[:, 1]]], axis=2).reshape(-1, 2, 2),
                    [len(e)] * count)
         self._blocked(a, strips)
-        self._trails(p, k)
+        self._trails(p, k, wall)
         for name in (*SERIES, "min_separation"):
             if name in series and np.isfinite(series[name]).any():  # a flight knows the truth only at its end
                 scalars(f"errors/{name}", series[name])
@@ -227,7 +244,7 @@ class Dashboard:
         lines = np.stack([a["p"][ks, iv], target[ks]], axis=1)
         strips("world/blocked", lines, hidden.sum(axis=1).tolist())
 
-    def _trails(self, p: FloatArray, k: NDArray[np.int64]) -> None:
+    def _trails(self, p: FloatArray, k: NDArray[np.int64], wall: FloatArray | None) -> None:
         """Every TRAIL_EVERY steps, each vehicle's path over the last TRAIL_S seconds."""
         hist = self._history
         length = hist.shape[0]
@@ -236,7 +253,7 @@ class Dashboard:
         pick = np.flatnonzero(k % TRAIL_EVERY == 0)
         if pick.size == 0:
             return
-        rr, n = self._rr, p.shape[1]
+        n = p.shape[1]
         # rows of full ending at each picked step, TRAIL_STRIDE apart: (picked, points) indices
         rows = length + pick[:, None] - np.arange(0, length, TRAIL_STRIDE)[::-1][None, :]
         win = full[rows]  # (picked, points, n, 2)
@@ -245,11 +262,9 @@ class Dashboard:
         first = np.argmax(known, axis=1)  # (picked, n)
         oldest = np.take_along_axis(win, first[:, None, :, None], axis=1)
         win = np.where(known[..., None], win, oldest)
-        lines = win.transpose(0, 2, 1, 3).reshape(-1, win.shape[1], 2)
-        idx = [rr.TimeColumn("step", sequence=k[pick]),
-               rr.TimeColumn("sim_time", duration=k[pick] * self.scene.period_s)]
-        self.rec.send_columns("world/trails", indexes=idx, columns=rr.LineStrips2D.columns(
-            strips=np.ascontiguousarray(lines)).partition([n] * pick.size))
+        lines = np.ascontiguousarray(win.transpose(0, 2, 1, 3).reshape(-1, win.shape[1], 2))
+        index = self._index(k[pick], None if wall is None else wall[pick])
+        self._emit("world/trails", self._rr.LineStrips2D, index, [n] * pick.size, strips=lines)
 
     def truth(self, a: dict[str, FloatArray], series: dict[str, FloatArray]) -> None:
         """After a flight whose ground truth arrived at the end: the true target, the true positions

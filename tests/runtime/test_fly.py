@@ -227,7 +227,9 @@ def test_realtime_keeps_its_10_hz_loop_and_converges_as_in_lockstep(runs: Any) -
         ("relative_localization", 0.05),
         ("target_position", 0.05),
     ):
-        assert abs(rt.metrics["errors"][name]["final"] - ls.metrics["errors"][name]["final"]) < tol, name
+        # Means over the last 5 s: a single sample mid-transient moves with a one-period slip.
+        rt_tail, ls_tail = rt.series[name][-50:].mean(), ls.series[name][-50:].mean()
+        assert abs(rt_tail - ls_tail) < tol, (name, rt_tail, ls_tail)
     form = rt.series["formation"]
     assert form[-20:].mean() < 0.5 * form[:20].mean()  # converging
 
