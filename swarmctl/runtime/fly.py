@@ -733,7 +733,7 @@ def run_fly(
         """Flight and wall clocks at the first tick (the flight proper starts there)."""
 
         rows: list[Any] = [(), -math.inf]
-        """The vehicle table and the wall time it was made (rebuilt twice a second)."""
+        """The vehicle table and the flight time it was made (rebuilt twice a flight second)."""
 
         def on_tick() -> None:
             now = clock.now()
@@ -741,8 +741,8 @@ def run_fly(
                 sim0.append(loop.flight_time())
                 wall0.append(now)
             out.poll()
-            if now - rows[1] >= 0.5:
-                rows[:] = [vehicle_rows(vehicles, now, cfg), now]
+            if loop.flight_time() - rows[1] >= 0.5:
+                rows[:] = [vehicle_rows(vehicles, now, cfg), loop.flight_time()]
                 out.status(status_markdown(rows[0]), max(0, out.sent - 1))
             if progress is not None:
                 k = flight.formation_step
@@ -764,6 +764,7 @@ def run_fly(
             flight.event("error", kind="error", message=str(exc))
             gen.close()
         sim_end, wall_end = loop.flight_time(), clock.now()
+        out.poll(force=True)  # every live row out before the truth overwrites the recorder
         if child is not None:
             if isinstance(loop, LockstepLoop) and loop_error is None:
                 child.request_stop()

@@ -23,6 +23,7 @@ import pytest
 import yaml
 
 from swarmctl.mavlink import dialect
+from swarmctl.rundir import load_run
 from swarmctl.runtime.fly import FlyResult, run_fly
 from swarmctl.runtime.sim import run_headless
 from tests.conftest import MISSIONS, ROOT, mission
@@ -161,6 +162,32 @@ def test_the_run_directory_holds_events_and_a_tlog_per_vehicle(runs: Any) -> Non
         log.close()
         assert setpoints == 1500 and counts["UWB_RANGE"] >= 2 * 1500 and counts["SWARM_STEP_ACK"] > 1500
         assert counts["COMMAND_ACK"] >= 5 and counts["TARGET_DETECTION"] >= 1500
+
+
+def test_the_dashboard_of_a_flight_has_its_status_and_the_truth_merged_at_the_end(runs: Any) -> None:
+    from tests.dashboard.test_recording import read_rrd
+
+    r = runs("track")
+    assert r.run_dir is not None
+    data = read_rrd(r.run_dir / "dashboard.rrd")
+    run = load_run(r.run_dir)
+    # Live rows: where each vehicle's telemetry put it (exact in the emulator), then the truth.
+    vehicles = data["/world/vehicles"]
+    assert vehicles.num_rows == 2 * 1500
+    # sorted by step (stably): each step's live row, then its truth row
+    xy = vehicles["Points2D:positions"].combine_chunks().flatten().flatten().to_numpy().reshape(1500, 2, 4, 2)
+    np.testing.assert_allclose(xy[:, 1], run.positions, atol=1e-4)
+    np.testing.assert_allclose(xy[:, 0], run.positions, atol=0.05)  # the telemetry is a sample behind at most
+    assert data["/world/target/true"].num_rows == 1500  # known only at the end, sent then
+    tracking = data["/errors/tracking"]["Scalars:scalars"].combine_chunks().flatten().to_numpy()
+    np.testing.assert_allclose(tracking, run.series["tracking"], rtol=1e-7, atol=1e-9)
+    table = data["/status/vehicles"]["TextDocument:text"].combine_chunks().flatten().to_pylist()
+    assert len(table) >= 300  # twice a second of flight time
+    assert any("| 4 | ok | OFFBOARD | yes |" in text for text in table)
+    log = " ".join(data["/status/events"]["TextLog:text"].combine_chunks().flatten().to_pylist())
+    assert "vehicle 3: offboard" in log and "formation_start" in log
+    figures = sorted(p.name for p in (r.run_dir / "figures").iterdir())
+    assert figures == ["errors.png", "paths.png"]
 
 
 def test_same_seed_as_headless_bounded_difference(runs: Any) -> None:
