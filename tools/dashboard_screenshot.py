@@ -49,6 +49,8 @@ from typing import IO, Any
 
 import numpy as np
 
+from swarmctl.dashboard.viewer import port_free
+
 VULKAN_PACKAGES = "mesa-vulkan-drivers libvulkan1"
 VULKAN_HINT = (
     f"the native headless rerun viewer needs a Vulkan driver: install the Debian packages {VULKAN_PACKAGES} "
@@ -107,21 +109,12 @@ def rerun_binary() -> str:
     raise ScreenshotError("the rerun executable is not installed (pip install rerun-sdk)")
 
 
-def port_is_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def free_port(exclude: tuple[int, ...] = ()) -> int:
     """A port of PORT_RANGE that is free on 127.0.0.1 right now (bind-tested)."""
     lo, hi = PORT_RANGE
     for _ in range(200):
         port = random.randint(lo, hi)
-        if port not in exclude and port_is_free(port):
+        if port not in exclude and port_free(port):
             return port
     raise ScreenshotError(f"no free port on 127.0.0.1 in {lo}-{hi}")
 

@@ -65,7 +65,8 @@ def web_url(web_port: int, grpc_port: int) -> str:
     return f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
 
 
-def _port_free(port: int) -> bool:
+def port_free(port: int) -> bool:
+    """Whether ``port`` can be bound on 127.0.0.1 right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         try:
             s.bind(("127.0.0.1", port))
@@ -96,7 +97,7 @@ def _wait_listening(port: int, proc: subprocess.Popen[bytes], timeout_s: float =
 
 def start_viewer(args: list[str], grpc_port: int, wait_port: int) -> subprocess.Popen[bytes]:
     """Start ``rerun`` with ``args`` on loopback and wait until ``wait_port`` listens."""
-    if not _port_free(grpc_port):
+    if not port_free(grpc_port):
         raise DashboardError(f"port 127.0.0.1:{grpc_port} is in use (choose another with --viewer-port)")
     env = dict(os.environ, RERUN_ANALYTICS="0")
     proc = subprocess.Popen(  # noqa: S603 - our own argument list
@@ -132,7 +133,7 @@ class Viewers:
                                      "started; use --serve to open the dashboard in a browser")
         if serve:
             port = grpc_port + 1 if viewer else grpc_port
-            if not _port_free(web_port):
+            if not port_free(web_port):
                 raise DashboardError(f"port 127.0.0.1:{web_port} is in use (choose another with --web-port)")
             args = ["--serve-web", "--web-viewer-port", str(web_port), *([str(rrd)] if rrd else [])]
             self._server = start_viewer(args, port, web_port)

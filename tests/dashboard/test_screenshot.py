@@ -140,3 +140,51 @@ def test_occluded_lines_of_sight_are_drawn(tmp_path: Path) -> None:
     finally:
         viewer.stop()
     assert before == 0 and inside >= 100, (before, inside)
+
+
+def test_connect_streams_a_run_into_a_running_viewer(tmp_path: Path) -> None:
+    """``--connect URL``: a viewer the user started (here headless, on loopback) receives the run live,
+    with the blueprint's views, and swarmctl exits without waiting for it."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    problem = tool.vulkan_problem()
+    if problem:
+        pytest.fail(problem)
+    from rerun.experimental import ViewerClient
+
+    port = tool.free_port()
+    viewer = subprocess.Popen([tool.rerun_binary(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
+                               "--hide-welcome-screen"], env=tool.rerun_env(), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        deadline = time.monotonic() + 20
+        client = None
+        while client is None:
+            try:
+                client = ViewerClient.connect(url)
+            except ConnectionError:
+                assert time.monotonic() < deadline, "the viewer did not come up"
+                time.sleep(0.1)
+        run = subprocess.run([sys.executable, "-m", "swarmctl", "sim", str(MISSION), "--duration", "10", "--out",
+                              str(tmp_path / "run"), "--quiet", "--no-record", "--connect", url],
+                             capture_output=True, text=True, timeout=60)
+        assert run.returncode == 0, run.stderr
+        assert not (tmp_path / "run" / "dashboard.rrd").exists()
+        deadline = time.monotonic() + 20
+        while True:
+            state = client.get_state()
+            recs = [r for r in state.recordings if "app_id=swarmctl" in r.location]
+            step = next((t for r in recs for t in r.timelines if t.name == "step"), None)
+            if (step is not None and step.end == 99) or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
+        assert step is not None and (step.start, step.end) == (0, 99), state
+        assert sorted(v.view_class for v in state.views).count("TimeSeries") == 6
+        assert all(not v.reports for v in state.views)
+    finally:
+        os.killpg(viewer.pid, signal.SIGKILL)
+        viewer.wait()
