@@ -299,8 +299,8 @@ def parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("sim", help="run a mission headless, in process, as fast as possible",
                        description="Run MISSION in the simulated world with every agent in this process, and "
-                                   "write the run directory (mission.yaml, metrics.json, timeseries.csv, "
-                                   "events.jsonl).")
+                                   "write the run directory as it goes (mission.yaml, timeseries.csv, "
+                                   "events.jsonl, dashboard.rrd, figures/, metrics.json last; docs/missions.md).")
     s.add_argument("mission", type=Path, help="mission file (YAML)")
     s.add_argument("--seed", type=_seed, help="override the mission's seed")
     s.add_argument("--duration", type=_positive_float, metavar="S", help="override the duration, s")

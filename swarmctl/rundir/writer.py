@@ -137,7 +137,7 @@ class RunWriter:
         self.flush()
 
     def add_flusher(self, flush: Callable[[], None]) -> None:
-        """Also call ``flush`` (a tlog's, the dashboard's) on every :meth:`flush`."""
+        """Also call ``flush`` (a tlog's) on every :meth:`flush` (rerun writes dashboard.rrd on its own)."""
         self._flushers.append(flush)
 
     def event(self, ev: dict[str, Any]) -> None:

@@ -791,10 +791,10 @@ def run_fly(
     steps = agents.rec.count
     formation_wall = formation.wall_end - formation.wall_start if steps else 0.0
     transport = "mavlink-realtime" if realtime else "mavlink-lockstep"
-    metrics, series, arrays, monitor = run_metrics(
+    metrics, series, arrays, _ = run_metrics(
         loaded, agents, transport=transport, wall_s=formation_wall, ground_truth=truth_info["ground_truth"]
     )
-    events = _merge_events(flight, monitor, formation)
+    events = _merge_events(flight, out.monitor, formation)
     sim_total = sim_end - (sim0[0] if sim0 else sim_end)
     wall_total = wall_end - (wall0[0] if wall0 else wall_start)
     packets_in = sum(v.link.stats.packets_in for v in vehicles)

@@ -176,6 +176,8 @@ class RunOutput:
         self.sent = 0
         self._close = False
         self._seen: np.ndarray | None = None
+        self.monitor: list[dict[str, Any]] = []
+        """The monitors' events sent so far (separation, visibility), stamped when they happened."""
         self._last = -math.inf
 
     def event(self, ev: dict[str, Any]) -> None:
@@ -208,6 +210,7 @@ class RunOutput:
                 self.writer.rows(a, series)
             for ev in events:
                 self.event(ev)
+            self.monitor += events
             if self.dashboard is not None:
                 self.dashboard.steps(a, series, k0, a["wall"] if self.realtime else None)
             self.sent = rec.count
