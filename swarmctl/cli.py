@@ -1,7 +1,7 @@
 """The ``swarmctl`` command: a thin shell over library functions.
 
 Exit codes: 0 success, 1 a flight or link failed, 2 invalid input (one line on stderr, never a traceback),
-130 interrupted.
+130 interrupted (Ctrl-C), 143 stopped by SIGTERM (``fly`` lands every vehicle first).
 """
 
 from __future__ import annotations
@@ -120,30 +120,34 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     lm, overrides, run_dir, term = _start_run(args)
     stop = threading.Event()
-    presses = [0]
+    received: list[int] = []
 
     def on_signal(signum: int, frame: Any) -> None:
-        presses[0] += 1
-        if presses[0] > 1:
-            raise KeyboardInterrupt  # a second Ctrl-C: abort at once
+        received.append(signum)
+        if len(received) > 1:
+            raise KeyboardInterrupt  # a second Ctrl-C (or SIGTERM): abort at once
         stop.set()
-        print("\nswarmctl: landing every vehicle (Ctrl-C again aborts at once)", file=sys.stderr)
+        name = "SIGTERM" if signum == signal.SIGTERM else "Ctrl-C"
+        print(f"\nswarmctl: {name}: landing every vehicle (Ctrl-C again aborts at once)", file=sys.stderr)
 
     viewers = _viewers(args, term)
-    previous = signal.signal(signal.SIGINT, on_signal)
+    caught = (signal.SIGINT, signal.SIGTERM)  # a service manager stops us with SIGTERM: land as for Ctrl-C
+    previous = {sig: signal.signal(sig, on_signal) for sig in caught}
     try:
         with term.fly_progress(lm.mission.name) as progress:
             result = run_fly(lm, run_dir, overrides=overrides, realtime=args.realtime, stop=stop,
                              progress=progress, engine=args.engine, dashboard=_dashboard_options(args, viewers))
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         term.summary(result.metrics, run_dir, fly=True)
         _serve_until_interrupted(viewers, term)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         viewers.close()
     if result.interrupted:
         print("swarmctl: interrupted: every vehicle landed", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return 128 + (received[0] if received else signal.SIGINT)  # 130 Ctrl-C, 143 SIGTERM
     if result.error is not None:
         print(f"swarmctl: error: {result.error}", file=sys.stderr)
         return EXIT_FAILED

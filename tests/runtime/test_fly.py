@@ -298,17 +298,19 @@ def _children(pid: int) -> list[int]:
         return []
 
 
-def test_ctrl_c_lands_every_vehicle_writes_the_outputs_and_exits_130(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_or_sigterm_lands_every_vehicle_writes_the_outputs_and_exits(tmp_path: Path, sig: int,
+                                                                            code: int) -> None:
     out = tmp_path / "run"
     proc = _swarmctl("fly", str(MISSIONS / "track.yaml"), "--duration", "3000", "--out", str(out))
     try:
         _wait_for_event(out / "events.jsonl", "formation_start")
         time.sleep(0.3)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
         proc.kill()
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == code, stderr
     assert "landing every vehicle" in stderr and "interrupted: every vehicle landed" in stderr
     assert "Traceback" not in stderr and "flight interrupted" in stdout
     metrics = json.loads((out / "metrics.json").read_text())
