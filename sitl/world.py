@@ -15,6 +15,7 @@ from swarmctl.core import graph
 from swarmctl.core.agent import Measurements
 
 from . import dynamics, sensors
+from .faults import Faults, fault_rng
 from .target import Target
 
 FloatArray = NDArray[np.float64]
@@ -53,7 +54,6 @@ class World:
         obstacles = mission.world.obstacles
         self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2)
         self._radii = np.array([o.radius for o in obstacles], dtype=float)
-        self._occlusions = mission.world.occlusions
         self._odom_prev = self.odometry()
         self.visible = np.zeros(n, dtype=bool)
         s = mission.sensors
@@ -67,6 +67,9 @@ class World:
         # The proximity sensor sees twice as far as d_safe, so that closing speeds are known in time.
         col = mission.controller.collision
         self._collision_reach = 2.0 * col.d_safe if col else None
+        self.faults = Faults(mission, fault_rng(mission.seed))
+        self.alive: NDArray[np.bool_] | None = None
+        """(n,) vehicles in the world at the last sense (None: all)."""
 
     @property
     def time_s(self) -> float:
@@ -87,34 +90,39 @@ class World:
 
     def occluded(self) -> NDArray[np.bool_] | None:
         """(n,) vehicles inside an occlusion window now (None: no window is defined)."""
-        if not self._occlusions:
-            return None
-        out = np.zeros(self.n, dtype=bool)
-        t = self.time_s
-        for occ in self._occlusions:
-            if occ.start <= t < occ.end:
-                out[np.array(occ.vehicles) - 1] = True
-        return out
+        return self.faults.occluded(self.time_s)
 
     def sense(self) -> Measurements:
         """What every agent measures at step k (eq. ``measurements``)."""
         # One draw per step for every sensor keeps the stream reproducible whatever is visible.
         noise = self._rng_sense.standard_normal(self._noise_shape) * self._noise_scale
+        shift = self.faults.origin_shift(self.time_s)
+        if shift is not None:  # a reset of the odometry frame: the next displacement carries the jump
+            self.origin = self.origin - shift
         odom = self.odometry()
         delta = odom - self._odom_prev + noise[:, 0:2]
         self._odom_prev = odom
+        lost = self.faults.odometry_lost(self.time_s)
+        if lost is not None:
+            delta = np.where(lost[:, None], np.nan, delta)
         p3 = self._p3
-        d = sensors.ranges(p3, self.nbr, self.nbr_used, noise[:, 4:])
+        d = self.faults.ranges(sensors.ranges(p3, self.nbr, self.nbr_used, noise[:, 4:]), self.time_s)
+        self.alive = self.faults.alive(self.time_s)
+        if self.alive is not None:  # a lost vehicle neither ranges nor is ranged, nor flies odometry
+            d = np.where(self.alive[:, None] & self.alive[self.nbr], d, np.nan)
+            delta = np.where(self.alive[:, None], delta, np.nan)
         p0 = self.target.position
         rel = self.position - p0[None, :]
         self.visible = sensors.sees(
             rel, self._footprint2, self.position, p0, self._centers, self._radii, self.occluded()
         )
+        if self.alive is not None:
+            self.visible = self.visible & self.alive
         prox = sensors.proximity(p3, self._collision_reach) if self._collision_reach else None
         return Measurements(
             delta=delta,
             ranges=d,
-            target=np.where(self.visible[:, None], rel + noise[:, 2:4], np.nan),
+            target=np.where(self.visible[:, None], self.faults.detections(rel + noise[:, 2:4], self.time_s), np.nan),
             target_valid=self.visible,
             proximity=prox,
         )
@@ -123,6 +131,8 @@ class World:
         """Apply the setpoints (n, 2) of ``self.kind`` for one period and advance the target."""
         q = self.mission.world.process_noise
         noise = self._rng_dyn.normal(0.0, np.sqrt(q), (self.n, 2)) if q > 0 else None
+        frozen = None if self.alive is None else ~self.alive
+        before = self._p3[:, :2].copy() if frozen is not None and frozen.any() else None
         self._p3[:, :2], self.velocity = dynamics.step(
             self.position,
             self.velocity,
@@ -135,5 +145,8 @@ class World:
             time_constant_s=self.profile.velocity_time_constant,
             accel_noise=noise,
         )
+        if before is not None and frozen is not None:  # a lost vehicle stopped dead where it was
+            self.velocity[frozen] = 0.0
+            self._p3[frozen, :2] = before[frozen]
         self.target.step()
         self.k += 1

@@ -221,7 +221,9 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     overrides = {"seed": args.seed} if args.seed is not None else None
     return serve_sitl(mission=args.mission, overrides=overrides, vehicles=args.vehicles,
                       base_port=args.base_port, lockstep=args.lockstep, truth=args.truth,
-                      exit_with_parent=args.exit_with_parent, out=lambda line: print(line, flush=True))
+                      exit_with_parent=args.exit_with_parent, signing_key_file=args.signing_key_file,
+                      signing_key_env=args.signing_key_env, require_signing=args.require_signing,
+                      out=lambda line: print(line, flush=True))
 
 
 def _int_in(low: int, high: int, what: str) -> Callable[[str], int]:
@@ -385,6 +387,14 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--truth", type=Path, metavar="FILE", help="write the world's ground truth (.npz) on exit")
     t.add_argument("--exit-with-parent", action="store_true",
                    help="exit when standard input closes (how 'swarmctl fly' runs it)")
+    sg = t.add_argument_group("signing", "MAVLink 2 message signing (docs/safety.md); the key is never taken on "
+                                         "the command line, which other users can read")
+    sk = sg.add_mutually_exclusive_group()
+    sk.add_argument("--signing-key-file", type=Path, metavar="FILE",
+                    help="the key: 64 hex digits or 32 raw bytes (overrides the mission's security section)")
+    sk.add_argument("--signing-key-env", metavar="NAME", help="the key: an environment variable holding 64 hex digits")
+    sg.add_argument("--require-signing", action="store_true",
+                    help="drop every unsigned, badly signed or replayed packet (logged once per sender)")
     t.set_defaults(func=cmd_sitl)
     return ap
 

@@ -222,8 +222,12 @@ class Codec:
 
     # ------------------------------------------------------------------ decoding
 
-    def parse(self, data: bytes) -> list[Inbound]:
-        """Decode every valid MAVLink 1/2 packet of a datagram; bad CRCs and unknown ids are skipped."""
+    def parse(self, data: bytes, check: Callable[[bytes, int, int, int, int], bool] | None = None) -> list[Inbound]:
+        """Decode every valid MAVLink 1/2 packet of a datagram; bad CRCs and unknown ids are skipped.
+
+        ``check(data, start, end, sysid, compid)`` (MAVLink signing) sees every packet with a valid CRC
+        (``end`` after its signature, if any) and drops it by returning False.
+        """
         out: list[Inbound] = []
         n = len(data)
         i = 0
@@ -269,6 +273,9 @@ class Codec:
             got = data[crc_pos] | data[crc_pos + 1] << 8
             if crc(data[header_span[0] : header_span[1]] + bytes((spec.crc_extra,))) != got:
                 i += 1  # not a packet boundary after all: resynchronise on the next magic byte
+                continue
+            if check is not None and not check(data, i, end, sysid, compid):
+                i = end
                 continue
             body = data[body_start:crc_pos]
             if len(body) < spec.length:

@@ -94,6 +94,10 @@ class EmulatorConfig:
     gcs_rates_hz: Mapping[str, float] = field(default_factory=dict)
     allowed_client_sysids: frozenset[int] | None = None
     """If set, traffic from any other sysid is ignored."""
+    signing_key: bytes | None = field(default=None, repr=False)
+    """MAVLink 2 signing key (32 bytes): outgoing packets are signed, signed incoming ones verified."""
+    require_signing: bool = False
+    """Drop every incoming packet that is not validly signed with ``signing_key`` (and not a replay)."""
 
     def __post_init__(self) -> None:
         spawn = np.asarray(self.spawn_world, dtype=np.float64)
@@ -115,6 +119,10 @@ class EmulatorConfig:
             raise ValueError("step_period_s must be positive")
         if self.ack_timeout_s <= 0.0:
             raise ValueError("ack_timeout_s must be positive")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError("signing_key must have 32 bytes")
+        if self.require_signing and self.signing_key is None:
+            raise ValueError("require_signing needs a signing_key")
         for name, seq in (("vehicle_params", self.vehicle_params), ("profiles", self.profiles)):
             if len(seq) not in (0, n):
                 raise ValueError(f"{name} needs zero or one entry per vehicle")

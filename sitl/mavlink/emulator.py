@@ -33,6 +33,7 @@ from sitl.mavlink.params import PARAM_DEFS, ParamTable
 from sitl.mavlink.physics import Limits, PointMassSwarm, _zero_nan, wrap_pi
 from sitl.mavlink.px4 import MODE_INDEX, Mode, SystemStatus
 from sitl.mavlink.sensing import SwarmSensorFrame, SwarmSensorProvider
+from swarmctl.link import signing
 from swarmctl.mavlink import dialect as swarm_dialect
 
 _log = logging.getLogger(__name__)
@@ -53,6 +54,7 @@ TAKEOFF_DETECT_M = 0.1  # m above ground before "airborne"
 TAKEOFF_DONE_M = 0.1  # m from the takeoff altitude at which Takeoff hands over to Hold
 HEARTBEAT_KEEPALIVE_S = 1.0  # wall s; heartbeats keep flowing while lockstep time stands still
 PARAM_BURST = 5  # PARAM_VALUEs per 20 ms while answering PARAM_REQUEST_LIST
+MAX_LOGGED_SENDERS = 256  # distinct (vehicle, reason, sender) signing rejections logged; later ones only counted
 STATUSTEXT_REPEAT_S = 1.0  # identical STATUSTEXTs of one vehicle are not repeated faster than this
 RESEND_STEP_S = 0.5  # wall s between repeated SWARM_STEP while waiting for acks (UDP may drop one)
 
@@ -175,6 +177,15 @@ class Stats:
     packets_in: int = 0
     dropped_clients: int = 0
     handler_errors: int = 0
+    rejected_unsigned: int = 0
+    """Incoming packets dropped because signing is required and they were not signed."""
+    rejected_bad_signature: int = 0
+    rejected_replay: int = 0
+    """Signed packets whose timestamp was not newer than the last of their stream (or too old)."""
+
+    @property
+    def rejected(self) -> int:
+        return self.rejected_unsigned + self.rejected_bad_signature + self.rejected_replay
 
 
 class Emulator:
@@ -268,12 +279,21 @@ class Emulator:
         self._param_jobs: list[_ParamListJob] = []
         self._last_param_burst = 0.0
         self._last_peer_sweep = 0.0
+        # MAVLink 2 signing (off: no per-packet cost at all).
+        self._signer: signing.Signer | None = None
+        self._checks: list[Callable[[bytes, int, int, int, int], bool]] | None = None
+        self._rejections_logged: set[tuple[int, int, int, int]] = set()
+        if config.signing_key is not None:
+            self._signer = signing.Signer(config.signing_key)
+            self._crc_extras = signing.crc_extras(self.codec.dialect)
         try:
             self._open_links()
         except BaseException:
             self.close()
             raise
         n_links = len(self._links)
+        if config.signing_key is not None:
+            self._checks = [self._signature_check(lk, config.signing_key) for lk in self._links]
         self._api_links = [lk for lk in self._links if lk.kind == API]
         self._sysid_list = [int(x) for x in self.sysids]
         self._link_vehicle = np.array([lk.vehicle for lk in self._links], dtype=np.int64)
@@ -578,6 +598,8 @@ class Emulator:
                 continue
             packets = link.outbox
             link.outbox = []
+            if self._signer is not None:
+                packets = self._sign(link, packets)
             self.stats.packets_out += len(packets)
             datagrams: list[bytes] = []
             chunk: list[bytes] = []
@@ -611,8 +633,54 @@ class Emulator:
     def _reply(self, link: _Link, addr: tuple[str, int], name: str, /, **values: Any) -> None:
         """Send one message straight to ``addr`` (answers addressed to one client)."""
         pkt = self._frame(link, name, **values)
+        if self._signer is not None:
+            pkt = self._sign(link, [pkt])[0]
         self.stats.packets_out += 1
         self._sendto(link, pkt, addr)
+
+    def _sign(self, link: _Link, packets: list[bytes]) -> list[bytes]:
+        """``packets`` signed (link id: 0 on the API link, 1 on the GCS link), as PX4 does with a key set."""
+        assert self._signer is not None
+        sign, extras, link_id = self._signer.sign, self._crc_extras, link.kind
+        return [sign(p, extras.get(p[7] | p[8] << 8 | p[9] << 16, 0), link_id) for p in packets]
+
+    def _signature_check(self, link: _Link, key: bytes) -> Callable[[bytes, int, int, int, int], bool]:
+        """The per-link packet filter of :meth:`Codec.parse`: verify signatures, reject replays (each link
+        keeps its own streams, like a PX4 MAVLink channel) and, if required, unsigned packets."""
+        verifier = signing.Verifier(key)
+        require = self.config.require_signing
+        check = verifier.check
+
+        def accept(data: bytes, start: int, end: int, sysid: int, compid: int) -> bool:
+            if not require and not (data[start] == 0xFD and data[start + 2] & signing.IFLAG_SIGNED):
+                return True
+            verdict = check(data, start, end)
+            if verdict == signing.OK:
+                return True
+            self._rejected(link, verdict, sysid, compid)
+            return False
+
+        return accept
+
+    def _rejected(self, link: _Link, verdict: int, sysid: int, compid: int) -> None:
+        stats = self.stats
+        if verdict == signing.UNSIGNED:
+            stats.rejected_unsigned += 1
+        elif verdict == signing.BAD_SIGNATURE:
+            stats.rejected_bad_signature += 1
+        else:
+            stats.rejected_replay += 1
+        key = (link.vehicle, verdict, sysid, compid)
+        if key in self._rejections_logged or len(self._rejections_logged) >= MAX_LOGGED_SENDERS:
+            return
+        self._rejections_logged.add(key)
+        _log.warning(
+            "sysid %d: signing: dropped a packet from %d:%d (%s); further ones from it are counted, not logged",
+            int(self.sysids[link.vehicle]),
+            sysid,
+            compid,
+            signing.REASONS[verdict],
+        )
 
     def _vehicle_links(self, i: int) -> list[_Link]:
         return [lk for lk in self._links if lk.vehicle == i]
@@ -633,7 +701,8 @@ class Emulator:
     def _on_datagram(self, link: _Link, addr: tuple[str, int], data: bytes) -> None:
         allowed = self.config.allowed_client_sysids
         known_peer = False
-        for msg in self.codec.parse(data):
+        checks = self._checks
+        for msg in self.codec.parse(data, None if checks is None else checks[link.index]):
             self.stats.packets_in += 1
             if msg.sysid in self._foreign_sysids:
                 continue

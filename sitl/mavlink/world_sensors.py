@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sitl import sensors
+from sitl.faults import Faults, fault_rng
 from sitl.mavlink.config import ClockMode, EmulatorConfig, PortLayout, VehicleProfile
 from sitl.mavlink.px4 import Mode
 from sitl.mavlink.sensing import SwarmSensorFrame
@@ -79,6 +80,7 @@ class WorldSensors:
         _, self._rng_sense, rng_target, rng_setup = seeds(mission.seed)[0].spawn(4)
         self._rng_idle = rng_setup.spawn(1)[0]  # noise before the mission starts: leaves the others untouched
         self.target = Target(mission.target, mission.period, rng_target)
+        self.faults = Faults(mission, fault_rng(mission.seed))
         self.nbr, _, self.used = graph.neighbour_table(mission.adjacency())
         obstacles = mission.world.obstacles
         self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2)
@@ -105,16 +107,6 @@ class WorldSensors:
                 return False
         return True
 
-    def _occluded(self, t_s: float) -> NDArray[np.bool_] | None:
-        windows = self.mission.world.occlusions
-        if not windows or t_s < 0:
-            return None
-        out = np.zeros(self.n, dtype=bool)
-        for occ in windows:
-            if occ.start <= t_s < occ.end:
-                out[np.array(occ.vehicles) - 1] = True
-        return out
-
     def sense(self, step: int, positions_world: np.ndarray) -> SwarmSensorFrame:
         """Sensor frame of emulator step ``step`` from the true positions (n, 3), world NED, m."""
         if self.start_step is None and self._swarm_in_control():
@@ -133,13 +125,18 @@ class WorldSensors:
         p3[:, 2] = -p[:, 2]  # altitude up, as World.position3 (only differences of it matter)
         alt = p3[:, 2]
         d = sensors.ranges(p3, self.nbr, self.used, s.range_noise * noise[:, 4:])
+        if k >= 0:
+            d = self.faults.ranges(d, k * self.period_s)
         p0 = self.target.position.copy()
         visible = sensors.visible(
-            xy, alt, p0, s.camera_fov_deg, self._centers, self._radii, self._occluded(k * self.period_s)
+            xy, alt, p0, s.camera_fov_deg, self._centers, self._radii, self.faults.occluded(k * self.period_s)
         )
         rel = np.empty((self.n, 3))
         rel[:, :2] = p0[None, :] - xy - s.target_noise * noise[:, 2:4]  # minus the headless q_i0 noise
         rel[:, 2] = alt  # the target is on the ground, z = 0
+        if k >= 0:
+            # the camera vector points at the target (p_0 - p_i): a false one is off by the same bias
+            rel = self.faults.detections(rel, k * self.period_s)
         std = s.range_noise
         ranges = [
             [(j, r, std) for j, r in zip(peers, row, strict=True) if r == r]  # NaN: slot unused

@@ -7,6 +7,7 @@ Every problem becomes a :class:`~swarmctl.errors.ConfigError` whose text is one 
 from __future__ import annotations
 
 import os
+from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -35,14 +36,107 @@ class LoadedMission:
     warnings: tuple[Problem, ...]
 
 
+MAX_DEPTH = 32
+"""Deepest nesting of lists and mappings a file may have (the schemas need 4)."""
+MAX_VALUES = 1_000_000
+"""Most values (scalars, lists, mappings) a file may hold once its aliases are expanded: a few
+lines of anchors and aliases can otherwise stand for billions of values ("billion laughs")."""
+
+_STR_TAG = "tag:yaml.org,2002:str"
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
 class _StrictLoader(yaml.SafeLoader):
-    """safe_load that refuses duplicate keys (a silently overwritten key is a classic typo)."""
+    """safe_load that refuses duplicate keys (a silently overwritten key is a classic typo), keys that are
+    not strings, merge keys, recursive aliases, and documents nested too deeply or too large once their
+    aliases are expanded; a value its tag cannot make (``!!float abc``, ``2024-13-01``) is a YAML error."""
+
+    _depth = 0
+
+    def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node:
+        # The composer recurses once per level: stop long before Python's recursion limit.
+        self._depth += 1
+        try:
+            if self._depth > MAX_DEPTH:
+                mark = self.peek_event().start_mark
+                raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_DEPTH} levels", mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep=deep)
+        except (ValueError, TypeError, ArithmeticError, LookupError, AttributeError) as exc:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"cannot read {node.tag.rsplit(':', 1)[-1]} value: {exc}", node.start_mark
+            ) from None
+
+
+def _check_nodes(root: yaml.Node) -> None:
+    """Refuse recursive aliases, non-string keys, and documents too deep or too large once expanded.
+
+    Aliases make the node graph a DAG (or a cycle): sizes and depths are memoised per node, and the walk
+    keeps its own stack so that it cannot hit the recursion limit."""
+    size: dict[int, int] = {}
+    depth: dict[int, int] = {}
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    active: set[int] = set()
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        if isinstance(node, yaml.ScalarNode):
+            size[key], depth[key] = 1, 0
+            continue
+        if isinstance(node, yaml.MappingNode):
+            children = [n for pair in node.value for n in pair]
+            for key_node, _ in node.value:
+                if key_node.tag == _MERGE_TAG:
+                    raise yaml.composer.ComposerError(
+                        None, None, "merge keys (<<) are not supported", key_node.start_mark
+                    )
+                if not isinstance(key_node, yaml.ScalarNode) or key_node.tag != _STR_TAG:
+                    shown = (
+                        _shown(key_node.value) if isinstance(key_node, yaml.ScalarNode)
+                        else "a list" if isinstance(key_node, yaml.SequenceNode) else "a mapping"
+                    )
+                    raise yaml.composer.ComposerError(
+                        None, None, f"a key must be a string, got {shown}", key_node.start_mark
+                    )
+        else:
+            children = list(node.value)
+        if done:
+            active.discard(key)
+            size[key] = 1 + sum(size[id(c)] for c in children)
+            depth[key] = 1 + max((depth[id(c)] for c in children), default=0)
+            if size[key] > MAX_VALUES:
+                raise yaml.composer.ComposerError(
+                    None, None, f"more than {MAX_VALUES} values once aliases are expanded", node.start_mark
+                )
+            if depth[key] > MAX_DEPTH:
+                raise yaml.composer.ComposerError(
+                    None, None, f"nested deeper than {MAX_DEPTH} levels once aliases are expanded", node.start_mark
+                )
+            continue
+        if key in size:
+            continue
+        if key in active:
+            raise yaml.composer.ComposerError(None, None, "an alias refers to itself", node.start_mark)
+        active.add(key)
+        stack.append((node, True))
+        for child in children:
+            if id(child) in active:
+                raise yaml.composer.ComposerError(None, None, "an alias refers to itself", child.start_mark)
+            if id(child) not in size:
+                stack.append((child, False))
 
 
 def _mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
     seen: set[Any] = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node)
+        if not isinstance(key, Hashable):
+            raise yaml.constructor.ConstructorError(None, None, "a key must be a string", key_node.start_mark)
         if key in seen:
             raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
         seen.add(key)
@@ -50,6 +144,23 @@ def _mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
 
 
 _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+
+
+def _one_line(text: str) -> str:
+    """``text`` with its line breaks (and other control characters) shown escaped."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+def _load(text: str) -> Any:
+    loader = _StrictLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_nodes(node)
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 def read_yaml(path: Path) -> dict[str, Any]:
@@ -60,14 +171,14 @@ def read_yaml(path: Path) -> dict[str, Any]:
     except FileNotFoundError:
         raise ConfigError("no such file", source=src) from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"cannot read: {exc}", source=src) from None
+        raise ConfigError(_one_line(f"cannot read: {exc}"), source=src) from None
     try:
-        data = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+        data = _load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        what = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError(f"not valid YAML ({where}{what})", source=src) from None
+        what = getattr(exc, "problem", None) or (str(exc).splitlines() or [type(exc).__name__])[0]
+        raise ConfigError(_one_line(f"not valid YAML ({where}{what})"), source=src) from None
     if data is None:
         raise ConfigError("the file is empty", source=src)
     if not isinstance(data, dict):
@@ -75,18 +186,27 @@ def read_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-def _key(loc: tuple[int | str, ...]) -> str:
+def _key(loc: tuple[int | str, ...], data: Any = None) -> str:
+    """The key path of a pydantic error location in ``data``, without pydantic's labels of union members
+    (``vehicles.altitude``, not ``vehicles.altitude.constrained-float``) and motion kinds."""
     out = ""
     skip_tag = False
-    for part in loc:
+    node = data
+    for i, part in enumerate(loc):
         if skip_tag:
             skip_tag = False
             continue
         if isinstance(part, int):
             out += f"[{part}]"
-        else:
-            out += ("." if out else "") + part
-            skip_tag = part == "motion"
+            node = node[part] if isinstance(node, list) and -len(node) <= part < len(node) else None
+            continue
+        if node is not None and not isinstance(node, dict):
+            continue  # a label of the union member that was tried on this value
+        if isinstance(node, dict) and part not in node and i < len(loc) - 1:
+            continue  # likewise, on a mapping (a missing key is always the last part)
+        out += ("." if out else "") + _one_line(str(part))
+        skip_tag = part == "motion"
+        node = node.get(part) if isinstance(node, dict) else None
     return out or "(top level)"
 
 
@@ -110,6 +230,8 @@ def _message(err: dict[str, Any]) -> str:
         return f"must be a finite number, got {_shown(got)}"
     if kind in ("float_type", "float_parsing", "int_type", "int_parsing", "int_from_float"):
         want = "a number" if kind.startswith("float") else "an integer"
+        if kind == "float_type" and isinstance(got, int) and not isinstance(got, bool):
+            return f"is too large for a number, got {_shown(got)}"
         return f"must be {want}, got {type(got).__name__} {_shown(got)}"
     if kind == "bool_type":
         return f"must be true or false, got {_shown(got)}"
@@ -141,7 +263,7 @@ def validate(model: type[M], data: dict[str, Any], source: str) -> M:
         errs = exc.errors()
         first = errs[0]
         more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
-        raise ConfigError(_message(first) + more, source=source, key=_key(first["loc"])) from None
+        raise ConfigError(_message(first) + more, source=source, key=_key(first["loc"], data)) from None
 
 
 def load_profile(path: Path) -> VehicleProfile:

@@ -6,10 +6,10 @@ Assumption 1, Theorem 2) by :func:`consistency`, which reports the key path of e
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import BeforeValidator, Field, field_serializer, model_validator
 
 from ..core import graph
 from .types import Bool, Int, NonNeg, NonNegInt, Num, Pos, PosInt, Section, Str, Vec2
@@ -42,9 +42,9 @@ class VehiclesConfig(Section):
 
 class TopologyConfig(Section):
     kind: Literal["ring", "complete", "circulant", "custom"] = "ring"
-    weight: Pos = 1.0 / 3.0
+    weight: Annotated[Pos, Field(le=1e3)] = 1.0 / 3.0
     """a_ij of every edge."""
-    target_weight: Pos = 1.0 / 3.0
+    target_weight: Annotated[Pos, Field(le=1e3)] = 1.0 / 3.0
     """a_i0 of every vehicle."""
     offsets: tuple[PosInt, ...] | None = None
     adjacency: tuple[tuple[NonNeg, ...], ...] | None = None
@@ -112,6 +112,9 @@ class RlseConfig(Section):
     forgetting: Annotated[Num, Field(gt=0, lt=1)] = 0.9
     gamma0: Pos = 1.0
     gamma_max: Pos = 1000.0
+    outlier_gate: Pos | None = 1.0
+    """Skip a range whose RLSE innovation exceeds this many times its consistency bound (docs/safety.md);
+    null: use every range, as the paper."""
 
 
 class DkfConfig(Section):
@@ -131,6 +134,9 @@ class EstimatorConfig(Section):
     dkf: DkfConfig = DkfConfig()
     message_max_age: Pos = 0.5
     """s: older neighbour messages are ignored."""
+    screen: Bool = True
+    """Refuse impossible odometry jumps and target detections far from the DKF's prediction
+    (core.agent.screen); false: take every measurement, as the paper."""
 
 
 class CollisionConfig(Section):
@@ -197,18 +203,146 @@ class CommsConfig(Section):
     latency_steps: NonNegInt = 0
 
 
+class _TimedFault(Section):
+    start: NonNeg = 0.0
+    """s of mission time."""
+    end: Pos | None = None
+    """s; null: to the end of the mission."""
+
+    def active(self, t: float) -> bool:
+        return self.start <= t and (self.end is None or t < self.end)
+
+
+class UwbOutliers(_TimedFault):
+    """Non-line-of-sight UWB ranges: each range reads ``bias`` m long with probability ``probability``."""
+
+    kind: Literal["uwb_outliers"]
+    probability: Annotated[Num, Field(gt=0, le=1)]
+    bias: Num = 2.0
+    """m, added to the true range (NLOS: the pulse takes a longer path)."""
+    vehicles: tuple[PosInt, ...] | None = None
+    """Measuring vehicles (ids from 1); null: all."""
+
+
+class MessageLoss(_TimedFault):
+    """Inter-agent messages are lost with ``probability`` (instead of ``comms.drop``) in the window."""
+
+    kind: Literal["message_loss"]
+    probability: Annotated[Num, Field(ge=0, lt=1)]
+
+
+class DetectionOutliers(_TimedFault):
+    """False target detections: with ``probability`` the camera reports the target ``bias`` m away, in a
+    random direction (a reflection, another object)."""
+
+    kind: Literal["detection_outliers"]
+    probability: Annotated[Num, Field(gt=0, le=1)]
+    bias: Pos = 2.0
+    vehicles: tuple[PosInt, ...] | None = None
+
+
+class VehicleLost(Section):
+    """At ``at`` s vehicle ``vehicle`` is lost: it stops dead, leaves the world (no ranges, no camera,
+    no messages) and the others carry on without it; at ``returns_at`` s (null: never) it is back
+    where it stopped (headless only)."""
+
+    kind: Literal["vehicle_lost"]
+    vehicle: PosInt
+    at: NonNeg
+    returns_at: Pos | None = None
+
+
+class OcclusionFault(_TimedFault):
+    """The camera of ``vehicles`` (null: every vehicle) cannot see the target in the window."""
+
+    kind: Literal["occlusion"]
+    vehicles: tuple[PosInt, ...] | None = None
+
+
+class OdometryDropout(_TimedFault):
+    """``vehicles`` (null: all) get no odometry displacement delta_i in the window (headless only)."""
+
+    kind: Literal["odometry_dropout"]
+    vehicles: tuple[PosInt, ...] | None = None
+
+
+class OriginJump(Section):
+    """At ``at`` s the private odometry frame of ``vehicles`` (null: all) jumps by ``offset`` m, as a
+    GPS-aided estimator does when it resets (headless only)."""
+
+    kind: Literal["origin_jump"]
+    at: NonNeg
+    offset: Vec2
+    vehicles: tuple[PosInt, ...] | None = None
+
+
+HEADLESS_ONLY = ("odometry_dropout", "origin_jump", "vehicle_lost")
+"""Fault kinds ``swarmctl fly`` cannot inject yet (the emulator's odometry is its exact state)."""
+
+Fault = Annotated[UwbOutliers | DetectionOutliers | MessageLoss | OcclusionFault | OdometryDropout | OriginJump
+                  | VehicleLost,
+                  Field(discriminator="kind")]
+"""Timed fault events of a mission (docs/safety.md)."""
+
+
 class MetricsConfig(Section):
     tail_fraction: Annotated[Num, Field(gt=0, le=1)] = 0.25
     settle_threshold: Pos | None = None
     """m; None = 0.1 x formation radius."""
 
 
+def _signing_key(value: Any) -> str:
+    from ..link.signing import key_problem
+
+    problem = key_problem(value)
+    if problem is not None:
+        raise ValueError(problem)  # the message never quotes the value
+    return str(value).strip()
+
+
+def _env_name(value: Any) -> str:
+    from ..link.signing import env_name_problem
+
+    problem = env_name_problem(value)
+    if problem is not None:
+        raise ValueError(problem)
+    return str(value)
+
+
+class SecurityConfig(Section):
+    """MAVLink 2 message signing (docs/safety.md): one key source at most."""
+
+    signing_key: Annotated[str, BeforeValidator(_signing_key)] | None = Field(default=None, repr=False)
+    """64 hex digits (32 bytes), quoted. Never written to the run directory (its mission.yaml gets null)."""
+    signing_key_file: Str | None = None
+    """A file holding 64 hex digits or 32 raw bytes (relative paths: from the mission file's directory)."""
+    signing_key_env: Annotated[str, BeforeValidator(_env_name)] | None = None
+    """The name of an environment variable holding 64 hex digits."""
+    require_signing: Bool = False
+    """Unsigned (or badly signed, or replayed) packets are dropped: by the built-in emulator and by swarmctl."""
+
+    @field_serializer("signing_key")
+    def _hide_key(self, value: str | None) -> None:
+        return None  # a dump (run directory, child emulator's copy, metrics) never holds the key
+
+    @model_validator(mode="after")
+    def _one_source(self) -> SecurityConfig:
+        given = [k for k in ("signing_key", "signing_key_file", "signing_key_env") if getattr(self, k) is not None]
+        if len(given) > 1:
+            raise ValueError(f"give at most one of signing_key, signing_key_file, signing_key_env (got {len(given)})")
+        return self
+
+    @property
+    def has_key(self) -> bool:
+        return any(v is not None for v in (self.signing_key, self.signing_key_file, self.signing_key_env))
+
+
 class Mission(Section):
     name: Str
     seed: NonNegInt = 0
-    duration: Pos
+    duration: Annotated[Pos, Field(le=1e7)]
     """s."""
-    period: Pos = 0.1
+    period: Annotated[Pos, Field(le=10)] = 0.1
     """T, s."""
     vehicles: VehiclesConfig
     topology: TopologyConfig = TopologyConfig()
@@ -219,7 +353,9 @@ class Mission(Section):
     sensors: SensorsConfig = SensorsConfig()
     world: WorldConfig = WorldConfig()
     comms: CommsConfig = CommsConfig()
+    faults: tuple[Fault, ...] = ()
     metrics: MetricsConfig = MetricsConfig()
+    security: SecurityConfig = SecurityConfig()
 
     @property
     def steps(self) -> int:
@@ -298,6 +434,12 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     """Relations between keys. Returns (errors, warnings), each a list of (key, message)."""
     errors: list[Problem] = []
     warnings: list[Problem] = []
+    if m.security.require_signing and not m.security.has_key:
+        # A warning, not an error: a run directory's mission.yaml never holds an inline key and must still
+        # load for reports; flying it fails (see swarmctl.link.signing.mission_signing).
+        warnings.append(
+            ("security.require_signing", "needs a key (signing_key, signing_key_file or signing_key_env) to fly")
+        )
     n = m.vehicles.count
     if len(m.vehicles.initial_positions) != n:
         errors.append(
@@ -332,6 +474,17 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
             errors.append((f"world.occlusions[{i}].vehicles", f"vehicle ids run from 1 to {n}, got {bad[0]}"))
         if occ.end <= occ.start:
             errors.append((f"world.occlusions[{i}].end", f"must be > start ({occ.start}), got {occ.end}"))
+    for i, fault in enumerate(m.faults):
+        if isinstance(fault, _TimedFault) and fault.end is not None and fault.end <= fault.start:
+            errors.append((f"faults[{i}].end", f"must be > start ({fault.start}), got {fault.end}"))
+        if isinstance(fault, VehicleLost):
+            if fault.vehicle > n:
+                errors.append((f"faults[{i}].vehicle", f"vehicle ids run from 1 to {n}, got {fault.vehicle}"))
+            if fault.returns_at is not None and fault.returns_at <= fault.at:
+                errors.append((f"faults[{i}].returns_at", f"must be > at ({fault.at}), got {fault.returns_at}"))
+        bad = [v for v in getattr(fault, "vehicles", None) or () if v > n]
+        if bad:
+            errors.append((f"faults[{i}].vehicles", f"vehicle ids run from 1 to {n}, got {bad[0]}"))
     step = m.formation.phase_step
     if step == 0 or abs(step) > 2 * np.pi / 3:
         errors.append(("formation.phase_step", f"must be non-zero and at most 2 pi / 3 = 2.094 in size, so that the "
@@ -347,6 +500,10 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
                     f"so the radius must be {r0:.3f}, got {motion.radius}",
                 )
             )
+    offsets = m.topology.offsets or ()
+    if m.topology.kind == "circulant" and any(o >= n for o in offsets):
+        errors.append(("topology.offsets", f"each offset must be below vehicles.count ({n}), got "
+                       f"{next(o for o in offsets if o >= n)}"))
     if errors:
         return errors, warnings
 

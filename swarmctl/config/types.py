@@ -10,7 +10,9 @@ Num = Annotated[float, Strict(), AllowInfNan(False)]
 """A finite number (int or float in YAML; bool and strings are rejected)."""
 Pos = Annotated[Num, Field(gt=0)]
 NonNeg = Annotated[Num, Field(ge=0)]
-Vec2 = tuple[Num, Num]
+Coord = Annotated[Num, Field(ge=-1e6, le=1e6)]
+"""A coordinate, m or m/s: bounded (1000 km) so that no sum or square of them overflows."""
+Vec2 = tuple[Coord, Coord]
 """An (x, y) pair in metres or m/s, world frame."""
 Int = Annotated[int, Strict()]
 PosInt = Annotated[Int, Field(ge=1)]

@@ -106,6 +106,12 @@ class AgentParams:
     """Weight indirect target measurements by their learnt error (False: the paper's R_j0 = R)."""
     range_gate: float | None = None
     """Use an edge in the controller only while | |p_hat_ij| - d_ij | <= range_gate * d_ij (None: always)."""
+    outlier_gate: float | None = None
+    """RLSE consistency gate (relative_localization.update); None: every range is used (the paper)."""
+    std_range: float = 0.0
+    """UWB range noise std assumed by the gate, m."""
+    screen: bool = True
+    """Refuse impossible measurements before they reach the filters (:func:`screen`)."""
     dz2: FloatArray | None = None
     """(B, D) squared altitude difference to each neighbour, m^2; None when all fly at one altitude."""
 
@@ -353,6 +359,62 @@ def init(p: AgentParams, seed: int) -> AgentState:
     )
 
 
+ODOMETRY_GATE = 2.0
+"""An odometry displacement longer than this many times max_speed T cannot be flown in one period."""
+DETECTION_GATE = 18.42
+"""chi^2 with 2 degrees of freedom at 0.9999: a target detection this many variances from the
+prediction is an outlier."""
+DETECTION_MIN_M = 1.0
+"""...and at least this far, m: the filter's covariance leaves out the target's unmodelled motion, so
+the variance test alone would refuse good detections."""
+DETECTION_REACQUIRE = 10
+"""After this many detections in a row refused, the next is taken: the estimate, not the camera,
+has drifted (a long occlusion)."""
+
+
+def screen(p: AgentParams, s: AgentState, m: Measurements, refused: IntArray | None = None
+           ) -> tuple[Measurements, IntArray]:
+    """The measurements with physically impossible ones marked missing, before prepare/update.
+
+    * A displacement delta_i,k longer than ODOMETRY_GATE max_speed T is an odometry reset (a
+      GPS-aided estimator jumping) or a glitch, not motion: used, it would shift every relative
+      position p_ij of the vehicle by the jump. Missing, it is predicted from the velocity estimate.
+    * A target detection q_i0,k whose squared distance to the DKF's prediction
+      p_i0 + T (v_i - v_0) exceeds DETECTION_GATE times (P_pp + std_target^2), and DETECTION_MIN_M^2,
+      is not the target
+      (a reflection, another object): the camera counts as not seeing it. ``refused`` (B,) counts
+      each agent's refusals in a row (None: none yet); after DETECTION_REACQUIRE the detection is
+      taken whatever it says.
+
+    Returns the screened measurements and the new ``refused``.
+    """
+    refused = np.zeros(m.delta.shape[0], dtype=np.int64) if refused is None else refused
+    if not p.screen:
+        return m, refused
+    d = m.delta
+    limit = ODOMETRY_GATE * p.max_speed * p.period_s
+    bad = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] > limit * limit  # NaN compares False: stays missing
+    delta = np.where(bad[:, None], np.nan, d) if bad.any() else d
+    valid = m.target_valid
+    if valid.any():
+        x, t = s.x, p.period_s
+        pred = x[:, P] + t * (x[:, VI] - x[:, V0])
+        miss = m.target - pred
+        var = s.cov[:, 0, 0] + p.std_target * p.std_target
+        gate = np.maximum(DETECTION_GATE * var, DETECTION_MIN_M * DETECTION_MIN_M)
+        far = valid & s.initialised & ((miss * miss).sum(axis=1) > gate)
+        far &= refused < DETECTION_REACQUIRE
+        refused = np.where(far, refused + 1, 0)
+        if far.any():
+            valid = valid & ~far
+    else:
+        refused = np.zeros_like(refused)
+    if delta is d and valid is m.target_valid:
+        return m, refused
+    target = np.where(valid[:, None], m.target, np.nan)
+    return Measurements(delta, m.ranges, target, valid, m.proximity), refused
+
+
 def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState, AgentMessage]:
     """First half of step k: DKF prediction (eq. ``predictDKF``) and the outgoing message."""
     k, t = s.k, p.period_s
@@ -436,7 +498,8 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
         arrived = moving & (at == stamp_j) & have_dj
         delta_j = np.where(arrived[..., None], nb.delta, t * v_j)
         moved = relative_localization.update(rlse, d_i - delta_j, d_t, arrived & ok_i,
-                                             forgetting=p.forgetting, gamma_max=p.gamma_max)
+                                             forgetting=p.forgetting, gamma_max=p.gamma_max,
+                                             gate=p.outlier_gate, range_std=p.std_range)
         rlse = relative_localization.where(moving, moved, rlse)
         edge_step = np.where(moving, at, edge_step)
     # p_ij,k: the estimate at its step moved forward by the own displacements since, and the

@@ -15,6 +15,13 @@ Deviation from the paper (documented in docs/algorithm.md): with forgetting fact
 Gamma grows like beta^-k along directions that are not excited (vehicles at rest, or moving in
 parallel). Its trace is therefore clamped to ``gamma_max``, the usual cure for covariance wind-up;
 under persistent excitation the clamp is inactive and the update is exactly the paper's.
+
+Outlier gate (an addition, docs/safety.md): a range that is not line of sight reads long, by metres,
+and enters y_ij twice (as d_ij,k, then as d_ij,k-1). Whatever the estimate, the innovation
+y - delta^T p_hat = delta^T (p - p_hat) + noise is bounded by |delta| (d + |p_hat|) (Cauchy-Schwarz,
+|p - p_hat| <= |p| + |p_hat|) plus the range noise, about 2 d sigma_d. An innovation beyond
+``gate`` times that bound cannot come from the model: the edge skips the correction (and only
+propagates) for that step.
 """
 
 from __future__ import annotations
@@ -68,6 +75,8 @@ def update(
     *,
     forgetting: float,
     gamma_max: float,
+    gate: float | None = None,
+    range_std: float = 0.0,
 ) -> RlseState:
     """One step of eq. ``estimator`` for every edge.
 
@@ -86,6 +95,11 @@ def update(
         beta in (0, 1).
     gamma_max : float
         Upper bound on trace(Gamma) (anti wind-up).
+    gate : float or None
+        Reject a correction whose innovation exceeds ``gate`` times the consistency bound
+        |delta_ij| (d + |p_hat|) + 2 d range_std (m^2); None: never (the paper).
+    range_std : float
+        UWB range noise std, m.
     """
     p_prev, gamma = state.p_hat, state.gamma
     ok = correct & np.isfinite(d * state.d_prev)
@@ -98,7 +112,13 @@ def update(
         0.5 * np.minimum(1.0 / forgetting, gamma_max / trace)
     )[..., None, None]
     y = regressand(d, state.d_prev, delta_ij)
-    innovation = np.where(ok, y - (delta_ij * p_prev).sum(axis=-1), 0.0)
+    raw = y - (delta_ij * p_prev).sum(axis=-1)
+    if gate is not None:
+        norm_delta = np.sqrt((delta_ij * delta_ij).sum(axis=-1))
+        norm_p = np.sqrt((p_prev * p_prev).sum(axis=-1))
+        bound = norm_delta * (d + norm_p) + 2.0 * d * range_std
+        ok = ok & ~(np.abs(raw) > gate * bound)  # NaN-safe: a NaN raw is already not ok
+    innovation = np.where(ok, raw, 0.0)
     p_new = p_prev + delta_ij + (new_gamma @ delta_ij[..., None])[..., 0] * innovation[..., None]
     return RlseState(p_hat=p_new, gamma=np.where(ok[..., None, None], new_gamma, gamma), d_prev=d)
 

@@ -164,6 +164,9 @@ def _update(
     hist,
     beta,
     gamma_max,
+    rl_gate,
+    has_rl_gate,
+    std_r,
     x_bar,
     cov_bar,
     u_prev,
@@ -296,6 +299,11 @@ def _update(
                 if ok:
                     y = 0.5 * (dt_ * dt_ - dprev * dprev - (dx * dx + dy * dy))
                     inn = y - (dx * px + dy * py)
+                    if has_rl_gate:
+                        bound = math.sqrt(dx * dx + dy * dy) * (dt_ + math.sqrt(px * px + py * py))
+                        if abs(inn) > rl_gate * (bound + 2.0 * dt_ * std_r):
+                            ok = False
+                            inn = 0.0
                 px, py = px + dx + (na * dx + off * dy) * inn, py + dy + (off * dx + nd * dy) * inn
                 if ok:
                     ga, gb, gc, gd = na, off, off, nd
@@ -517,6 +525,9 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) 
         s.history.data,
         p.forgetting,
         p.gamma_max,
+        p.outlier_gate or 0.0,
+        p.outlier_gate is not None,
+        p.std_range,
         s.x_bar,
         s.cov_bar,
         s.u_prev,

@@ -40,6 +40,8 @@ class LinkStats:
     bytes_out: int = 0
     foreign: int = 0
     """Packets dropped because they came from another system."""
+    rejected: int = 0
+    """Packets dropped by MAVLink signing: unsigned (when required), badly signed or replayed."""
 
 
 class Link(Protocol):

@@ -5,9 +5,12 @@ message here); a lockstep swarm receives some twenty messages per step, so the f
 a third of a millisecond per step. :class:`FrameCodec` splits a datagram on the packet lengths, checks
 each CRC (with the dialect's CRC extras, in C), and unpacks the payload with the generated class's own
 ``struct`` layout into a :class:`Frame`, which has the accessors and attributes of a pymavlink message
-(about 4 µs). Packets it does not handle (MAVLink 1, signed, unknown ids, a bad CRC) make the caller
-fall back to pymavlink's parser for that datagram. Encoding is the reverse: the generated layout,
-MAVLink 2 zero truncation, header and CRC. tests/mavlink/test_frames.py checks both byte for byte and
+(about 4 µs). Packets it does not handle (MAVLink 1, unknown ids, a bad CRC) make the caller
+fall back to pymavlink's parser for that datagram. Signed packets (MAVLink 2 signing, :mod:`.signing`)
+are split too; with a :class:`~.signing.Verifier` set, packets whose signature is missing (when
+``require_signed``), wrong or replayed are dropped and counted in ``rejected``. Encoding is the
+reverse: the generated layout, MAVLink 2 zero truncation, header and CRC (and the signature with a
+:class:`~.signing.Signer` set). tests/mavlink/test_frames.py checks both byte for byte and
 field for field against pymavlink.
 """
 
@@ -17,6 +20,8 @@ import inspect
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
+
+from .signing import OK, SIGNATURE_LEN, Signer, Verifier
 
 MAGIC_V2 = 0xFD
 HEADER = 10
@@ -101,6 +106,14 @@ class FrameCodec:
         self._crc = _crc16()
         self._layouts: dict[int, _Layout] = {}
         self._ids = {str(cls.msgname): int(msgid) for msgid, cls in dialect.mavlink_map.items()}
+        self.signer: Signer | None = None
+        """Set: every encoded packet is signed."""
+        self.verifier: Verifier | None = None
+        """Set: signed packets are verified (bad and replayed ones dropped)."""
+        self.require_signed = False
+        """With a verifier: unsigned packets are dropped too."""
+        self.rejected = [0, 0, 0, 0]
+        """Dropped packets by :mod:`.signing` reason (index UNSIGNED, BAD_SIGNATURE, REPLAY)."""
 
     def _layout(self, msgid: int) -> _Layout | None:
         layout = self._layouts.get(msgid)
@@ -147,10 +160,11 @@ class FrameCodec:
             else:
                 values.append(value)
         payload = layout.pack(*values).rstrip(b"\0") or b"\0"  # MAVLink 2 truncation keeps one byte
+        signer = self.signer
         head = bytes(
             (
                 len(payload),
-                0,
+                0 if signer is None else 1,
                 0,
                 self.seq,
                 self.sysid,
@@ -162,7 +176,8 @@ class FrameCodec:
         )
         self.seq = (self.seq + 1) & 0xFF
         crc = self._crc(head + payload + bytes((layout.crc_extra,)))
-        return b"\xfd" + head + payload + crc.to_bytes(2, "little")
+        frame = b"\xfd" + head + payload + crc.to_bytes(2, "little")
+        return frame if signer is None else frame + signer.signature(frame)
 
     def split(self, data: bytes) -> list[Frame] | None:
         """Every packet of a datagram as Frames, or None if any packet needs pymavlink's parser."""
@@ -170,11 +185,15 @@ class FrameCodec:
         n = len(data)
         i = 0
         crc = self._crc
+        verifier = self.verifier
         while i < n:
-            if data[i] != MAGIC_V2 or i + HEADER + 2 > n or data[i + 2] != 0:  # MAVLink 1, or signed, or cut
+            if data[i] != MAGIC_V2 or i + HEADER + 2 > n or data[i + 2] & 0xFE:  # MAVLink 1, unknown flag, cut
                 return None
             plen = data[i + 1]
             end = i + HEADER + plen + 2
+            signed = data[i + 2]
+            if signed:
+                end += SIGNATURE_LEN
             if end > n:
                 return None
             msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
@@ -186,6 +205,12 @@ class FrameCodec:
                 data[body_end] | data[body_end + 1] << 8
             ):
                 return None
+            if verifier is not None and (signed or self.require_signed):
+                verdict = verifier.check(data, i, end)
+                if verdict != OK:
+                    self.rejected[verdict] += 1
+                    i = end
+                    continue
             body = data[i + HEADER : body_end]
             if plen < layout.size:
                 body += bytes(layout.size - plen)

@@ -6,6 +6,10 @@ byte transport below is UDP, TCP, a serial port or memory (:mod:`.transport`). T
 traffic of its vehicle: the system id is given, or learnt from the first autopilot HEARTBEAT (compid
 1, a real autopilot type), and packets of any other system are counted and dropped, so other
 simulators or vehicles on a shared port cannot leak in (notes G9, G15).
+
+With a :class:`~.signing.SigningConfig` every packet sent is signed (MAVLink 2 signing), signed packets
+of the vehicle are verified (bad signatures and replays dropped and counted in ``stats.rejected``), and
+with ``require`` unsigned ones are dropped too. The key stays in memory only.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from typing import Any
 from .. import mavlink as swarm_mavlink
 from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, MessageSpec
 from .frames import FrameCodec
+from .signing import Signer, SigningConfig, Verifier, now_timestamp
 from .tlog import TlogWriter
 from .transport import MAX_DATAGRAM, MemoryTransport, StreamTransport, Transport, open_transport
 from .url import LinkUrl, parse_url
@@ -43,6 +48,8 @@ class MavlinkLink:
         Unix time in s for the tlog stamps.
     name
         For messages (the URL).
+    signing
+        Sign everything sent and check what arrives (None: no signing, signed packets are accepted unchecked).
     """
 
     def __init__(
@@ -54,6 +61,7 @@ class MavlinkLink:
         tlog: Path | None = None,
         wall_clock: Callable[[], float] = time.time,
         name: str = "link",
+        signing: SigningConfig | None = None,
     ) -> None:
         self.transport = transport
         self.sysid = sysid
@@ -64,10 +72,29 @@ class MavlinkLink:
         self._mav = self._dialect.MAVLink(None, srcSystem=source[0], srcComponent=source[1])
         self._mav.robust_parsing = True
         self._frames = FrameCodec(self._dialect, source[0], source[1])
+        self._wall_clock = wall_clock
+        self.signing = False
+        if signing is not None:
+            self.set_signing(signing)
         # Datagrams hold whole packets, so they can take the fast path; byte streams need pymavlink's
         # parser, which keeps partial packets between reads.
         self._datagrams = not isinstance(transport, StreamTransport)
         self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
+
+    def set_signing(self, signing: SigningConfig) -> None:
+        """Sign from now on, and verify (``signing.require``: require) signatures of what arrives."""
+        self.signing = True
+        self._frames.signer = Signer(signing.key, signing.link_id, self._wall_clock)
+        self._frames.verifier = Verifier(signing.key, self._wall_clock)
+        self._frames.require_signed = signing.require
+        # pymavlink's parser (byte streams, unusual datagrams) checks signatures the same way.
+        mav_signing = self._mav.signing
+        mav_signing.secret_key = signing.key
+        mav_signing.sign_outgoing = False  # the frame codec signs what this link sends
+        mav_signing.timestamp = now_timestamp(self._wall_clock)
+        mav_signing.link_id = signing.link_id
+        require = signing.require
+        mav_signing.allow_unsigned_callback = lambda _mav, _msgid: not require
 
     # ------------------------------------------------------------------ sending
 
@@ -115,7 +142,9 @@ class MavlinkLink:
         parse = self._mav.parse_buffer
         split = self._frames.split
         for data, sender in self.transport.read():
-            msgs = (split(data) if self._datagrams else None) or parse(data)
+            msgs = split(data) if self._datagrams else None
+            if msgs is None:
+                msgs = parse(data)
             if not msgs:
                 continue
             kept: list[bytes] = []
@@ -136,6 +165,9 @@ class MavlinkLink:
                 self.transport.accept_from(sender)
                 if self._tlog is not None:
                     self._tlog.write_many(kept)
+        if self.signing:
+            rejected = self._frames.rejected
+            self.stats.rejected = sum(rejected) + int(self._mav.signing.reject_count)
         return out
 
     def fileno(self) -> int | None:
@@ -158,11 +190,18 @@ def open_link(
     tlog: Path | None = None,
     wall_clock: Callable[[], float] = time.time,
     source: tuple[int, int] = (GROUND_SYSID, GROUND_COMPID),
+    signing: SigningConfig | None = None,
 ) -> MavlinkLink:
     """A link to the vehicle at ``url`` (see :mod:`.url`); raises LinkError if the port cannot be opened."""
     parsed = parse_url(url) if isinstance(url, str) else url
     return MavlinkLink(
-        open_transport(parsed), sysid=sysid, source=source, tlog=tlog, wall_clock=wall_clock, name=str(parsed)
+        open_transport(parsed),
+        sysid=sysid,
+        source=source,
+        tlog=tlog,
+        wall_clock=wall_clock,
+        name=str(parsed),
+        signing=signing,
     )
 
 

@@ -55,7 +55,7 @@ def write_metrics(run_dir: Path, metrics: dict[str, Any]) -> None:
 
 
 PER_VEHICLE = ("x", "y", "vx", "vy", "target_x", "target_y", "target_vx", "target_vy", "theta", "ax_cmd", "ay_cmd",
-               "vx_cmd", "vy_cmd", "visible")
+               "vx_cmd", "vy_cmd", "visible", "alive")
 """The columns of vehicle i in timeseries.csv, named ``v<i>_<column>`` (i from 1)."""
 
 
@@ -72,7 +72,8 @@ def timeseries_table(a: dict[str, FloatArray], series: dict[str, FloatArray], pe
 
     Per vehicle i (id from 1): true ``x, y, vx, vy`` (world frame), the target estimate
     ``target_x, target_y`` (world frame: p_i - p_hat_i0) and ``target_vx, target_vy``, the phase
-    ``theta``, the commands ``ax_cmd, ay_cmd, vx_cmd, vy_cmd`` and ``visible``.
+    ``theta``, the commands ``ax_cmd, ay_cmd, vx_cmd, vy_cmd``, ``visible`` and ``alive`` (0 while the
+    vehicle is lost: ``faults``).
     """
     steps, n = a["p"].shape[:2]
     k = np.arange(k0, k0 + steps)
@@ -87,6 +88,7 @@ def timeseries_table(a: dict[str, FloatArray], series: dict[str, FloatArray], pe
             "target_vx": a["x_hat"][:, i, 2], "target_vy": a["x_hat"][:, i, 3],
             "theta": a["theta"][:, i], "ax_cmd": a["accel"][:, i, 0], "ay_cmd": a["accel"][:, i, 1],
             "vx_cmd": a["vel_sp"][:, i, 0], "vy_cmd": a["vel_sp"][:, i, 1], "visible": a["visible"][:, i],
+            "alive": a["alive"][:, i],
         }
         cols += [per[key] for key in PER_VEHICLE]
     return np.column_stack(cols)

@@ -40,9 +40,21 @@ class Bus:
         self.sent = 0
         self.delivered = 0
 
-    def exchange(self, outbox: AgentMessage) -> Inbox:
-        """Send this step's messages; return every receiver's inbox (n, D)."""
-        if self._perfect:
+    @property
+    def drop(self) -> float:
+        """Per-message loss probability (a fault may change it during the run)."""
+        return self._drop
+
+    @drop.setter
+    def drop(self, value: float) -> None:
+        self._drop = value
+        self._perfect = value == 0 and self._latency == 0
+
+    def exchange(self, outbox: AgentMessage, alive: NDArray[np.bool_] | None = None) -> Inbox:
+        """Send this step's messages; return every receiver's inbox (n, D). ``alive`` (n,): vehicles
+        that can talk (a lost one neither sends nor hears; None: all)."""
+        cut = None if alive is None or alive.all() else ~(alive[:, None] & alive[self._nbr])
+        if self._perfect and cut is None:
             self.sent += self._slots
             self.delivered += self._slots
             arriving = outbox.take(self._nbr)
@@ -50,6 +62,8 @@ class Bus:
             return self.inbox
         self._history.append(outbox)
         lost = self._rng.random(self._nbr.shape) < self._drop if self._drop > 0 else None
+        if cut is not None:
+            lost = cut if lost is None else lost | cut
         self.sent += int(self._used.sum())
         if len(self._history) <= self._latency:
             return self.inbox

@@ -38,6 +38,7 @@ import numpy as np
 from sitl.mavlink.config import EmulatorConfig
 
 from ..config.loader import LoadedMission
+from ..config.mission import HEADLESS_ONLY
 from ..core.agent import Measurements
 from ..dashboard import DashboardOptions
 from ..errors import ConfigError, LinkError, LinkTimeout, SwarmctlError
@@ -46,6 +47,7 @@ from ..link import setpoints as sp
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
 from ..link.decode import local_offset_m
 from ..link.mavlink_link import open_link
+from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
 from .clock import Clock, MonotonicClock
 from .flight import Flight, FlightConfig, VehicleIO, preflight_problems, stream_plan
@@ -568,11 +570,12 @@ def _links_of(loaded: LoadedMission, run_dir: Path | None, clock: Clock) -> list
         assert v.links is not None
         by_id = {link.id: link for link in v.links}
         urls = [(by_id[i + 1].url, by_id[i + 1].sysid) for i in range(n)]
+    signing = mission_signing(loaded.mission.security, loaded.path)  # MAVLink 2 signing (docs/safety.md)
     links: list[Link] = []
     try:
         for i, (url, sysid) in enumerate(urls):
             tlog = None if run_dir is None else run_dir / f"vehicle{i + 1}.tlog"
-            links.append(open_link(url, sysid=sysid, tlog=tlog, wall_clock=clock.wall))
+            links.append(open_link(url, sysid=sysid, tlog=tlog, wall_clock=clock.wall, signing=signing))
     except LinkError as exc:
         for link in links:
             link.close()
@@ -666,6 +669,11 @@ def run_fly(
             source=str(loaded.path),
             key="vehicles.profile",
         )
+    for i, fault in enumerate(m.faults):
+        if fault.kind in HEADLESS_ONLY or external:
+            where = "real vehicles" if external else "the emulator (its odometry is its exact state)"
+            raise ConfigError(f"{fault.kind} cannot be injected into {where}; use swarmctl sim",
+                              source=str(loaded.path), key=f"faults[{i}].kind")
     tmp: tempfile.TemporaryDirectory[str] | None = None
     if run_dir is not None:
         run_dir.mkdir(parents=True, exist_ok=True)

@@ -88,7 +88,7 @@ class Recorder:
         shapes = {
             "p": (s, n, 2), "v": (s, n, 2), "alt": (s, n), "p0": (s, 2), "v0": (s, 2), "x_hat": (s, n, 6),
             "p_hat": (s, n, d, 2), "theta": (s, n), "accel": (s, n, 2), "vel_sp": (s, n, 2),
-            "u_trac": (s, n, 2), "visible": (s, n), "wall": (s,),
+            "u_trac": (s, n, 2), "visible": (s, n), "wall": (s,), "alive": (s, n),
         }
         self.arrays = {k: np.zeros(shape) for k, shape in shapes.items()}
 
@@ -106,27 +106,48 @@ class Recorder:
 
 def error_series(a: dict[str, FloatArray], nbr: NDArray[np.int64], used: NDArray[np.bool_], radius_m: float
                  ) -> dict[str, FloatArray]:
-    """The five paper errors and the minimum separation, each (steps,), in m or m/s."""
+    """The five paper errors and the minimum separation, each (steps,), in m or m/s.
+
+    Over the vehicles in the world (``a["alive"]`` (steps, n), when a vehicle was lost): a lost one
+    is not part of the formation, its centre or its separations.
+    """
     p, v, p0, v0, x = a["p"], a["v"], a["p0"], a["v0"], a["x_hat"]
-    e_t = np.concatenate([p.mean(axis=1) - p0, v.mean(axis=1) - v0], axis=1)
+    alive = a.get("alive")
+    some_lost = alive is not None and bool((alive < 0.5).any())
+    if some_lost:
+        on = alive > 0.5
+        w = on / np.maximum(on.sum(axis=1, keepdims=True), 1)
+        centre, centre_v = np.einsum("kn,knc->kc", w, p), np.einsum("kn,knc->kc", w, v)
+        edges = used[None] & on[:, :, None] & on[:, nbr]
+    else:
+        centre, centre_v = p.mean(axis=1), v.mean(axis=1)
+        edges = np.broadcast_to(used[None], (p.shape[0], *used.shape))
+
+    def worst(per_vehicle: FloatArray) -> FloatArray:
+        return np.where(on, per_vehicle, 0.0).max(axis=1) if some_lost else per_vehicle.max(axis=1)
+
+    e_t = np.concatenate([centre - p0, centre_v - v0], axis=1)
     true_pij = p[:, :, None, :] - p[:, nbr, :]
     rel = np.linalg.norm(a["p_hat"] - true_pij, axis=-1)
-    rel = np.where(used[None], rel, 0.0).max(axis=(1, 2)) if used.any() else np.zeros(p.shape[0])
+    rel = np.where(edges, rel, 0.0).max(axis=(1, 2)) if used.any() else np.zeros(p.shape[0])
     p_i0 = p - p0[:, None, :]
     star = radius_m * np.stack([np.cos(a["theta"]), np.sin(a["theta"])], axis=-1)
-    sep = min_separation(np.concatenate([p, a["alt"][..., None]], axis=-1))
+    p3 = np.concatenate([p, a["alt"][..., None]], axis=-1)
+    if some_lost:
+        p3 = np.where(on[..., None], p3, np.nan)
     return {
         "tracking": np.linalg.norm(e_t, axis=1),
         "relative_localization": rel,
-        "target_position": np.linalg.norm(x[..., P] - p_i0, axis=-1).max(axis=1),
-        "target_velocity": np.linalg.norm(x[..., V0] - v0[:, None, :], axis=-1).max(axis=1),
-        "formation": np.linalg.norm(p_i0 - star, axis=-1).max(axis=1),
-        "min_separation": sep,
+        "target_position": worst(np.linalg.norm(x[..., P] - p_i0, axis=-1)),
+        "target_velocity": worst(np.linalg.norm(x[..., V0] - v0[:, None, :], axis=-1)),
+        "formation": worst(np.linalg.norm(p_i0 - star, axis=-1)),
+        "min_separation": min_separation(p3),
     }
 
 
 def min_separation(p3: FloatArray, block: int = 256) -> FloatArray:
-    """Smallest distance between two vehicles per step (m), for positions (steps, n, 3)."""
+    """Smallest distance between two vehicles per step (m), for positions (steps, n, 3); a vehicle
+    whose position is NaN is left out."""
     steps, n = p3.shape[:2]
     if n < 2:
         return np.full(steps, np.inf)
@@ -134,7 +155,10 @@ def min_separation(p3: FloatArray, block: int = 256) -> FloatArray:
     out = np.empty(steps)
     for s in range(0, steps, block):  # blocks bound the (steps, pairs, 3) temporary
         d = p3[s:s + block, i] - p3[s:s + block, j]
-        out[s:s + block] = np.sqrt(np.einsum("kpc,kpc->kp", d, d).min(axis=1))
+        d2 = np.einsum("kpc,kpc->kp", d, d)
+        # NaN rows (a lost vehicle) drop out; a step with no pair left has no separation (inf)
+        d2 = np.where(np.isnan(d2), np.inf, d2) if np.isnan(d2).any() else d2
+        out[s:s + block] = np.sqrt(d2.min(axis=1))
     return out
 
 

@@ -75,5 +75,8 @@ def agent_params(mission: Mission, profile: VehicleProfile) -> AgentParams:
         accel_gain=gain,
         adaptive_indirect=est.dkf.indirect_weighting == "adaptive",
         range_gate=c.range_gate,
+        outlier_gate=est.rlse.outlier_gate,
+        std_range=max(s.range_noise, floor),
+        screen=est.screen,
         dz2=None if np.all(alt == alt[0]) else np.where(used, (alt[:, None] - alt[nbr]) ** 2, 0.0),
     )

@@ -69,6 +69,10 @@ class SwarmAgents:
             rng=rng_comms,
         )
         self.rec = mx.Recorder(steps=steps, n=m.vehicles.count, d=self.params.nbr.shape[1])
+        self._loss = [f for f in m.faults if f.kind == "message_loss"]
+        self._refused: np.ndarray | None = None
+        """Target detections refused in a row, per agent (core.agent.screen)."""
+        self._drop = m.comms.drop
 
     @property
     def engine_name(self) -> str:
@@ -79,17 +83,24 @@ class SwarmAgents:
         warm, _ = self.impl.prepare(self.params, self.state, meas)
         self.impl.update(self.params, warm, meas, self.bus.inbox)
 
-    def step(self, meas: Measurements, **truth: Any) -> Command:
-        """Run step k for every agent (prepare, bus, update) and record it with ``truth`` (recorder names)."""
+    def step(self, meas: Measurements, alive: np.ndarray | None = None, **truth: Any) -> Command:
+        """Run step k for every agent (prepare, bus, update) and record it with ``truth`` (recorder names).
+
+        ``alive`` (n,): the vehicles in the world (a lost one's messages go nowhere; None: all).
+        """
         p, impl = self.params, self.impl
+        meas, self._refused = agent_module.screen(p, self.state, meas, self._refused)
         state, msg = impl.prepare(p, self.state, meas)
-        inbox = self.bus.exchange(msg)
+        if self._loss:  # faults: message_loss windows (the comms model is the bus's)
+            t = self.rec.count * p.period_s
+            self.bus.drop = next((f.probability for f in reversed(self._loss) if f.active(t)), self._drop)
+        inbox = self.bus.exchange(msg, alive)
         theta_k = state.theta
         self.state, cmd = impl.update(p, state, meas, inbox)
         # p_ij: the relative positions the agent used this step (its RLSE moved forward to now).
         p_hat = self.state.p_ij if self.state.p_ij is not None else self.state.rlse.p_hat
         self.rec.record(x_hat=self.state.x, p_hat=p_hat, theta=theta_k, accel=cmd.accel,
-                        vel_sp=cmd.velocity, u_trac=cmd.u_trac, **truth)
+                        vel_sp=cmd.velocity, u_trac=cmd.u_trac, alive=1.0 if alive is None else alive, **truth)
         return cmd
 
 

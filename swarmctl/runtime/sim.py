@@ -63,7 +63,7 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
         start = time.perf_counter()
         for k in range(steps):
             meas = first if k == 0 else world.sense()
-            cmd = agents.step(meas, p=world.position, v=world.velocity, alt=world.altitude,
+            cmd = agents.step(meas, world.alive, p=world.position, v=world.velocity, alt=world.altitude,
                               p0=world.target.position, v0=world.target.velocity, visible=world.visible)
             world.step(cmd.velocity if velocity_kind else cmd.accel)
             out.poll()

@@ -7,6 +7,10 @@ client ports ``base + i`` itself, without SO_REUSEADDR, before the child binds `
 a port held by anyone else (another run, another simulator) fails a bind on one side or the other and
 the next block is tried, so parallel runs never share a port.
 
+With a signing key in the mission (``security``), the child gets the key through the environment
+variable ``SWARMCTL_SIGNING_KEY`` (readable by the same user only, unlike the command line), never in its
+mission copy, and the client links sign; ``security.require_signing`` makes both sides require it.
+
 The child runs in its own session, so a Ctrl-C in the terminal reaches ``fly`` only (which still
 needs the vehicles to land); it exits when its standard input closes, so it never outlives ``fly``.
 """
@@ -28,6 +32,7 @@ import yaml
 from ..config.loader import LoadedMission
 from ..errors import LinkError
 from ..link.mavlink_link import MavlinkLink, open_link
+from ..link.signing import KEY_ENV, SigningConfig, mission_signing
 
 PORT_RANGE = (20000, 32000)
 READY_TIMEOUT_S = 60.0
@@ -83,10 +88,13 @@ class EmulatorProcess:
         self.cpu_s: float | None = None
         """The child's total CPU time, s (known after :meth:`stop`)."""
         self.returncode: int | None = None
+        self.signing: SigningConfig | None = mission_signing(loaded.mission.security, loaded.path)
+        """The mission's signing key (raises ConfigError here if its file or variable is missing)."""
 
     def _mission_copy(self) -> Path:
         doc = self.loaded.mission.model_dump(mode="json")
         doc["vehicles"]["profile"] = str(self.loaded.profile_path.resolve())
+        doc.pop("security", None)  # the key goes through the environment (see _launch)
         path = self.work_dir / "mission.yaml"
         path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
         return path
@@ -107,6 +115,8 @@ class EmulatorProcess:
             try:
                 for i in range(self.n):
                     links.append(make_link(i, f"udpin:127.0.0.1:{base + i}", i + 1))
+                    if self.signing is not None:
+                        links[-1].set_signing(self.signing)
             except LinkError as exc:
                 last_error = str(exc)
                 for link in links:
@@ -141,6 +151,10 @@ class EmulatorProcess:
         if self.lockstep:
             cmd.append("--lockstep")
         env = dict(os.environ)
+        env.pop(KEY_ENV, None)
+        if self.signing is not None:
+            cmd += ["--signing-key-env", KEY_ENV] + (["--require-signing"] if self.signing.require else [])
+            env[KEY_ENV] = self.signing.key.hex()
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         log = open(self.log_path, "wb")  # the child inherits it; our copy is closed below

@@ -5,6 +5,10 @@ mission (target, sensors, occlusions) feeds UWB_RANGE and TARGET_DETECTION
 (:class:`sitl.mavlink.world_sensors.WorldSensors`); without one, N vehicles spawn on a grid and no
 swarm sensor is simulated. Real time by default; ``lockstep`` for clients that speak the SWARM_STEP
 handshake (``swarmctl fly`` does).
+
+Signing (docs/safety.md): a key from ``--signing-key-file``/``--signing-key-env`` or the mission's
+``security`` section makes the vehicles sign what they send and verify signed packets;
+``--require-signing`` (or ``security.require_signing``) drops everything else.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import sys
 import threading
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +24,8 @@ from sitl.mavlink import ClockMode, EmulatorConfig, PortLayout, serve
 from sitl.mavlink.world_sensors import WorldSensors, emulator_config
 
 from ..config import load_mission
+from ..errors import ConfigError
+from ..link.signing import SigningConfig, mission_signing, read_key_env, read_key_file
 
 PX4_BASE_PORT = 14540
 """PX4 SITL's first API-link client port (vehicle i: 14540 + i)."""
@@ -44,18 +51,24 @@ def serve_sitl(
     truth: Path | None = None,
     exit_with_parent: bool = False,
     duration_s: float | None = None,
+    signing_key_file: Path | None = None,
+    signing_key_env: str | None = None,
+    require_signing: bool = False,
     out: Callable[[str], None] = print,
 ) -> int:
     """Run the emulator until Ctrl-C (or ``duration_s`` wall seconds, or EOF on stdin with
     ``exit_with_parent``); print one connection line per vehicle through ``out``.
 
     ``truth`` receives the mission world's ground truth (``.npz``, see ``WorldSensors.truth``) on exit.
-    Raises ConfigError for a bad mission and OSError when a port cannot be bound.
+    The key options override the mission's key; ``require_signing`` or the mission's makes it required.
+    Raises ConfigError for a bad mission or key and OSError when a port cannot be bound.
     """
     clock = ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME
     world: WorldSensors | None = None
+    signing: SigningConfig | None = None
     if mission is not None:
         lm = load_mission(mission, overrides)
+        signing = mission_signing(lm.mission.security, lm.path)
         n = lm.mission.vehicles.count
         config = emulator_config(
             lm.mission, lm.profile, ports=PortLayout.from_base(base_port, vehicles=n), clock=clock
@@ -64,6 +77,21 @@ def serve_sitl(
     else:
         n = int(vehicles or 1)
         config = EmulatorConfig.grid(n, ports=PortLayout.from_base(base_port, vehicles=n), clock=clock)
+    try:
+        if signing_key_file is not None:
+            signing = SigningConfig(read_key_file(signing_key_file))
+        elif signing_key_env is not None:
+            signing = SigningConfig(read_key_env(signing_key_env))
+    except (OSError, ValueError) as exc:
+        what = "--signing-key-file" if signing_key_file is not None else "--signing-key-env"
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ConfigError(why, source=what) from None
+    require = require_signing or (signing is not None and signing.require)
+    if require and signing is None:
+        raise ConfigError("needs a key: --signing-key-file or --signing-key-env", source="--require-signing")
+    if signing is not None:
+        config = replace(config, signing_key=signing.key, require_signing=require)
+        out(f"signing: {'required' if require else 'on (unsigned packets accepted)'}")
     stop = threading.Event()
     if exit_with_parent:
         threading.Thread(target=_watch_stdin, args=(stop,), daemon=True, name="parent-watch").start()

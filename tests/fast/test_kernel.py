@@ -12,7 +12,9 @@ from tests.core.test_agent import _swarm
 CASES = {
     "track": {},
     "lab_occlusion": {},  # collision term, velocity setpoints, obstacle
-    "track_occlusion": {"comms": {"drop": 0.3, "latency_steps": 1}},  # lossy, late messages
+    # lossy, late messages; NLOS range outliers that the RLSE gate rejects
+    "track_occlusion": {"comms": {"drop": 0.3, "latency_steps": 1},
+                        "faults": [{"kind": "uwb_outliers", "probability": 0.05, "bias": 2.0}]},
     "track_varying": {
         "estimator": {"dkf": {"indirect_weighting": "paper"}},
         "controller": {"range_gate": None},

@@ -1,0 +1,127 @@
+"""Injected faults (``faults:`` in the mission) and how the swarm rides them out, headless and over MAVLink."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarmctl.runtime.sim import run_headless
+from tests.conftest import mission
+
+NLOS = [{"kind": "uwb_outliers", "probability": 0.05, "bias": 2.0}]
+
+
+def test_uwb_outliers_are_gated_out_of_the_relative_localization() -> None:
+    gated = run_headless(mission("track", faults=NLOS)).metrics["errors"]
+    ungated = run_headless(mission("track", faults=NLOS, estimator={"rlse": {"outlier_gate": None}})).metrics["errors"]
+    clean = run_headless(mission("track")).metrics["errors"]
+    g, u, c = (e["relative_localization"]["tail_mean"] for e in (gated, ungated, clean))
+    msg = f"5 % of ranges +2 m: rel-loc tail mean {g:.3f} m gated, {u:.3f} m ungated, {c:.3f} m without outliers"
+    assert g < 0.5 and u > 4 * g, msg
+    assert abs(g - c) < 0.05, msg  # the gate makes the outliers cost next to nothing
+    assert gated["tracking"]["tail_mean"] < 0.1 and ungated["tracking"]["tail_mean"] > 0.2, msg
+
+
+def test_thirty_percent_message_loss_keeps_tracking() -> None:
+    lossy = run_headless(mission("track", faults=[{"kind": "message_loss", "probability": 0.3}]))
+    e = lossy.metrics["errors"]
+    assert e["tracking"]["tail_mean"] < 0.2, e
+    sent, delivered = lossy.metrics["messages"]["sent"], lossy.metrics["messages"]["delivered"]
+    assert abs(1 - delivered / sent - 0.3) < 0.01, (sent, delivered)
+
+
+def test_a_fault_window_is_a_window_and_changes_no_other_random_stream() -> None:
+    window = [{"kind": "uwb_outliers", "probability": 1.0, "bias": 2.0, "start": 50.0, "end": 60.0,
+               "vehicles": [2]},
+              {"kind": "message_loss", "probability": 0.5, "start": 100.0, "end": 110.0}]
+    base = run_headless(mission("track"))
+    hit = run_headless(mission("track", faults=window))
+    t = np.arange(base.series["tracking"].shape[0]) * 0.1
+    # Before the first window the two runs are the same to the bit: the faults draw from their own stream.
+    before = t < 50.0
+    for name in base.series:
+        assert np.array_equal(base.series[name][before], hit.series[name][before]), name
+    assert not np.array_equal(base.series["relative_localization"][(t >= 50) & (t < 61)],
+                              hit.series["relative_localization"][(t >= 50) & (t < 61)])
+    # Every range vehicle 2 took in the window was an outlier, and the gate kept them out.
+    assert hit.series["relative_localization"][(t >= 50) & (t < 65)].max() < 1.0
+    assert hit.metrics["messages"]["delivered"] < base.metrics["messages"]["delivered"]
+
+
+def test_the_emulator_injects_the_same_outliers_and_the_gate_holds_over_mavlink(tmp_path) -> None:
+    from swarmctl.runtime.fly import run_fly
+
+    gated = run_fly(mission("track", duration=60, faults=NLOS), tmp_path / "gated")
+    ungated = run_fly(mission("track", duration=60, faults=NLOS, estimator={"rlse": {"outlier_gate": None}}),
+                      tmp_path / "ungated")
+    assert gated.error is None and ungated.error is None
+    g = gated.metrics["errors"]["relative_localization"]["tail_mean"]
+    u = ungated.metrics["errors"]["relative_localization"]["tail_mean"]
+    assert g < 0.5 and u > 4 * g, (g, u)
+
+
+def test_occlusion_odometry_dropout_and_origin_jump_are_ridden_out() -> None:
+    faults = [
+        {"kind": "occlusion", "start": 60.0, "end": 66.0},  # nobody sees the target for 6 s
+        {"kind": "odometry_dropout", "vehicles": [1], "start": 80.0, "end": 83.0},
+        {"kind": "origin_jump", "at": 100.0, "offset": [5.0, -3.0], "vehicles": [3]},
+    ]
+    r = run_headless(mission("track", faults=faults))
+    t = np.arange(r.series["tracking"].shape[0]) * 0.1
+    blind = (t >= 60) & (t < 66)
+    assert not r.arrays["visible"][blind].any() and r.arrays["visible"][(t >= 50) & (t < 60)].all()
+    assert r.metrics["occluded_steps"] == int(blind.sum())
+    # Blind, the DKF predicts with the target model: the estimate drifts but the swarm keeps tracking.
+    assert r.series["target_position"][blind].max() < 1.0
+    assert r.series["tracking"][(t >= 66) & (t < 100)].max() < 1.0
+    # A jump of vehicle 3's private frame looks like a 5.8 m step: the RLSE gate refuses it, so the
+    # relative positions stay sane and the run converges again.
+    assert r.series["relative_localization"][(t >= 100) & (t < 110)].max() < 1.5
+    e = r.metrics["errors"]
+    assert e["tracking"]["tail_mean"] < 0.1 and e["relative_localization"]["tail_mean"] < 0.5, e
+
+
+def test_fly_refuses_faults_it_cannot_inject(tmp_path) -> None:
+    import pytest
+
+    from swarmctl.errors import ConfigError
+    from swarmctl.runtime.fly import run_fly
+
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.kind: odometry_dropout cannot be injected"):
+        run_fly(mission("track", faults=[{"kind": "odometry_dropout", "start": 1.0}]), tmp_path / "run")
+
+
+def test_false_target_detections_are_refused_by_the_screen() -> None:
+    false = [{"kind": "detection_outliers", "probability": 0.05, "bias": 2.0}]
+    screened = run_headless(mission("track", faults=false)).metrics["errors"]["target_position"]["tail_mean"]
+    raw = run_headless(mission("track", faults=false, estimator={"screen": False})).metrics["errors"]
+    clean = run_headless(mission("track")).metrics["errors"]["target_position"]["tail_mean"]
+    msg = f"5 % false detections 2 m off: target error {screened:.3f} m screened, " \
+          f"{raw['target_position']['tail_mean']:.3f} m unscreened, {clean:.3f} m without them"
+    assert screened < clean + 0.01 and raw["target_position"]["tail_mean"] > 3 * screened, msg
+
+
+def _phase_gap_error(theta: np.ndarray, alive: np.ndarray) -> float:
+    """Largest deviation (rad) of the phase gaps of the vehicles in the world from 2 pi / their number."""
+    a = np.sort(np.mod(theta[alive], 2 * np.pi))
+    gaps = np.diff(np.concatenate([a, a[:1] + 2 * np.pi]))
+    return float(np.abs(gaps - 2 * np.pi / a.size).max())
+
+
+def test_a_lost_vehicle_leaves_the_formation_which_respreads_and_takes_it_back() -> None:
+    lost = [{"kind": "vehicle_lost", "vehicle": 2, "at": 60.0, "returns_at": 120.0}]
+    for engine in ("numpy", "compiled"):
+        r = run_headless(mission("track", duration=170.0, faults=lost), engine=engine)
+        t = np.arange(r.series["tracking"].shape[0]) * 0.1
+        alive = r.arrays["alive"] > 0.5
+        assert alive[(t >= 60) & (t < 120)].sum(axis=1).max() == 3 and alive[t >= 120].all()
+        theta = r.arrays["theta"]
+        # Three spread evenly (gaps 2 pi / 3 +- 0.05 rad) within 30 s, and the tracking error of the three
+        # back under 0.3 m within 40 s.
+        for k in np.flatnonzero((t >= 90) & (t < 120)):
+            assert _phase_gap_error(theta[k], alive[k]) < 0.05, (engine, t[k])
+        assert r.series["tracking"][(t >= 100) & (t < 120)].max() < 0.3, engine
+        # Back at 120 s (where it stopped, 60 m behind): four evenly spread again within 40 s.
+        for k in np.flatnonzero((t >= 160) & (t < 170)):
+            assert _phase_gap_error(theta[k], alive[k]) < 0.05, (engine, t[k])
+        # While it was away nobody heard from it, and its own camera and ranges were off.
+        assert not r.arrays["visible"][(t >= 60) & (t < 120), 1].any()
