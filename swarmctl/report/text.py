@@ -78,6 +78,10 @@ def check_lines(lm: LoadedMission) -> list[str]:
             + (f"inside {c.collision.yield_distance * c.collision.d_safe:.3g} m" if c.collision.priority else "off")
         ),
     ]
+    if m.faults:
+        lines.append("faults: " + ", ".join(f.kind for f in m.faults) + " (docs/safety.md)")
+    if m.security.has_key:
+        lines.append("signing: " + ("required" if m.security.require_signing else "on (unsigned packets accepted)"))
     warnings = [f"warning: {key}: {msg}" for key, msg in lm.warnings]
     if need >= prof.max_speed:
         warnings.append(

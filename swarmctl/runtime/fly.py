@@ -583,6 +583,15 @@ def _links_of(loaded: LoadedMission, run_dir: Path | None, clock: Clock) -> list
     return links
 
 
+def _hold_in_place(vehicles: Sequence[VehicleIO]) -> None:
+    """Ask every vehicle to hold where it is (PX4 Hold), once, without waiting: the operator aborted."""
+    for v in vehicles:
+        try:
+            v.link.send([cmds.command_long(v.address, cmds.set_mode("HOLD"))])
+        except (OSError, SwarmctlError):
+            pass  # best effort: a vehicle we cannot reach runs into its offboard-loss failsafe
+
+
 def _loop_stats(loop: LockstepLoop | RealtimeLoop, period_s: float) -> dict[str, Any]:
     work = np.array(loop.tick_wall) if loop.tick_wall else np.zeros(1)
     out: dict[str, Any] = {
@@ -708,6 +717,7 @@ def run_fly(
         out.close()
         raise
     closers: list[Callable[[], None]] = [link.close for link in links]
+    vehicles: list[VehicleIO] = []
     for link in links:
         out.add_flusher(link.flush)
     try:
@@ -778,7 +788,9 @@ def run_fly(
                 child.request_stop()
                 loop.drain_until(child.reap, timeout_s=10.0)
             child.stop()
-    except BaseException:  # a second Ctrl-C, or a bug: stop the emulator now (it would go with us anyway)
+    except BaseException as exc:  # a second Ctrl-C, or a bug: stop the emulator now (it would go with us anyway)
+        if isinstance(exc, KeyboardInterrupt):
+            _hold_in_place(vehicles)
         if child is not None:
             child.kill()
         out.close()  # what was recorded so far stays readable

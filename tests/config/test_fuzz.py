@@ -248,15 +248,21 @@ def mutated(draw: st.DrawFn, docs: list[dict[str, Any]], ops: tuple[str, ...] = 
 # --- structured fuzzing ------------------------------------------------------------------------------
 
 
-@FUZZ
-@given(doc=mutated(MISSION_DOCS))
-def test_mutated_mission_loads_or_is_one_line(doc):
+def _check_doc(doc: dict, check) -> None:
+    """Write ``doc`` as a mission file in a fresh directory (with the shipped profiles) and ``check`` it."""
+
     def body(tmp: Path) -> None:
         path = tmp / "m.yaml"
         path.write_text(yaml.safe_dump(doc))
-        _loads_or_refuses(path)
+        check(path)
 
     _in_tmp(body)
+
+
+@FUZZ
+@given(doc=mutated(MISSION_DOCS))
+def test_mutated_mission_loads_or_is_one_line(doc):
+    _check_doc(doc, _loads_or_refuses)
 
 
 @settings(FUZZ, max_examples=100)
@@ -266,25 +272,15 @@ def test_extreme_numbers_load_or_are_one_line(doc):
     of mission.consistency (the graph, Theorem 2, the circle radius) run on them. With this seed it does not
     reach the overflows pinned below (they need one exact field at one exact extreme)."""
 
-    def body(tmp: Path) -> None:
-        path = tmp / "m.yaml"
-        path.write_text(yaml.safe_dump(doc))
-        _loads_or_refuses(path)
-
-    _in_tmp(body)
+    _check_doc(doc, _loads_or_refuses)
 
 
-# Found while fuzzing (probes of extreme numbers); the fix belongs in swarmctl/config/mission.py (not edited
-# here: another change is
-# in progress there). These fail on purpose until it is made:
-#  - period: 1e300 -> OverflowError in core.graph.theorem2 (period_s**2); give Mission.period an upper
-#    bound (e.g. Field(le=10)) and Mission.duration one too (e.g. le=1e7 s), so steps stays an int;
-#  - topology.offsets: [10**30] -> OverflowError in core.graph.circulant; in consistency() require every
-#    offset to be < vehicles.count (key topology.offsets) before m.adjacency() is built;
+# Found while fuzzing (probes of extreme numbers), each a crash before mission.py bounded its numbers:
+#  - period: 1e300 -> OverflowError in core.graph.theorem2 (period_s**2): period <= 10 s, duration <= 1e7 s;
+#  - topology.offsets: [10**30] -> OverflowError in core.graph.circulant: offsets < vehicles.count;
 #  - a circle with |initial_position - center| overflowing (1e308 and -1e308), or weights of 1e308 ->
-#    RuntimeWarning (overflow) from numpy; bound the world coordinates (e.g. Vec2 items |x| <= 1e6 m) and
-#    the weights (topology.weight, target_weight <= 1e3) in the models.
-KNOWN_MISSION_PY_CRASHES = [
+#    numpy overflow warnings: coordinates |x| <= 1e6 m, topology weights <= 1e3.
+ONCE_CRASHED = [
     {"period": 1e300},
     {"topology": {"kind": "circulant", "offsets": [10**30]}},
     {"target": {"initial_position": [1e308, 0],
@@ -293,28 +289,18 @@ KNOWN_MISSION_PY_CRASHES = [
 ]
 
 
-@pytest.mark.parametrize("change", KNOWN_MISSION_PY_CRASHES, ids=["period", "offsets", "circle", "weights"])
-def test_known_mission_py_crashes(change):
+@pytest.mark.parametrize("change", ONCE_CRASHED, ids=["period", "offsets", "circle", "weights"])
+def test_extremes_that_once_crashed_are_refused_in_one_line(change):
     doc = copy.deepcopy(MISSION_DOCS[[d["name"] for d in MISSION_DOCS].index("track-constant")])
     doc.update(change)
 
-    def body(tmp: Path) -> None:
-        path = tmp / "m.yaml"
-        path.write_text(yaml.safe_dump(doc))
-        _loads_or_refuses(path)
-
-    _in_tmp(body)
+    _check_doc(doc, _loads_or_refuses)
 
 
 @settings(FUZZ, max_examples=40)
 @given(doc=mutated(MISSION_DOCS))
 def test_mutated_mission_cli_check_exits_0_or_2(doc):
-    def body(tmp: Path) -> None:
-        path = tmp / "m.yaml"
-        path.write_text(yaml.safe_dump(doc))
-        _cli_check(path)
-
-    _in_tmp(body)
+    _check_doc(doc, _cli_check)
 
 
 @settings(FUZZ, max_examples=100)

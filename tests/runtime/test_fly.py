@@ -320,7 +320,7 @@ def test_ctrl_c_or_sigterm_lands_every_vehicle_writes_the_outputs_and_exits(tmp_
         assert [e["event"] for e in events if e.get("vehicle") == vid][-3:] == ["land", "landed", "disarmed"]
 
 
-def test_a_second_ctrl_c_aborts_at_once(tmp_path: Path) -> None:
+def test_a_second_ctrl_c_holds_every_vehicle_and_aborts_at_once(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = _swarmctl("fly", str(MISSIONS / "track.yaml"), "--duration", "3000", "--out", str(out))
     try:
@@ -336,6 +336,15 @@ def test_a_second_ctrl_c_aborts_at_once(tmp_path: Path) -> None:
     finally:
         proc.kill()
     assert proc.returncode == 130 and "swarmctl: interrupted" in stderr and took < 5.0
+    # Before going, it asked every vehicle to hold where it is (PX4 Hold: DO_SET_MODE main 4, sub 3).
+    for vid in range(1, 5):
+        log = dialect.mavlink_connection(str(out / f"vehicle{vid}.tlog"))
+        last = None
+        while (m := log.recv_match(type="COMMAND_LONG")) is not None:
+            last = m
+        log.close()
+        assert last is not None and (last.command, last.param2, last.param3) == (176, 4.0, 3.0), vid
+        assert last.target_system == vid
     assert (
         not Path(f"/proc/{child[0]}").exists() or "Z" in Path(f"/proc/{child[0]}/stat").read_text().split()[2]
     )
