@@ -252,6 +252,25 @@ class VehicleLost(Section):
     returns_at: Pos | None = None
 
 
+class MessageCorruption(_TimedFault):
+    """Messages of ``vehicles`` (null: all) arrive with impossible content (NaN or 1e12 estimates) with
+    ``probability``: a faulty sender or a corrupted frame."""
+
+    kind: Literal["message_corruption"]
+    probability: Annotated[Num, Field(gt=0, le=1)]
+    vehicles: tuple[PosInt, ...] | None = None
+
+
+class MessageReplay(_TimedFault):
+    """Each message of ``vehicles`` (null: all) is, with ``probability``, replaced by that sender's
+    message of ``age`` steps earlier (a replay or a reordering)."""
+
+    kind: Literal["message_replay"]
+    probability: Annotated[Num, Field(gt=0, le=1)]
+    age: PosInt = 5
+    vehicles: tuple[PosInt, ...] | None = None
+
+
 class OcclusionFault(_TimedFault):
     """The camera of ``vehicles`` (null: every vehicle) cannot see the target in the window."""
 
@@ -279,8 +298,8 @@ class OriginJump(Section):
 HEADLESS_ONLY = ("odometry_dropout", "origin_jump", "vehicle_lost")
 """Fault kinds ``swarmctl fly`` cannot inject yet (the emulator's odometry is its exact state)."""
 
-Fault = Annotated[UwbOutliers | DetectionOutliers | MessageLoss | OcclusionFault | OdometryDropout | OriginJump
-                  | VehicleLost,
+Fault = Annotated[UwbOutliers | DetectionOutliers | MessageLoss | MessageCorruption | MessageReplay | OcclusionFault
+                  | OdometryDropout | OriginJump | VehicleLost,
                   Field(discriminator="kind")]
 """Timed fault events of a mission (docs/safety.md)."""
 

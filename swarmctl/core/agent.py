@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from . import controller, pattern, relative_localization, target_filter
 from .controller import CollisionParams
-from .messages import AgentMessage, Inbox
+from .messages import AgentMessage, Inbox, plausible  # noqa: F401 - an engine's message check (runtime.bus)
 from .target_filter import V0, VI, P
 
 FloatArray = NDArray[np.float64]

@@ -142,3 +142,27 @@ def empty_messages(shape: tuple[int, ...], n_total: int) -> AgentMessage:
 
 Inbox = AgentMessage
 """An agent's latest message from each neighbour slot: an :class:`AgentMessage` of shape (B, D, F)."""
+
+
+PLAUSIBLE_LIMIT = 1e6
+"""No estimate in a message is this large (m, m/s, rad): a larger or non-finite one is corrupt."""
+
+
+def plausible(msg: AgentMessage) -> BoolArray:
+    """(B,) messages of a batch whose content can be true: finite, bounded estimates (x_bar, v_hat,
+    theta), a finite q where it claims to be valid, finite relayed phases where they are stamped, and
+    a non-negative sequence number and stamp. Missing deltas (NaN) are legitimate."""
+    d = msg.data
+    n = msg.n_total
+    est, seen = d[:, X_BAR.start : THETA + 1], d[:, Q_VALID] > 0.5
+    phases = np.where(d[:, HEADER + n :] >= 0, d[:, HEADER : HEADER + n], 0.0)
+    # The whole batch first, with one reduction per group (a NaN makes max NaN, and NaN < limit is
+    # False): this runs every step of every run, and a batch is nearly always all plausible.
+    if (np.abs(est).max() < PLAUSIBLE_LIMIT and np.abs(phases).max() < PLAUSIBLE_LIMIT
+            and d[:, SEQ : STAMP + 1].min() >= 0 and (not seen.any() or np.abs(d[seen, Q]).max() < PLAUSIBLE_LIMIT)):
+        return np.ones(d.shape[0], dtype=bool)
+    ok = np.abs(est).max(axis=1) < PLAUSIBLE_LIMIT
+    ok &= ~seen | (np.abs(d[:, Q]).max(axis=1) < PLAUSIBLE_LIMIT)
+    ok &= np.abs(phases).max(axis=1) < PLAUSIBLE_LIMIT
+    ok &= d[:, SEQ : STAMP + 1].min(axis=1) >= 0
+    return ok

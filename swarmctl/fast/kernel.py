@@ -12,6 +12,7 @@ from ..core import agent as core
 from ..core.agent import AgentParams, AgentState, Command, Measurements, OwnHistory
 from ..core.messages import (
     HEADER,
+    PLAUSIBLE_LIMIT,
     Q_VALID,
     SENDER,
     SEQ,
@@ -26,6 +27,73 @@ _CACHE = True
 # error_model="numpy": float division by zero gives inf/nan as in the numpy core, and no per-call
 # exception bookkeeping.
 _TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _screen(delta, target, valid, x, cov, initialised, refused, limit, t, std_q, gate, floor2, reacquire):
+    # pragma: no cover - compiled
+    b_n = delta.shape[0]
+    d_out, q_out, v_out, r_out = delta.copy(), target.copy(), valid.copy(), refused.copy()
+    changed = False
+    for b in range(b_n):
+        dx, dy = delta[b, 0], delta[b, 1]
+        if dx * dx + dy * dy > limit * limit:
+            d_out[b, 0] = np.nan
+            d_out[b, 1] = np.nan
+            changed = True
+        if valid[b]:
+            mx = target[b, 0] - (x[b, 0] + t * (x[b, 4] - x[b, 2]))
+            my = target[b, 1] - (x[b, 1] + t * (x[b, 5] - x[b, 3]))
+            bound = max(gate * (cov[b, 0, 0] + std_q * std_q), floor2)
+            if initialised[b] and mx * mx + my * my > bound and refused[b] < reacquire:
+                r_out[b] = refused[b] + 1
+                v_out[b] = False
+                q_out[b, 0] = np.nan
+                q_out[b, 1] = np.nan
+                changed = True
+            else:
+                r_out[b] = 0
+        else:
+            r_out[b] = 0
+    return d_out, q_out, v_out, r_out, changed
+
+
+def screen(p: AgentParams, s: AgentState, m: Measurements, refused: np.ndarray | None = None
+           ) -> tuple[Measurements, np.ndarray]:
+    """:func:`swarmctl.core.agent.screen`, compiled."""
+    refused = np.zeros(m.delta.shape[0], dtype=np.int64) if refused is None else refused
+    if not p.screen:
+        return m, refused
+    d, q, v, r, changed = _screen(
+        m.delta, m.target, m.target_valid, s.x, s.cov, s.initialised, refused,
+        core.ODOMETRY_GATE * p.max_speed * p.period_s, p.period_s, p.std_target, core.DETECTION_GATE,
+        core.DETECTION_MIN_M * core.DETECTION_MIN_M, core.DETECTION_REACQUIRE,
+    )
+    if not changed:
+        return m, r
+    return Measurements(d, m.ranges, q, v, m.proximity), r
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _plausible(d, n, limit):  # pragma: no cover - compiled
+    b_n = d.shape[0]
+    ok = np.ones(b_n, dtype=np.bool_)
+    for b in range(b_n):
+        good = d[b, SEQ] >= 0 and d[b, STAMP] >= 0
+        for c in range(8, THETA + 1):
+            good = good and abs(d[b, c]) < limit
+        if d[b, Q_VALID] > 0.5:
+            good = good and abs(d[b, 5]) < limit and abs(d[b, 6]) < limit
+        for j in range(n):
+            if d[b, HEADER + n + j] >= 0:
+                good = good and abs(d[b, HEADER + j]) < limit
+        ok[b] = good
+    return ok
+
+
+def plausible(msg: AgentMessage) -> np.ndarray:
+    """:func:`swarmctl.core.messages.plausible`, compiled (the numpy one costs ~40 µs a step)."""
+    return _plausible(msg.data, msg.n_total, PLAUSIBLE_LIMIT)
 
 
 @njit(cache=_CACHE, error_model="numpy")

@@ -5,11 +5,13 @@ steps late. An agent keeps the last message it heard from each neighbour."""
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..core.messages import AgentMessage, Inbox, empty_messages
+from ..core.messages import X_BAR, AgentMessage, Inbox, empty_messages, plausible
 
 
 class Bus:
@@ -26,12 +28,17 @@ class Bus:
     latency_steps : int
         Delivery delay in steps.
     rng : numpy.random.Generator
+    check : callable
+        The plausibility test of a batch of messages (:func:`swarmctl.core.messages.plausible`, or its
+        compiled twin).
     """
 
     def __init__(self, nbr: NDArray[np.int64], used: NDArray[np.bool_], n_total: int, *, drop: float,
-                 latency_steps: int, rng: np.random.Generator) -> None:
+                 latency_steps: int, rng: np.random.Generator,
+                 check: Callable[[AgentMessage], NDArray[np.bool_]] = plausible) -> None:
         self._nbr, self._used = nbr, used
         self._drop, self._latency, self._rng = drop, latency_steps, rng
+        self._check = check
         self._history: deque[AgentMessage] = deque(maxlen=latency_steps + 1)
         self._perfect = drop == 0 and latency_steps == 0
         self._all_used = bool(used.all())
@@ -39,6 +46,10 @@ class Bus:
         self.inbox: Inbox = empty_messages(nbr.shape, n_total)
         self.sent = 0
         self.delivered = 0
+        self.rejected_implausible = 0
+        """Deliveries refused: the message's content cannot be true (corrupt, or a faulty sender)."""
+        self.rejected_stale = 0
+        """Deliveries refused: not newer than the message the slot holds (a replay, or out of order)."""
 
     @property
     def drop(self) -> float:
@@ -52,14 +63,23 @@ class Bus:
 
     def exchange(self, outbox: AgentMessage, alive: NDArray[np.bool_] | None = None) -> Inbox:
         """Send this step's messages; return every receiver's inbox (n, D). ``alive`` (n,): vehicles
-        that can talk (a lost one neither sends nor hears; None: all)."""
+        that can talk (a lost one neither sends nor hears; None: all).
+
+        The receiver side checks what arrives: a message whose content cannot be true
+        (:func:`swarmctl.core.messages.plausible`) or that is not newer than the one the slot holds
+        (a replay, or an old message late) is dropped and counted (``rejected_implausible``,
+        ``rejected_stale``); the slot keeps what it had.
+        """
         cut = None if alive is None or alive.all() else ~(alive[:, None] & alive[self._nbr])
-        if self._perfect and cut is None:
-            self.sent += self._slots
-            self.delivered += self._slots
+        ok_sender = self._check(outbox)
+        if self._perfect and cut is None and ok_sender.all():
             arriving = outbox.take(self._nbr)
-            self.inbox = arriving if self._all_used else arriving.where(self._used, self.inbox)
-            return self.inbox
+            fresh = arriving.stamp > self.inbox.stamp
+            if fresh.all():
+                self.sent += self._slots
+                self.delivered += self._slots
+                self.inbox = arriving if self._all_used else arriving.where(self._used, self.inbox)
+                return self.inbox
         self._history.append(outbox)
         lost = self._rng.random(self._nbr.shape) < self._drop if self._drop > 0 else None
         if cut is not None:
@@ -67,8 +87,62 @@ class Bus:
         self.sent += int(self._used.sum())
         if len(self._history) <= self._latency:
             return self.inbox
-        arriving = self._history[0].take(self._nbr)
+        late = self._history[0]
+        arriving = late.take(self._nbr)
         deliver = self._used if lost is None else self._used & ~lost
+        bad = ~(ok_sender if late is outbox else self._check(late))[self._nbr]
+        if (deliver & bad).any():
+            self.rejected_implausible += int((deliver & bad).sum())
+            deliver = deliver & ~bad
+        stale = deliver & (arriving.stamp <= self.inbox.stamp)
+        if stale.any():
+            self.rejected_stale += int(stale.sum())
+            deliver = deliver & ~stale
         self.delivered += int(deliver.sum())
         self.inbox = arriving if deliver.all() else arriving.where(deliver, self.inbox)
         return self.inbox
+
+
+class MessageFaults:
+    """The mission's ``message_corruption`` and ``message_replay`` faults, applied to a step's outgoing
+    messages before the bus carries them (the receivers' checks must catch them)."""
+
+    def __init__(self, faults: tuple[Any, ...], n: int, rng: np.random.Generator) -> None:
+        self.faults = [f for f in faults if f.kind in ("message_corruption", "message_replay")]
+        self.n, self._rng = n, rng
+        age = max((f.age for f in self.faults if f.kind == "message_replay"), default=0)
+        self._past: deque[AgentMessage] = deque(maxlen=age + 1)
+        self.corrupted = 0
+        self.replayed = 0
+
+    def __bool__(self) -> bool:
+        return bool(self.faults)
+
+    def apply(self, outbox: AgentMessage, t: float) -> AgentMessage:
+        """The messages as they will travel at mission time ``t`` s."""
+        self._past.append(outbox)
+        draw = self._rng.random((len(self.faults), self.n, 2))  # one draw per fault per step: reproducible
+        data = None
+        for f, u in zip(self.faults, draw, strict=True):
+            if not f.active(t):
+                continue
+            hit = u[:, 0] < f.probability
+            if f.vehicles is not None:
+                who = np.zeros(self.n, dtype=bool)
+                who[np.array(f.vehicles) - 1] = True
+                hit &= who
+            if f.kind == "message_replay":
+                if len(self._past) <= f.age:
+                    continue
+                old = self._past[-1 - f.age]
+                hit &= old.stamp >= 0
+                if hit.any():
+                    data = outbox.data.copy() if data is None else data
+                    data[hit] = old.data[hit]
+                    self.replayed += int(hit.sum())
+            elif hit.any():
+                data = outbox.data.copy() if data is None else data
+                bad = np.where(u[hit, 1] < 0.5, np.nan, 1e12)  # not a number, or far out of range
+                data[hit, X_BAR] = bad[:, None]
+                self.corrupted += int(hit.sum())
+        return outbox if data is None else AgentMessage(data, outbox.n_total)

@@ -23,7 +23,7 @@ from ..core.pattern import spread_error
 from ..dashboard import Dashboard, DashboardOptions, Scene
 from ..rundir.writer import FLUSH_S, RunWriter
 from . import metrics as mx
-from .bus import Bus
+from .bus import Bus, MessageFaults
 from .params import agent_params
 
 TRUTH = ("p0", "v0")
@@ -67,9 +67,14 @@ class SwarmAgents:
             drop=m.comms.drop,
             latency_steps=m.comms.latency_steps,
             rng=rng_comms,
+            check=self.impl.plausible,
         )
         self.rec = mx.Recorder(steps=steps, n=m.vehicles.count, d=self.params.nbr.shape[1])
         self._loss = [f for f in m.faults if f.kind == "message_loss"]
+        self.message_faults = MessageFaults(
+            m.faults, m.vehicles.count, np.random.default_rng(np.random.SeedSequence(m.seed, spawn_key=(4,)))
+        )
+        """The mission's message_corruption/_replay faults (their own stream: child 4 of the seed)."""
         self._refused: np.ndarray | None = None
         """Target detections refused in a row, per agent (core.agent.screen)."""
         self._drop = m.comms.drop
@@ -89,11 +94,13 @@ class SwarmAgents:
         ``alive`` (n,): the vehicles in the world (a lost one's messages go nowhere; None: all).
         """
         p, impl = self.params, self.impl
-        meas, self._refused = agent_module.screen(p, self.state, meas, self._refused)
+        meas, self._refused = impl.screen(p, self.state, meas, self._refused)
         state, msg = impl.prepare(p, self.state, meas)
         if self._loss:  # faults: message_loss windows (the comms model is the bus's)
             t = self.rec.count * p.period_s
             self.bus.drop = next((f.probability for f in reversed(self._loss) if f.active(t)), self._drop)
+        if self.message_faults:
+            msg = self.message_faults.apply(msg, self.rec.count * p.period_s)
         inbox = self.bus.exchange(msg, alive)
         theta_k = state.theta
         self.state, cmd = impl.update(p, state, meas, inbox)
@@ -145,7 +152,9 @@ def run_metrics(
         "phase_spread_error_rad": spread_error(agents.state.theta),
         "occluded_steps": int((arrays["visible"] < 0.5).any(axis=1).sum()),
         "desired_separation_warnings": sum(1 for e in events if e["event"] == "desired_positions_too_close"),
-        "messages": {"sent": agents.bus.sent, "delivered": agents.bus.delivered},
+        "messages": {"sent": agents.bus.sent, "delivered": agents.bus.delivered,
+                     "rejected_implausible": agents.bus.rejected_implausible,
+                     "rejected_stale": agents.bus.rejected_stale},
     }
     return metrics, series, arrays, events
 

@@ -125,3 +125,58 @@ def test_a_lost_vehicle_leaves_the_formation_which_respreads_and_takes_it_back()
             assert _phase_gap_error(theta[k], alive[k]) < 0.05, (engine, t[k])
         # While it was away nobody heard from it, and its own camera and ranges were off.
         assert not r.arrays["visible"][(t >= 60) & (t < 120), 1].any()
+
+
+def test_corrupt_and_replayed_neighbour_messages_are_dropped_and_counted() -> None:
+    faults = [{"kind": "message_corruption", "probability": 0.2, "vehicles": [2]},
+              {"kind": "message_replay", "probability": 0.1, "age": 5, "vehicles": [3]}]
+    clean = run_headless(mission("track")).metrics["messages"]
+    assert clean["rejected_implausible"] == clean["rejected_stale"] == 0
+    for engine in ("numpy", "compiled"):
+        r = run_headless(mission("track", faults=faults), engine=engine)
+        msgs, steps = r.metrics["messages"], 1500
+        # Vehicles 2 and 3 each talk to their two ring neighbours.
+        expect_bad, expect_old = 0.2 * steps * 2, 0.1 * steps * 2
+        assert abs(msgs["rejected_implausible"] - expect_bad) < 0.15 * expect_bad, (engine, msgs)
+        assert abs(msgs["rejected_stale"] - expect_old) < 0.2 * expect_old, (engine, msgs)
+        assert msgs["delivered"] == msgs["sent"] - msgs["rejected_implausible"] - msgs["rejected_stale"]
+        e = r.metrics["errors"]
+        assert e["tracking"]["tail_mean"] < 0.2 and e["relative_localization"]["tail_mean"] < 0.5, (engine, e)
+        assert np.isfinite(r.arrays["x_hat"]).all()  # nothing impossible got into any estimate
+
+
+def test_the_compiled_screen_and_message_check_match_the_core() -> None:
+    from swarmctl.core import agent, messages
+    from swarmctl.fast import kernel
+    from swarmctl.runtime.run import SwarmAgents
+    from swarmctl.runtime.sim import seeds
+
+    lm = mission("track", faults=[{"kind": "detection_outliers", "probability": 0.3, "bias": 3.0},
+                                  {"kind": "origin_jump", "at": 5.0, "offset": [9.0, 0.0]}])
+    rng_world, rng_comms, seed = seeds(lm.mission.seed)
+    from sitl.world import World
+
+    world = World(lm.mission, lm.profile, rng_world)
+    swarm = SwarmAgents(lm, rng_comms, seed, 200, "numpy")
+    refused_c = refused_k = None
+    changed = 0
+    for _ in range(200):
+        meas = world.sense()
+        a, refused_c = agent.screen(swarm.params, swarm.state, meas, refused_c)
+        b, refused_k = kernel.screen(swarm.params, swarm.state, meas, refused_k)
+        for x, y in ((a.delta, b.delta), (a.target, b.target), (a.target_valid, b.target_valid)):
+            np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(refused_c, refused_k)
+        changed += int((a.target_valid != meas.target_valid).sum() + np.isnan(a.delta).any(axis=1).sum())
+        cmd = swarm.step(meas, world.alive, p=world.position, v=world.velocity, alt=world.altitude,
+                         p0=world.target.position, v0=world.target.velocity, visible=world.visible)
+        world.step(cmd.accel)
+    assert changed > 10  # the screen did refuse things on this run
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        data = rng.normal(0, 10, (6, messages.width(6)))
+        data[rng.random(data.shape) < 0.02] = np.nan
+        data[rng.random(data.shape) < 0.01] = 1e9
+        data[:, messages.STAMP] = rng.integers(-1, 5, 6)
+        m = messages.AgentMessage(data, 6)
+        np.testing.assert_array_equal(messages.plausible(m), kernel.plausible(m))
