@@ -118,6 +118,13 @@ class Codec:
         self._crc = _crc_function(dialect)
         self._specs: dict[int, MessageSpec] = {}
         self._by_name: dict[str, int] = {}
+        # Parse rejects (error paths only, so counting costs the valid path nothing).
+        self.bad_crc = 0
+        """Candidate packets (a magic byte) whose CRC did not match: resynchronised on the next byte."""
+        self.unknown_ids = 0
+        """Candidate packets of a message id the dialect does not define."""
+        self.truncated = 0
+        """Datagrams that ended inside a packet."""
         for msgid, cls in dialect.mavlink_map.items():
             self._by_name[str(cls.msgname)] = int(msgid)
 
@@ -237,13 +244,18 @@ class Codec:
             magic = data[i]
             if magic == MAGIC_V2:
                 if i + 12 > n:
+                    self.truncated += 1
                     break
                 plen = data[i + 1]
                 end = i + HEADER_LEN + plen + 2
                 if data[i + 2] & IFLAG_SIGNED:
                     end += SIGNATURE_LEN
                 if end > n:
-                    break
+                    # A cut packet, or a stray magic byte whose "length" runs past the end: resynchronise
+                    # rather than give up, so whole packets after it in the datagram still count.
+                    self.truncated += 1
+                    i += 1
+                    continue
                 msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
                 sysid = data[i + 5]
                 compid = data[i + 6]
@@ -252,11 +264,14 @@ class Codec:
                 header_span = (i + 1, crc_pos)
             elif magic == MAGIC_V1:
                 if i + 8 > n:
+                    self.truncated += 1
                     break
                 plen = data[i + 1]
                 end = i + 6 + plen + 2
                 if end > n:
-                    break
+                    self.truncated += 1
+                    i += 1
+                    continue
                 msgid = data[i + 5]
                 sysid = data[i + 3]
                 compid = data[i + 4]
@@ -267,11 +282,15 @@ class Codec:
                 i += 1
                 continue
             if msgid not in mavmap:
-                i = end  # cannot check the CRC of an unknown id: trust the length and skip it
+                # Its CRC cannot be checked, so its length cannot be trusted either (a stray magic byte
+                # would swallow the packets after it): resynchronise on the next magic byte.
+                self.unknown_ids += 1
+                i += 1
                 continue
             spec = self.spec(msgid)
             got = data[crc_pos] | data[crc_pos + 1] << 8
             if crc(data[header_span[0] : header_span[1]] + bytes((spec.crc_extra,))) != got:
+                self.bad_crc += 1
                 i += 1  # not a packet boundary after all: resynchronise on the next magic byte
                 continue
             if check is not None and not check(data, i, end, sysid, compid):

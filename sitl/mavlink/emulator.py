@@ -79,6 +79,9 @@ MAV_FRAME_BODY_NED = 8
 
 RESULT_ACCEPTED, RESULT_TEMP_REJECTED, RESULT_DENIED, RESULT_UNSUPPORTED, RESULT_FAILED = 0, 1, 2, 3, 4
 
+MAX_INTERVAL_US = 3_600_000_000
+"""Longest SET_MESSAGE_INTERVAL honoured (1 h); longer ones are clamped to it."""
+
 CMD_NAV_RETURN_TO_LAUNCH = 20
 CMD_NAV_LAND = 21
 CMD_NAV_TAKEOFF = 22
@@ -182,6 +185,12 @@ class Stats:
     rejected_bad_signature: int = 0
     rejected_replay: int = 0
     """Signed packets whose timestamp was not newer than the last of their stream (or too old)."""
+    rejected_nonfinite: int = 0
+    """Setpoints with a NaN/inf in a used field, and commands with a NaN/inf where a number is required."""
+    rejected_absurd: int = 0
+    """Setpoints with a finite but impossible value (|pos| > 1e5 m, |vel| > 100 m/s, ...)."""
+    rejected_setpoint: int = 0
+    """Other refused setpoints: unsupported frame, force, everything ignored."""
 
     @property
     def rejected(self) -> int:
@@ -283,6 +292,7 @@ class Emulator:
         self._signer: signing.Signer | None = None
         self._checks: list[Callable[[bytes, int, int, int, int], bool]] | None = None
         self._rejections_logged: set[tuple[int, int, int, int]] = set()
+        self._setpoint_rejections_logged: set[tuple[int, str]] = set()
         if config.signing_key is not None:
             self._signer = signing.Signer(config.signing_key)
             self._crc_extras = signing.crc_extras(self.codec.dialect)
@@ -915,6 +925,8 @@ class Emulator:
             params.append(float(f["z"]))
         try:
             result = self._execute(link, addr, command, params, frame)
+            if result == RESULT_DENIED:  # every DENIED of _execute is a NaN/inf where a number is needed
+                self.stats.rejected_nonfinite += 1
         except Exception:  # still answer exactly once, then report the bug
             _log.exception("vehicle %d: command %d failed", link.vehicle, command)
             self.stats.handler_errors += 1
@@ -984,7 +996,8 @@ class Emulator:
             s = _STREAM_INDEX.get(self.codec.spec(int(p[0])).name) if self.codec.known(int(p[0])) else None
             if s is None:
                 return RESULT_UNSUPPORTED
-            interval = int(round(p[1]))
+            # Clamped: a huge finite interval (1e30 µs) would overflow the int64 schedule (OverflowError).
+            interval = int(round(min(max(p[1], -1.0), MAX_INTERVAL_US)))
             if interval == 0:
                 new = int(self._default_interval[s, link.index])
             elif interval < 0:
@@ -1199,7 +1212,7 @@ class Emulator:
         i = link.vehicle
         frame = int(f["coordinate_frame"])
         if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
-            self._statustext(i, "Offboard: coordinate frame unsupported", 4)
+            self._reject_setpoint(i, "rejected_setpoint", "Offboard: coordinate frame unsupported")
             return
         mask = int(f["type_mask"])
         # Plain floats until the end: a setpoint arrives every step per vehicle, and numpy on 3-vectors
@@ -1216,21 +1229,21 @@ class Emulator:
         if not mask & TM_YAW_RATE:
             used.append(yaw_rate)
         if not all(math.isfinite(x) for x in used):
-            self._statustext(i, "Offboard: non-finite setpoint rejected", 4)
+            self._reject_setpoint(i, "rejected_nonfinite", "Offboard: non-finite setpoint rejected")
             return
         for what, first, limit in (("position", 0, SP_MAX_POS), ("velocity", 3, SP_MAX_VEL),
                                    ("acceleration", 6, SP_MAX_ACC)):
             if any(abs(x) > limit for x in setpoint[first : first + 3] if x == x):
-                self._statustext(i, f"Offboard: absurd {what} setpoint rejected", 4)
+                self._reject_setpoint(i, "rejected_absurd", f"Offboard: absurd {what} setpoint rejected")
                 return
         if yaw_rate == yaw_rate and abs(yaw_rate) > SP_MAX_YAW_RATE:
-            self._statustext(i, "Offboard: absurd yaw rate setpoint rejected", 4)
+            self._reject_setpoint(i, "rejected_absurd", "Offboard: absurd yaw rate setpoint rejected")
             return
         if mask & TM_FORCE and not all(mask & bit for _, bit in _SP_FIELDS[6:]):
-            self._statustext(i, "Offboard: force setpoint not supported", 4)
+            self._reject_setpoint(i, "rejected_setpoint", "Offboard: force setpoint not supported")
             return
         if all(mask & bit for _, bit in _SP_FIELDS):
-            self._statustext(i, "Offboard: invalid setpoint (all ignored)", 4)
+            self._reject_setpoint(i, "rejected_setpoint", "Offboard: invalid setpoint (all ignored)")
             return
         if frame == MAV_FRAME_LOCAL_NED:
             self.sp_pos[i] = setpoint[0:3]
@@ -1254,7 +1267,7 @@ class Emulator:
             if math.isfinite(yaw):
                 yaw = float(wrap_pi(np.array(self.phys.yaw[i] + yaw)))  # body yaw is relative to the heading
         if not (np.isfinite(pos).any() or np.isfinite(vel).any() or np.isfinite(acc).any()):
-            self._statustext(i, "Offboard: invalid setpoint (all ignored)", 4)
+            self._reject_setpoint(i, "rejected_setpoint", "Offboard: invalid setpoint (all ignored)")
             return
         self.sp_pos[i] = pos
         self.sp_vel[i] = vel
@@ -1262,6 +1275,17 @@ class Emulator:
         self.sp_yaw[i] = yaw
         self.sp_yaw_rate[i] = yaw_rate
         self.sp_time_us[i] = self._t_us
+
+    def _reject_setpoint(self, i: int, counter: str, text: str) -> None:
+        """Count a refused setpoint, tell the vehicle's links (STATUSTEXT, rate-limited) and log the first
+        refusal of each kind per vehicle (a flood of bad setpoints must not flood the log)."""
+        setattr(self.stats, counter, getattr(self.stats, counter) + 1)
+        self._statustext(i, text, 4)
+        key = (i, counter)
+        if key not in self._setpoint_rejections_logged:
+            self._setpoint_rejections_logged.add(key)
+            _log.warning("sysid %d: %s; further ones are counted in stats.%s, not logged",
+                         int(self.sysids[i]), text, counter)
 
     def _body_to_ned(self, i: int) -> np.ndarray:
         """Rotation body FRD -> NED of vehicle i (ZYX Euler: yaw, pitch, roll)."""

@@ -53,6 +53,8 @@ IGNORED = frozenset(
 
 HISTORY = 64
 """Samples kept per history: several seconds at the rates the flight asks for."""
+MAX_ACKS = 256
+"""Unconsumed COMMAND_ACKs kept (the oldest go first): a flood of ACKs must not grow memory without bound."""
 
 
 class VehicleTelemetry:
@@ -91,6 +93,8 @@ class VehicleTelemetry:
         self.clock_offset_us: float | None = None
         """min(wall - vehicle time) over timestamped messages, µs: maps vehicle time to wall time."""
         self.counts: dict[str, int] = {}
+        self.rejected: dict[str, int] = {}
+        """Messages dropped per type because a field was non-finite or impossible (corrupt or hostile)."""
         self._warned: set[str] = set()
         self._wall = 0.0
         self._handlers: dict[str, Callable[[Any], None]] = {
@@ -148,21 +152,46 @@ class VehicleTelemetry:
         self.positions.append(sample)
         self._stamp(sample.t_us)
 
+    def _reject(self, kind: str) -> None:
+        """Count a dropped message; log the first one of each type (a flood must not flood the log)."""
+        n = self.rejected.get(kind, 0)
+        self.rejected[kind] = n + 1
+        if n == 0:
+            _log.warning("%s: dropped a %s with non-finite or impossible values; further ones are counted",
+                         self.name, kind)
+
+    # NaN/inf or absurd samples are dropped here, before any history: one of them would poison the
+    # interpolation (position_at), the estimators and the controller downstream.
     def _on_local_position(self, msg: Any) -> None:
-        self._add_position(dec.decode_local_position(msg))
+        sample = dec.decode_local_position(msg)
+        if dec.plausible_state(sample.ned, sample.vel):
+            self._add_position(sample)
+        else:
+            self._reject("LOCAL_POSITION_NED")
 
     def _on_odometry(self, msg: Any) -> None:
         sample = dec.decode_odometry(msg)
-        if sample is not None:
+        if sample is None:
+            return
+        if dec.plausible_state(sample.ned, sample.vel):
             self._add_position(sample)
+        else:
+            self._reject("ODOMETRY")
 
     def _on_uwb_range(self, msg: Any) -> None:
         sample = dec.decode_uwb_range(msg)
+        if not 0.0 <= sample.range_m <= dec.MAX_POSITION_M:  # NaN, inf, negative: not a range
+            self._reject("UWB_RANGE")
+            return
         self.ranges.append(sample)
         self._stamp(sample.t_us)
 
     def _on_target(self, msg: Any) -> None:
         sample = dec.decode_target_detection(msg)
+        p = dec.MAX_POSITION_M
+        if not all(-p <= c <= p for c in sample.ned):
+            self._reject("TARGET_DETECTION")
+            return
         self.detections.append(sample)
         self._stamp(sample.t_us)
 
@@ -173,7 +202,11 @@ class VehicleTelemetry:
         self.sys_status = dec.decode_sys_status(msg)
 
     def _on_home(self, msg: Any) -> None:
-        self.home = dec.decode_home_position(msg)
+        home = dec.decode_home_position(msg)
+        if dec.plausible_home(home):
+            self.home = home
+        else:
+            self._reject("HOME_POSITION")  # keep the last good home: the flight's frames hang on it
 
     def _on_battery(self, msg: Any) -> None:
         self.battery = dec.decode_battery_status(msg)
@@ -183,6 +216,8 @@ class VehicleTelemetry:
         sysid, compid = self.own_ids
         if ack.target_system in (0, sysid) and ack.target_component in (0, compid):
             self.acks.append(ack)
+            if len(self.acks) > MAX_ACKS:
+                del self.acks[0]
 
     def _on_statustext(self, msg: Any) -> None:
         self.statustexts.append((self._wall, dec.decode_statustext(msg)))
