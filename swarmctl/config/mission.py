@@ -213,15 +213,22 @@ class _TimedFault(Section):
         return self.start <= t and (self.end is None or t < self.end)
 
 
-class UwbOutliers(_TimedFault):
-    """Non-line-of-sight UWB ranges: each range reads ``bias`` m long with probability ``probability``."""
+class _VehicleFault(_TimedFault):
+    vehicles: tuple[PosInt, ...] | None = None
+    """The vehicles it hits (ids from 1); null: all."""
+
+
+class _RandomFault(_VehicleFault):
+    probability: Annotated[Num, Field(gt=0, le=1)]
+    """Per measurement or message, in the window."""
+
+
+class UwbOutliers(_RandomFault):
+    """Non-line-of-sight UWB ranges: each range the vehicles measure reads ``bias`` m long."""
 
     kind: Literal["uwb_outliers"]
-    probability: Annotated[Num, Field(gt=0, le=1)]
     bias: Num = 2.0
     """m, added to the true range (NLOS: the pulse takes a longer path)."""
-    vehicles: tuple[PosInt, ...] | None = None
-    """Measuring vehicles (ids from 1); null: all."""
 
 
 class MessageLoss(_TimedFault):
@@ -231,14 +238,12 @@ class MessageLoss(_TimedFault):
     probability: Annotated[Num, Field(ge=0, lt=1)]
 
 
-class DetectionOutliers(_TimedFault):
-    """False target detections: with ``probability`` the camera reports the target ``bias`` m away, in a
-    random direction (a reflection, another object)."""
+class DetectionOutliers(_RandomFault):
+    """False target detections: the camera reports the target ``bias`` m away, in a random direction
+    (a reflection, another object)."""
 
     kind: Literal["detection_outliers"]
-    probability: Annotated[Num, Field(gt=0, le=1)]
     bias: Pos = 2.0
-    vehicles: tuple[PosInt, ...] | None = None
 
 
 class VehicleLost(Section):
@@ -252,37 +257,31 @@ class VehicleLost(Section):
     returns_at: Pos | None = None
 
 
-class MessageCorruption(_TimedFault):
-    """Messages of ``vehicles`` (null: all) arrive with impossible content (NaN or 1e12 estimates) with
-    ``probability``: a faulty sender or a corrupted frame."""
+class MessageCorruption(_RandomFault):
+    """Messages of the vehicles arrive with impossible content (NaN or 1e12 estimates): a faulty sender
+    or a corrupted frame."""
 
     kind: Literal["message_corruption"]
-    probability: Annotated[Num, Field(gt=0, le=1)]
-    vehicles: tuple[PosInt, ...] | None = None
 
 
-class MessageReplay(_TimedFault):
-    """Each message of ``vehicles`` (null: all) is, with ``probability``, replaced by that sender's
-    message of ``age`` steps earlier (a replay or a reordering)."""
+class MessageReplay(_RandomFault):
+    """A message of the vehicles is replaced by that sender's message of ``age`` steps earlier (a
+    replay or a reordering)."""
 
     kind: Literal["message_replay"]
-    probability: Annotated[Num, Field(gt=0, le=1)]
     age: PosInt = 5
-    vehicles: tuple[PosInt, ...] | None = None
 
 
-class OcclusionFault(_TimedFault):
-    """The camera of ``vehicles`` (null: every vehicle) cannot see the target in the window."""
+class OcclusionFault(_VehicleFault):
+    """The cameras of the vehicles cannot see the target in the window."""
 
     kind: Literal["occlusion"]
-    vehicles: tuple[PosInt, ...] | None = None
 
 
-class OdometryDropout(_TimedFault):
-    """``vehicles`` (null: all) get no odometry displacement delta_i in the window (headless only)."""
+class OdometryDropout(_VehicleFault):
+    """The vehicles get no odometry displacement delta_i in the window (headless only)."""
 
     kind: Literal["odometry_dropout"]
-    vehicles: tuple[PosInt, ...] | None = None
 
 
 class OriginJump(Section):
