@@ -274,6 +274,20 @@ def _viewer_ports(p: argparse.ArgumentParser) -> None:
                    help=f"loopback port of the web viewer with --serve (default {DEFAULT_WEB_PORT})")
 
 
+def _run_args(p: argparse.ArgumentParser, duration_help: str) -> None:
+    """The options ``sim`` and ``fly`` share (after MISSION): overrides, output, engine, dashboard."""
+    p.add_argument("--seed", type=_seed, help="override the mission's seed")
+    p.add_argument("--duration", type=_positive_float, metavar="S", help=duration_help)
+    p.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>/)")
+    p.add_argument("--engine", choices=["auto", "numpy", "compiled"], default="auto",
+                   help="agents' implementation: the numpy core, or its numba-compiled twin (auto: compiled "
+                        "when numba is installed); the numbers are the same")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--quiet", action="store_true", help="print nothing on success")
+    out.add_argument("--json", action="store_true", help="print metrics.json on stdout")
+    _dashboard_args(p)
+
+
 def _dashboard_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("dashboard", "the live rerun dashboard (docs/dashboard.md); every run also records "
                                           "dashboard.rrd in its run directory")
@@ -308,16 +322,7 @@ def parser() -> argparse.ArgumentParser:
                                    "write the run directory as it goes (mission.yaml, timeseries.csv, "
                                    "events.jsonl, dashboard.rrd, figures/, metrics.json last; docs/missions.md).")
     s.add_argument("mission", type=Path, help="mission file (YAML)")
-    s.add_argument("--seed", type=_seed, help="override the mission's seed")
-    s.add_argument("--duration", type=_positive_float, metavar="S", help="override the duration, s")
-    s.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>/)")
-    s.add_argument("--engine", choices=["auto", "numpy", "compiled"], default="auto",
-                   help="agents' implementation: the numpy core, or its numba-compiled twin (auto: compiled "
-                        "when numba is installed); the numbers are the same")
-    out = s.add_mutually_exclusive_group()
-    out.add_argument("--quiet", action="store_true", help="print nothing on success")
-    out.add_argument("--json", action="store_true", help="print metrics.json on stdout")
-    _dashboard_args(s)
+    _run_args(s, "override the duration, s")
     s.set_defaults(func=cmd_sim)
 
     f = sub.add_parser("fly", help="fly a mission over MAVLink (the built-in SITL, or the vehicles it names)",
@@ -326,22 +331,13 @@ def parser() -> argparse.ArgumentParser:
                                    "vehicles.base_port) the built-in PX4-compatible emulator runs as a child "
                                    "process on private loopback ports, in lockstep unless --realtime. Writes "
                                    "the run directory of 'sim' plus one MAVLink .tlog per vehicle. Ctrl-C "
-                                   "lands every vehicle and exits 130; a second Ctrl-C aborts at once. See "
-                                   "docs/flying.md.")
+                                   "(or SIGTERM) lands every vehicle and exits 130 (143); a second one sends "
+                                   "every vehicle a Hold and aborts at once. See docs/flying.md.")
     f.add_argument("mission", type=Path, help="mission file (YAML)")
     f.add_argument("--realtime", action="store_true",
                    help="run on the wall clock (required for real vehicles; the built-in emulator then runs "
                         "in real time too)")
-    f.add_argument("--seed", type=_seed, help="override the mission's seed")
-    f.add_argument("--duration", type=_positive_float, metavar="S",
-                   help="override the formation's duration, s")
-    f.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>/)")
-    f.add_argument("--engine", choices=["auto", "numpy", "compiled"], default="auto",
-                   help="agents' implementation (as for 'sim')")
-    fout = f.add_mutually_exclusive_group()
-    fout.add_argument("--quiet", action="store_true", help="print nothing on success")
-    fout.add_argument("--json", action="store_true", help="print metrics.json on stdout")
-    _dashboard_args(f)
+    _run_args(f, "override the formation's duration, s")
     f.set_defaults(func=cmd_fly)
 
     r = sub.add_parser("report", help="regenerate a run's figures and print its metrics",
