@@ -74,3 +74,7 @@ class PreflightError(FlightError):
 
 class FlightAborted(FlightError):
     """The flight was stopped on purpose (Ctrl-C, a failsafe, another vehicle's failure)."""
+
+
+class EmergencyStop(FlightAborted):
+    """Two vehicles came closer than the hard separation limit: all hold, then land."""

@@ -294,13 +294,86 @@ class OriginJump(Section):
     vehicles: tuple[PosInt, ...] | None = None
 
 
-HEADLESS_ONLY = ("odometry_dropout", "origin_jump", "vehicle_lost")
-"""Fault kinds ``swarmctl fly`` cannot inject yet (the emulator's odometry is its exact state)."""
+class MessageLatency(_TimedFault):
+    """Inter-agent messages arrive ``steps`` periods late (instead of ``comms.latency_steps``) in the window."""
 
-Fault = Annotated[UwbOutliers | DetectionOutliers | MessageLoss | MessageCorruption | MessageReplay | OcclusionFault
-                  | OdometryDropout | OriginJump | VehicleLost,
+    kind: Literal["message_latency"]
+    steps: Annotated[Int, Field(ge=0, le=100)]
+
+
+class LinkCut(_TimedFault):
+    """The MAVLink link of ``vehicles`` is cut in the window: ``up`` (nothing from swarmctl reaches the
+    vehicle), ``down`` (nothing from the vehicle reaches swarmctl) or ``both`` (fly only)."""
+
+    kind: Literal["link_cut"]
+    vehicles: Annotated[tuple[PosInt, ...], Field(min_length=1)]
+    direction: Literal["up", "down", "both"] = "both"
+
+
+class ControllerStopped(Section):
+    """At ``at`` s the controller of ``vehicle`` stops (a crashed process): no setpoints, heartbeats or
+    agent messages from it; at ``restarts_at`` s (null: never) it starts again from scratch (fly only)."""
+
+    kind: Literal["controller_stopped"]
+    vehicle: PosInt
+    at: NonNeg
+    restarts_at: Pos | None = None
+
+
+class LowBattery(Section):
+    """At ``at`` s the batteries of ``vehicles`` read ``remaining`` per cent (a failing cell; fly only:
+    the vehicle's low-battery failsafe reacts)."""
+
+    kind: Literal["low_battery"]
+    vehicles: Annotated[tuple[PosInt, ...], Field(min_length=1)]
+    at: NonNeg
+    remaining: Annotated[Num, Field(ge=0, le=100)]
+
+
+HEADLESS_ONLY = ("odometry_dropout", "origin_jump")
+"""Fault kinds ``swarmctl fly`` cannot inject (the emulator's odometry is its exact state)."""
+MAVLINK_ONLY = ("link_cut", "controller_stopped", "low_battery")
+"""Fault kinds that need a MAVLink vehicle's link and failsafes: ``swarmctl sim`` refuses them."""
+
+Fault = Annotated[UwbOutliers | DetectionOutliers | MessageLoss | MessageLatency | MessageCorruption | MessageReplay
+                  | OcclusionFault | OdometryDropout | OriginJump | VehicleLost | LinkCut | ControllerStopped
+                  | LowBattery,
                   Field(discriminator="kind")]
 """Timed fault events of a mission (docs/safety.md)."""
+
+
+class FenceCircle(Section):
+    center: Vec2
+    """World frame (x north, y east), m."""
+    radius: Annotated[Pos, Field(le=1e6)]
+
+
+class GeofenceConfig(Section):
+    """Keep-in region of every vehicle, world frame (the emulator enforces it as PX4 does an uploaded
+    fence; the action is the profile's ``failsafe.geofence_action``)."""
+
+    circle: FenceCircle | None = None
+    polygon: Annotated[tuple[Vec2, ...], Field(min_length=3, max_length=256)] | None = None
+    """Vertices in order (x north, y east), m."""
+    min_altitude: NonNeg | None = None
+    """m above home; only checked once the vehicle is airborne above it."""
+    max_altitude: Annotated[Pos, Field(le=1e5)] | None = None
+    """m above home."""
+
+
+class SafetyConfig(Section):
+    """The swarm side's health monitor and separation guard (docs/safety.md)."""
+
+    heartbeat_timeout: Annotated[Pos, Field(le=60)] = 1.5
+    """s without a HEARTBEAT after which a vehicle is declared lost and leaves the formation."""
+    telemetry_timeout: Annotated[Pos, Field(le=60)] = 1.0
+    """s without a position while heartbeats arrive: the vehicle is unhealthy, leaves and is landed."""
+    rejoin: Bool = True
+    """A vehicle lost by silence rejoins when it is heard again (after a preflight; re-armed if needed)."""
+    hard_separation: NonNeg | None = None
+    """m: two vehicles closer than this stop everything (all hold, then land); null: no emergency stop."""
+    max_covariance: Annotated[Pos, Field(le=1e12)] = 1e4
+    """m^2: a target covariance trace above this (or a non-finite estimate) marks the estimator insane."""
 
 
 class MetricsConfig(Section):
@@ -374,6 +447,8 @@ class Mission(Section):
     faults: tuple[Fault, ...] = ()
     metrics: MetricsConfig = MetricsConfig()
     security: SecurityConfig = SecurityConfig()
+    geofence: GeofenceConfig | None = None
+    safety: SafetyConfig = SafetyConfig()
 
     @property
     def steps(self) -> int:
@@ -495,14 +570,22 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     for i, fault in enumerate(m.faults):
         if isinstance(fault, _TimedFault) and fault.end is not None and fault.end <= fault.start:
             errors.append((f"faults[{i}].end", f"must be > start ({fault.start}), got {fault.end}"))
-        if isinstance(fault, VehicleLost):
+        if isinstance(fault, VehicleLost | ControllerStopped):
+            again = "returns_at" if isinstance(fault, VehicleLost) else "restarts_at"
             if fault.vehicle > n:
                 errors.append((f"faults[{i}].vehicle", f"vehicle ids run from 1 to {n}, got {fault.vehicle}"))
-            if fault.returns_at is not None and fault.returns_at <= fault.at:
-                errors.append((f"faults[{i}].returns_at", f"must be > at ({fault.at}), got {fault.returns_at}"))
+            back = getattr(fault, again)
+            if back is not None and back <= fault.at:
+                errors.append((f"faults[{i}].{again}", f"must be > at ({fault.at}), got {back}"))
         bad = [v for v in getattr(fault, "vehicles", None) or () if v > n]
         if bad:
             errors.append((f"faults[{i}].vehicles", f"vehicle ids run from 1 to {n}, got {bad[0]}"))
+    g = m.geofence
+    if g is not None:
+        if g.circle is None and g.polygon is None and g.min_altitude is None and g.max_altitude is None:
+            errors.append(("geofence", "give a circle, a polygon or an altitude limit (or leave geofence out)"))
+        if g.min_altitude is not None and g.max_altitude is not None and g.max_altitude <= g.min_altitude:
+            errors.append(("geofence.max_altitude", f"must be > min_altitude ({g.min_altitude}), got {g.max_altitude}"))
     step = m.formation.phase_step
     if step == 0 or abs(step) > 2 * np.pi / 3:
         errors.append(("formation.phase_step", f"must be non-zero and at most 2 pi / 3 = 2.094 in size, so that the "

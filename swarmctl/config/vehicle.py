@@ -2,9 +2,40 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from .types import Pos, Section, Str
+from pydantic import Field
+
+from .types import Int, Num, Pos, Section, Str
+
+
+class FailsafeConfig(Section):
+    """The autopilot's own reactions, which ``swarmctl fly`` sets as PX4 parameters before arming
+    (docs/safety.md). They act when swarmctl cannot: a cut link, a dead ground station."""
+
+    offboard_loss_timeout: Annotated[Num, Field(gt=0, le=60)] = 1.0
+    """s without a setpoint before the vehicle leaves Offboard (COM_OF_LOSS_T)."""
+    offboard_loss_action: Literal["hold", "land", "return"] = "hold"
+    """COM_OBL_RC_ACT: 5 Hold, 4 Land, 3 Return."""
+    link_loss_timeout: Annotated[Int, Field(ge=5, le=300)] = 5
+    """s without a ground-station HEARTBEAT before the link-loss action (COM_DL_LOSS_T; PX4's minimum is 5)."""
+    link_loss_action: Literal["disabled", "hold", "return", "land"] = "land"
+    """NAV_DLL_ACT: 0, 1, 2, 3. With ``hold`` offboard loss, this is the "Hold, then Land" of a dead link."""
+    low_battery_action: Literal["warning", "return", "land"] = "land"
+    """COM_LOW_BAT_ACT at the critical level (0, 1, 2)."""
+    geofence_action: Literal["warning", "hold", "return", "land"] = "hold"
+    """GF_ACTION on a breach (1, 2, 3, 5); swarmctl then lands a vehicle that left the formation."""
+
+    def px4_params(self) -> dict[str, int | float]:
+        """The PX4 parameters (name -> value) that realise this configuration."""
+        return {
+            "COM_OF_LOSS_T": float(self.offboard_loss_timeout),
+            "COM_OBL_RC_ACT": {"hold": 5, "land": 4, "return": 3}[self.offboard_loss_action],
+            "COM_DL_LOSS_T": self.link_loss_timeout,
+            "NAV_DLL_ACT": {"disabled": 0, "hold": 1, "return": 2, "land": 3}[self.link_loss_action],
+            "COM_LOW_BAT_ACT": {"warning": 0, "return": 1, "land": 2}[self.low_battery_action],
+            "GF_ACTION": {"warning": 1, "hold": 2, "return": 3, "land": 5}[self.geofence_action],
+        }
 
 
 class VehicleProfile(Section):
@@ -23,3 +54,5 @@ class VehicleProfile(Section):
     setpoint: Literal["acceleration", "velocity"]
     altitude: Pos
     description: Str | None = None
+    failsafe: FailsafeConfig | None = FailsafeConfig()
+    """None: swarmctl leaves the autopilot's failsafe parameters as they are."""

@@ -7,6 +7,7 @@ DO_SET_MODE as (main, sub) with the CUSTOM_MODE_ENABLED flag (notes section 2).
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 from .base import MessageSpec, VehicleAddress
@@ -158,6 +159,36 @@ def step_ack(target: VehicleAddress, step: int) -> MessageSpec:
     )
 
 
+PARAM_TYPE_INT32 = 6
+PARAM_TYPE_REAL32 = 9
+
+
+def param_set(target: VehicleAddress, name: str, value: int | float) -> MessageSpec:
+    """PARAM_SET of ``name`` (≤ 16 characters): an int is sent as INT32, bytewise in the float field (PX4's
+    encoding), a float as REAL32."""
+    if isinstance(value, int):
+        wire, kind = struct.unpack("<f", struct.pack("<i", value))[0], PARAM_TYPE_INT32
+    else:
+        wire, kind = float(value), PARAM_TYPE_REAL32
+    return (
+        "PARAM_SET",
+        {
+            "target_system": target.sysid,
+            "target_component": target.compid,
+            "param_id": name.encode("ascii"),
+            "param_value": wire,
+            "param_type": kind,
+        },
+    )
+
+
+def param_from_wire(value: float, param_type: int) -> float:
+    """The value of a PARAM_VALUE: INT32 (and smaller integer types) decoded bytewise, floats as they are."""
+    if param_type == PARAM_TYPE_REAL32:
+        return float(value)
+    return float(struct.unpack("<i", struct.pack("<f", value))[0])
+
+
 __all__ = [
     "COMMAND_NAMES",
     "MAV_RESULT",
@@ -168,6 +199,8 @@ __all__ = [
     "disarm",
     "gcs_heartbeat",
     "land",
+    "param_from_wire",
+    "param_set",
     "px4_mode_name",
     "request_message",
     "set_message_interval",

@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from . import decode as dec
+from .commands import param_from_wire
 
 _log = logging.getLogger(__name__)
 
@@ -30,7 +31,6 @@ IGNORED = frozenset(
         "POSITION_TARGET_LOCAL_NED",
         "SYSTEM_TIME",
         "TIMESYNC",
-        "PARAM_VALUE",
         "AUTOPILOT_VERSION",
         "PING",
         "MISSION_COUNT",
@@ -92,6 +92,8 @@ class VehicleTelemetry:
         """(wall s, text) of every STATUSTEXT."""
         self.clock_offset_us: float | None = None
         """min(wall - vehicle time) over timestamped messages, µs: maps vehicle time to wall time."""
+        self.params: dict[str, float] = {}
+        """Parameters the vehicle reported (PARAM_VALUE), by name, decoded."""
         self.counts: dict[str, int] = {}
         self.rejected: dict[str, int] = {}
         """Messages dropped per type because a field was non-finite or impossible (corrupt or hostile)."""
@@ -110,6 +112,7 @@ class VehicleTelemetry:
             "COMMAND_ACK": self._on_command_ack,
             "STATUSTEXT": self._on_statustext,
             "SWARM_STEP": self._on_swarm_step,
+            "PARAM_VALUE": self._on_param_value,
         }
 
     # ------------------------------------------------------------------ intake
@@ -221,6 +224,12 @@ class VehicleTelemetry:
 
     def _on_statustext(self, msg: Any) -> None:
         self.statustexts.append((self._wall, dec.decode_statustext(msg)))
+
+    def _on_param_value(self, msg: Any) -> None:
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+        name = name.rstrip("\x00")
+        if len(self.params) < 4096 or name in self.params:  # a vehicle has a few hundred; a flood stays bounded
+            self.params[name] = param_from_wire(float(msg.param_value), int(msg.param_type))
 
     def _on_swarm_step(self, msg: Any) -> None:
         step = dec.decode_swarm_step(msg)

@@ -35,11 +35,12 @@ class Bus:
 
     def __init__(self, nbr: NDArray[np.int64], used: NDArray[np.bool_], n_total: int, *, drop: float,
                  latency_steps: int, rng: np.random.Generator,
-                 check: Callable[[AgentMessage], NDArray[np.bool_]] = plausible) -> None:
+                 check: Callable[[AgentMessage], NDArray[np.bool_]] = plausible, max_latency_steps: int = 0) -> None:
         self._nbr, self._used = nbr, used
         self._drop, self._latency, self._rng = drop, latency_steps, rng
         self._check = check
-        self._history: deque[AgentMessage] = deque(maxlen=latency_steps + 1)
+        # Room for the largest latency the run may switch to (message_latency faults).
+        self._history: deque[AgentMessage] = deque(maxlen=max(latency_steps, max_latency_steps) + 1)
         self._perfect = drop == 0 and latency_steps == 0
         self._all_used = bool(used.all())
         self._slots = int(used.sum())
@@ -60,6 +61,18 @@ class Bus:
     def drop(self, value: float) -> None:
         self._drop = value
         self._perfect = value == 0 and self._latency == 0
+
+    @property
+    def latency(self) -> int:
+        """Steps every message is late (a fault may change it, up to ``max_latency_steps``)."""
+        return self._latency
+
+    @latency.setter
+    def latency(self, value: int) -> None:
+        if value > self._history.maxlen - 1:  # type: ignore[operator]
+            raise ValueError(f"latency {value} above the bus's maximum {self._history.maxlen - 1}")  # type: ignore[operator]
+        self._latency = value
+        self._perfect = self._drop == 0 and value == 0
 
     def exchange(self, outbox: AgentMessage, alive: NDArray[np.bool_] | None = None) -> Inbox:
         """Send this step's messages; return every receiver's inbox (n, D). ``alive`` (n,): vehicles
@@ -87,7 +100,7 @@ class Bus:
         self.sent += int(self._used.sum())
         if len(self._history) <= self._latency:
             return self.inbox
-        late = self._history[0]
+        late = self._history[-1 - self._latency]
         arriving = late.take(self._nbr)
         deliver = self._used if lost is None else self._used & ~lost
         bad = ~(ok_sender if late is outbox else self._check(late))[self._nbr]

@@ -20,7 +20,7 @@ from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from ..errors import CommandRejected, FlightAborted, LinkTimeout, PreflightError, SwarmctlError
+from ..errors import CommandRejected, EmergencyStop, FlightAborted, LinkTimeout, PreflightError, SwarmctlError
 from ..link import commands as cmds
 from ..link import setpoints as sp
 from ..link.base import Link, MessageSpec, VehicleAddress
@@ -67,6 +67,20 @@ class FlightConfig:
     """Preflight: refuse to arm below this charge (when the vehicle reports it)."""
     streams_hz: tuple[tuple[int, float], ...] = ()
     """(message id, rate Hz; 0 = off) to request with SET_MESSAGE_INTERVAL before the preflight."""
+    failsafe_params: tuple[tuple[str, int | float], ...] = ()
+    """PX4 parameters set (and read back) in the configuration: the profile's ``failsafe`` section."""
+    heartbeat_timeout_s: float = 1.5
+    """Flight clock: a vehicle silent this long leaves the formation (mission ``safety``)."""
+    telemetry_timeout_s: float = 1.0
+    """Flight clock: no position this long while heartbeats arrive: the vehicle leaves and is landed."""
+    rejoin: bool = True
+    """A vehicle that left because its link failed comes back once it is heard again."""
+    rejoin_retry_s: float = 2.0
+    """Flight clock: after a failed rejoin, wait this long before the next try."""
+    hard_separation_m: float | None = None
+    """Two vehicles closer than this (3-D, m) stop the flight: all hold, then land."""
+    estop_hold_s: float = 1.0
+    """Flight clock: how long everyone holds before the landing of an emergency stop."""
 
 
 def stream_plan(position_hz: float) -> tuple[tuple[int, float], ...]:
@@ -109,8 +123,21 @@ class FormationDriver(Protocol):
         """Called at the tick of step 0 (every vehicle in Offboard)."""
         ...
 
-    def step(self, k: int) -> None:
-        """Run mission step ``k``: append each vehicle's setpoint to its outbox."""
+    def step(self, k: int, active: Sequence[bool]) -> None:
+        """Run mission step ``k`` with the vehicles in the formation (``active``, one per vehicle):
+        append each active vehicle's setpoint to its outbox."""
+        ...
+
+    def health(self, i: int) -> str | None:
+        """Why vehicle ``i``'s estimator cannot be trusted (non-finite, covariance unbounded); None: sane."""
+        ...
+
+    def closest(self) -> tuple[float, int, int] | None:
+        """(distance m, i, j) of the two closest active vehicles by their own position reports; None: < 2."""
+        ...
+
+    def stopped(self, k: int) -> frozenset[int]:
+        """Vehicles whose controller is stopped at step ``k`` (a ``controller_stopped`` fault)."""
         ...
 
 
@@ -134,6 +161,23 @@ class VehicleIO:
         """Wall time of the accepted Offboard switch (later heartbeats must show OFFBOARD)."""
         self.texts_seen = 0
         """STATUSTEXTs already checked for failsafe reports."""
+        self.member = "active"
+        """In the formation phase: ``active``, ``lost`` (may rejoin), ``rejoining``, ``retired`` (out for
+        the rest of the flight) or ``stopped`` (its controller is not running)."""
+        self.why = ""
+        """Why it left the formation."""
+        self.may_rejoin = False
+        self.rejoin: Tick | None = None
+        self.rejoin_after = -math.inf
+        """Flight time before which no rejoin is tried."""
+        self.muted = False
+        """Nothing is sent to the vehicle (its controller is stopped); lockstep acknowledgements still go."""
+        self.heard_t = math.nan
+        """Flight time at which the latest HEARTBEAT was first seen."""
+        self.position_t = math.nan
+        """Flight time at which the latest position was first seen."""
+        self._hb_wall = -1.0
+        self._last_position: object = None
 
     @property
     def address(self) -> VehicleAddress:
@@ -145,6 +189,16 @@ class VehicleIO:
     def z_down_m(self) -> float:
         """The altitude setpoint, NED z from home."""
         return -self.altitude_m
+
+    def notice(self, now: float) -> None:
+        """Stamp what arrived since the last tick with the flight time ``now`` (s)."""
+        if self.tel.heartbeat_wall != self._hb_wall:
+            self._hb_wall = self.tel.heartbeat_wall
+            self.heard_t = now
+        last = self.tel.positions[-1] if self.tel.positions else None
+        if last is not self._last_position:
+            self._last_position = last
+            self.position_t = now
 
     def boot_ms(self) -> int:
         """The vehicle's clock (from its last position), for setpoint stamps."""
@@ -226,8 +280,11 @@ class Flight:
                 message=str(exc),
                 vehicle_id=getattr(exc, "vehicle", None),
             )
+            if isinstance(exc, EmergencyStop):
+                yield from self._hold_everyone()
         for v in self.vehicles:
             v.hold = None
+            v.muted = False
         yield from self._together("land", self._land, stop_on_error=False)
 
     def _check_stop(self) -> None:
@@ -236,8 +293,21 @@ class Flight:
 
     def _keepalive(self) -> None:
         for v in self.vehicles:
-            if v.hold is not None:
+            if v.hold is not None and not v.muted:
                 v.outbox.append(sp.position_setpoint(v.hold, v.boot_ms(), v.address))
+
+    def _hold_everyone(self) -> Tick:
+        """Emergency stop, first half: every vehicle in the formation holds where it is (position
+        setpoints in Offboard act at once, a mode switch would wait for its ACK)."""
+        self.phase = "emergency_stop"
+        for v in self.vehicles:
+            if v.member in ("active", "rejoining") and v.tel.positions:
+                ned = v.tel.positions[-1].ned
+                v.hold = (ned[0], ned[1], v.z_down_m)
+        start = self.flight_time()
+        while self.flight_time() - start < self.cfg.estop_hold_s:
+            self._keepalive()
+            yield
 
     def _together(self, phase: str, body: Callable[[VehicleIO], Tick], stop_on_error: bool = True) -> Tick:
         """Run ``body`` for every vehicle in parallel, one step each per tick, until all are done."""
@@ -337,6 +407,10 @@ class Flight:
             result = yield from self.command(v, cmds.set_message_interval(msg_id, hz), accept=(0, 1, 2, 3, 4))
             if result != 0 and hz > 0:
                 self.event("stream_unsupported", v, kind="warning", message_id=msg_id)
+        for name, value in self.cfg.failsafe_params:
+            yield from self._set_param(v, name, value)
+        if self.cfg.failsafe_params:
+            self.event("failsafe_params", v, params=dict(self.cfg.failsafe_params))
         # PX4 streams HOME_POSITION too; the request only makes it come sooner (older PX4: UNSUPPORTED).
         yield from self.command(v, cmds.request_message(MSG_HOME_POSITION), accept=(0, 1, 2, 3, 4))
         asked = self.flight_time()
@@ -347,6 +421,25 @@ class Flight:
                     "no HOME_POSITION: the estimator has no home yet", vehicle=v.vid, check="home"
                 )
             yield
+
+    def _set_param(self, v: VehicleIO, name: str, value: int | float) -> Tick:
+        """PARAM_SET until the vehicle's PARAM_VALUE reports ``value`` (resent like a command)."""
+        v.tel.params.pop(name, None)
+        attempt = 0
+        v.outbox.append(cmds.param_set(v.address, name, value))
+        sent = self.clock.now()
+        while True:
+            yield
+            got = v.tel.params.get(name)
+            if got is not None and abs(got - value) <= 1e-6 * max(1.0, abs(value)):
+                return
+            if self.clock.now() - sent >= self.cfg.command_timeout_s:
+                attempt += 1
+                if attempt > self.cfg.command_retries:
+                    said = "no PARAM_VALUE" if got is None else f"it reports {got:g}"
+                    raise PreflightError(f"could not set {name} = {value} ({said})", vehicle=v.vid, check="failsafe")
+                v.outbox.append(cmds.param_set(v.address, name, value))
+                sent = self.clock.now()
 
     def _preflight(self, v: VehicleIO) -> Tick:
         # The statuses stream at 1 Hz: give them one period to arrive after the configuration.
@@ -396,35 +489,169 @@ class Flight:
     def _formation(self) -> Tick:
         self.phase = "formation"
         drive = self.formation
+        now = self.flight_time()
         for v in self.vehicles:
             v.hold = None
+            v.member = "active"
+            v.notice(now)
         self.event("formation_start", step=0)
         drive.start()
         for k in range(drive.steps):
             self._check_stop()
+            now = self.flight_time()
+            self._controllers(drive.stopped(k))
             for v in self.vehicles:
-                self._check_link(v)
-                self._check_failsafe(v)
-            drive.step(k)
+                v.notice(now)
+                self._monitor(v, now)
+            self._step_rejoins()
+            active = [v.member == "active" for v in self.vehicles]
+            if not any(active):
+                why = "; ".join(f"vehicle {v.vid}: {v.why}" for v in self.vehicles if v.why)
+                raise FlightAborted(f"every vehicle has left the formation ({why}): landing")
+            drive.step(k, active)
+            self._check_separation()
+            self._keepalive()
             self.formation_step = k
             yield
         self.event("formation_end", step=self.formation_step)
 
-    def _check_failsafe(self, v: VehicleIO) -> None:
+    # ------------------------------------------------------------------ health and membership
+
+    def _monitor(self, v: VehicleIO, now: float) -> None:
+        """Health of one vehicle (heartbeat and telemetry age, failsafe reports, mode, estimator); a
+        vehicle in the formation that fails leaves it, a lost one that is heard again starts its rejoin."""
+        if v.member == "active":
+            problem = self._problem(v, now)
+            if problem is not None:
+                self._leave(v, *problem)
+        elif v.member == "lost" and v.may_rejoin and self.cfg.rejoin and now >= v.rejoin_after:
+            fresh = now - v.heard_t < self.cfg.heartbeat_timeout_s and now - v.position_t < self.cfg.telemetry_timeout_s
+            if fresh and v.tel.heartbeat is not None:
+                v.member = "rejoining"
+                v.rejoin = self._rejoin(v)
+                self.event("rejoin_start", v, mode=v.tel.mode, armed=v.tel.armed, landed=v.tel.landed_state)
+        else:
+            v.texts_seen = len(v.tel.statustexts)  # reports from outside the formation are not new failsafes
+
+    def _problem(self, v: VehicleIO, now: float) -> tuple[str, bool, bool] | None:
+        """(why, land it, may rejoin) for a vehicle in the formation that must leave; None: healthy."""
+        cfg = self.cfg
+        silent = now - v.heard_t
+        if silent > cfg.heartbeat_timeout_s:
+            # It may still hear us (a one-way cut): then a LAND reaches it. It rejoins once heard again.
+            return f"no HEARTBEAT for {silent:.1f} s", True, True
+        stale = now - v.position_t
+        if stale > cfg.telemetry_timeout_s:
+            return f"no position for {stale:.1f} s", True, False
         texts = v.tel.statustexts
         for wall, text in texts[v.texts_seen :]:
             if wall >= v.offboard_wall and text.severity <= 2:  # CRITICAL and worse: PX4's failsafe reports
                 self.event("failsafe", v, kind="warning", text=text.text, severity=text.severity)
+                low = text.text.lower()
+                v.texts_seen = len(texts)
+                if "offboard" in low:
+                    # Our setpoints stopped reaching it (a cut uplink): it holds; Offboard again once we reach it.
+                    return f"failsafe: {text.text}", False, True
+                if "geofence" in low:
+                    return f"failsafe: {text.text}", True, False  # PX4 holds on a breach: swarmctl lands it
+                if "battery" in low:
+                    return f"failsafe: {text.text}", False, False  # the vehicle lands itself
+                return f"failsafe: {text.text}", False, False
         v.texts_seen = len(texts)
         hb = v.tel.heartbeat
         if hb is not None and v.tel.heartbeat_wall > v.offboard_wall and hb.mode != "OFFBOARD":
             self.event("failsafe", v, kind="warning", mode=hb.mode)
-            raise FlightAborted(f"left Offboard (now {hb.mode}): landing every vehicle", vehicle=v.vid)
+            # Someone else switched it (a pilot, another ground station): leave it to them.
+            return f"left Offboard (now {hb.mode})", False, False
+        insane = self.formation.health(v.index)
+        if insane is not None:
+            return f"estimator: {insane}", True, False
+        return None
+
+    def _leave(self, v: VehicleIO, why: str, land: bool, may_rejoin: bool) -> None:
+        v.member, v.why, v.may_rejoin = "lost", why, may_rejoin
+        v.hold = None
+        v.rejoin_after = self.flight_time()
+        self.event("vehicle_lost", v, kind="warning", reason=why, land=land, rejoin=may_rejoin and self.cfg.rejoin)
+        if land and v.link.sysid is not None and not v.muted:
+            v.outbox.append(cmds.command_long(v.address, cmds.land()))  # once: it lands only if it hears
+
+    def _controllers(self, stopped: frozenset[int]) -> None:
+        """Apply ``controller_stopped`` faults: a stopped controller sends nothing; restarted, it rejoins."""
+        for v in self.vehicles:
+            if v.index in stopped and v.member != "stopped":
+                if v.rejoin is not None:
+                    v.rejoin.close()
+                    v.rejoin = None
+                v.member, v.why, v.muted, v.hold = "stopped", "controller stopped", True, None
+                self.event("controller_stopped", v, kind="warning")
+            elif v.index not in stopped and v.member == "stopped":
+                v.member, v.muted, v.may_rejoin = "lost", False, True
+                v.rejoin_after = self.flight_time()
+                self.event("controller_restarted", v)
+
+    def _step_rejoins(self) -> None:
+        for v in self.vehicles:
+            if v.member != "rejoining" or v.rejoin is None:
+                continue
+            try:
+                next(v.rejoin)
+            except StopIteration:
+                v.member, v.why, v.rejoin, v.hold = "active", "", None, None
+                v.texts_seen = len(v.tel.statustexts)
+                self.event("vehicle_rejoined", v)
+            except SwarmctlError as exc:
+                v.rejoin, v.hold = None, None
+                if isinstance(exc, PreflightError):
+                    v.member, v.why = "retired", str(exc)
+                    self.event("vehicle_retired", v, kind="warning", reason=str(exc))
+                else:
+                    v.member = "lost"
+                    v.rejoin_after = self.flight_time() + self.cfg.rejoin_retry_s
+                    self.event("rejoin_failed", v, kind="warning", message=str(exc))
+
+    def _rejoin(self, v: VehicleIO) -> Tick:
+        """Bring a vehicle back: from the air straight to Offboard; otherwise down, disarmed, the preflight
+        again, arm, take off, Offboard."""
+        tel = v.tel
+        flying = tel.armed and tel.landed_state == "IN_AIR" and tel.mode not in ("LAND", "RTL", "TERMINATION")
+        if flying and tel.positions:
+            ned = tel.positions[-1].ned
+            v.hold = (ned[0], ned[1], v.z_down_m)
+        else:
+            yield from self._wait(
+                v, "still not on the ground and disarmed",
+                lambda: not tel.armed and tel.landed_state == "ON_GROUND",
+                40.0 + v.altitude_m / self.cfg.land_speed_m_s,
+            )
+            problems = preflight_problems(tel, self.cfg)
+            if problems:
+                raise PreflightError(f"cannot rejoin: {problems[0][1]}", vehicle=v.vid, check=problems[0][0])
+            yield from self._arm(v)
+            yield from self._takeoff(v)
+        yield from self._offboard(v)
+
+    def _check_separation(self) -> None:
+        limit = self.cfg.hard_separation_m
+        if limit is None:
+            return
+        closest = self.formation.closest()
+        if closest is not None and closest[0] < limit:
+            d, i, j = closest
+            self.event("emergency_stop", kind="error", distance_m=round(d, 3), vehicles=[i + 1, j + 1])
+            raise EmergencyStop(
+                f"vehicles {i + 1} and {j + 1} are {d:.2f} m apart (hard limit {limit:g} m): "
+                "every vehicle holds, then lands"
+            )
 
     def _land(self, v: VehicleIO) -> Tick:
         tel = v.tel
         if tel.heartbeat is None or v.link.sysid is None:
             return  # never heard: nothing to land
+        if v.member == "lost" and self.flight_time() - v.heard_t > self.cfg.heartbeat_timeout_s:
+            # Unreachable: its own failsafes (offboard loss, then link loss) bring it down.
+            self.event("not_landed", v, kind="warning", reason=f"unreachable ({v.why}); its failsafe lands it")
+            return
         if not tel.armed:
             return
         on_ground = tel.landed_state == "ON_GROUND"

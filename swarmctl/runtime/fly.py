@@ -187,7 +187,9 @@ class _Loop:
         for v in self.vehicles:
             specs = v.outbox
             v.outbox = []
-            if heartbeat:
+            if v.muted:  # its controller is stopped: only the lockstep clock's bookkeeping goes out
+                specs = []
+            elif heartbeat:
                 specs.append(cmds.gcs_heartbeat())
             if extra is not None:
                 specs.extend(extra(v))
@@ -426,6 +428,8 @@ class Formation:
         self._pos = np.full((n, 2), np.nan)
         self._vel = np.full((n, 2), np.nan)
         self._alt = np.full(n, np.nan)
+        self.max_covariance = m.safety.max_covariance
+        self.stops = [f for f in m.faults if f.kind == "controller_stopped"]
 
     def start(self) -> None:
         n = len(self.vehicles)
@@ -476,7 +480,8 @@ class Formation:
         est = self.agents.state.x[:, 0:2].mean(axis=0)
         return float(math.hypot(est[0], est[1]))
 
-    def measurements(self, epochs: Sequence[int]) -> Measurements:
+    def measurements(self, epochs: Sequence[int], active: np.ndarray | None = None) -> Measurements:
+        """Each active vehicle's odometry delta, ranges and detection at its epoch (the others: NaN)."""
         n, d = self.nbr.shape
         period = self.period_us
         delta = np.full((n, 2), np.nan)
@@ -484,6 +489,10 @@ class Formation:
         target = np.full((n, 2), np.nan)
         valid = np.zeros(n, dtype=bool)
         for i, v in enumerate(self.vehicles):
+            if active is not None and not active[i]:
+                self._pos[i] = self._vel[i] = np.nan
+                self._alt[i] = np.nan
+                continue
             tel, t = v.tel, epochs[i]
             a, b = tel.position_at(t), tel.position_at(t - period)
             if a is not None and b is not None:
@@ -513,13 +522,16 @@ class Formation:
                 valid[i] = True
         return Measurements(delta=delta, ranges=ranges, target=target, target_valid=valid, proximity=None)
 
-    def step(self, k: int) -> None:
+    def step(self, k: int, active: Sequence[bool]) -> None:
         epochs = [t0 + k * self.period_us for t0 in self.epoch0]
-        meas = self.measurements(epochs)
-        cmd = self.agents.step(meas, visible=meas.target_valid, p=self._pos, v=self._vel, alt=self._alt,
-                               p0=np.nan, v0=np.nan, wall=self.clock.wall())
+        alive = np.asarray(active, dtype=bool)
+        meas = self.measurements(epochs, alive)
+        cmd = self.agents.step(meas, None if alive.all() else alive, visible=meas.target_valid, p=self._pos,
+                               v=self._vel, alt=self._alt, p0=np.nan, v0=np.nan, wall=self.clock.wall())
         self.epochs.append(epochs[0])
         for i, v in enumerate(self.vehicles):
+            if not alive[i]:
+                continue
             stamp = epochs[i] // 1000
             if self.kind == "acceleration":
                 spec = sp.acceleration_setpoint(cmd.accel[i], v.z_down_m, stamp, v.address)
@@ -532,6 +544,32 @@ class Formation:
         self.packets_end = self._packets()
         if k == self.steps - 1 and self.child_cpu is not None:
             self.child_cpu_end = self.child_cpu()
+
+
+    def health(self, i: int) -> str | None:
+        x, cov = self.agents.state.x[i], self.agents.state.cov[i]
+        if not np.isfinite(x).all():
+            return "non-finite target estimate"
+        trace = float(np.trace(cov))
+        if not trace <= self.max_covariance:  # NaN fails too
+            return f"target covariance trace {trace:.3g} m^2 above {self.max_covariance:g}"
+        return None
+
+    def closest(self) -> tuple[float, int, int] | None:
+        pos = np.column_stack([self._pos, self._alt])
+        ok = np.flatnonzero(np.isfinite(pos).all(axis=1))
+        if len(ok) < 2:
+            return None
+        diff = pos[ok, None, :] - pos[None, ok, :]
+        dist = np.sqrt((diff * diff).sum(axis=-1))
+        np.fill_diagonal(dist, np.inf)
+        a, b = np.unravel_index(int(np.argmin(dist)), dist.shape)
+        return float(dist[a, b]), int(ok[a]), int(ok[b])
+
+    def stopped(self, k: int) -> frozenset[int]:
+        t = k * self.period_us * 1e-6
+        return frozenset(f.vehicle - 1 for f in self.stops
+                         if f.at <= t + 1e-9 and (f.restarts_at is None or t + 1e-9 < f.restarts_at))
 
 
 def _fill_truth(
@@ -642,6 +680,18 @@ def _merge_events(
     return sorted(out, key=lambda e: (e["t"] is None, e["t"] or 0.0))
 
 
+def flight_config(loaded: LoadedMission) -> FlightConfig:
+    """The sequence's settings from the mission's ``safety`` section and the profile's ``failsafe``."""
+    safety, failsafe = loaded.mission.safety, loaded.profile.failsafe
+    return FlightConfig(
+        failsafe_params=() if failsafe is None else tuple(failsafe.px4_params().items()),
+        heartbeat_timeout_s=safety.heartbeat_timeout,
+        telemetry_timeout_s=safety.telemetry_timeout,
+        rejoin=safety.rejoin,
+        hard_separation_m=safety.hard_separation,
+    )
+
+
 def run_fly(
     loaded: LoadedMission,
     run_dir: Path | None = None,
@@ -726,7 +776,7 @@ def run_fly(
         vehicles = [
             VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own), altitudes[i]) for i in range(n)
         ]
-        cfg = config or FlightConfig()
+        cfg = config or flight_config(loaded)
         if not cfg.streams_hz:
             cfg = dataclasses.replace(cfg, streams_hz=stream_plan(50.0 if realtime else 10.0))
         loop: LockstepLoop | RealtimeLoop

@@ -68,9 +68,11 @@ class SwarmAgents:
             latency_steps=m.comms.latency_steps,
             rng=rng_comms,
             check=self.impl.plausible,
+            max_latency_steps=max((f.steps for f in m.faults if f.kind == "message_latency"), default=0),
         )
         self.rec = mx.Recorder(steps=steps, n=m.vehicles.count, d=self.params.nbr.shape[1])
         self._loss = [f for f in m.faults if f.kind == "message_loss"]
+        self._late = [f for f in m.faults if f.kind == "message_latency"]
         self.message_faults = MessageFaults(
             m.faults, m.vehicles.count, np.random.default_rng(np.random.SeedSequence(m.seed, spawn_key=(4,)))
         )
@@ -78,6 +80,7 @@ class SwarmAgents:
         self._refused: np.ndarray | None = None
         """Target detections refused in a row, per agent (core.agent.screen)."""
         self._drop = m.comms.drop
+        self._latency = m.comms.latency_steps
 
     @property
     def engine_name(self) -> str:
@@ -96,11 +99,13 @@ class SwarmAgents:
         p, impl = self.params, self.impl
         meas, self._refused = impl.screen(p, self.state, meas, self._refused)
         state, msg = impl.prepare(p, self.state, meas)
+        t = self.rec.count * p.period_s
         if self._loss:  # faults: message_loss windows (the comms model is the bus's)
-            t = self.rec.count * p.period_s
             self.bus.drop = next((f.probability for f in reversed(self._loss) if f.active(t)), self._drop)
+        if self._late:
+            self.bus.latency = next((f.steps for f in reversed(self._late) if f.active(t)), self._latency)
         if self.message_faults:
-            msg = self.message_faults.apply(msg, self.rec.count * p.period_s)
+            msg = self.message_faults.apply(msg, t)
         inbox = self.bus.exchange(msg, alive)
         theta_k = state.theta
         self.state, cmd = impl.update(p, state, meas, inbox)

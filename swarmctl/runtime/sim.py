@@ -13,7 +13,9 @@ import numpy as np
 from sitl.world import World
 
 from ..config.loader import LoadedMission
+from ..config.mission import MAVLINK_ONLY
 from ..dashboard import DashboardOptions
+from ..errors import ConfigError
 from .run import RunOutput, SwarmAgents, run_metrics
 
 Progress = Callable[[int, int, float], None]
@@ -48,9 +50,14 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
     goes; None writes nothing. ``engine`` picks the agents' implementation
     (:func:`swarmctl.fast.engine`: ``auto``, ``numpy`` or ``compiled``); both give the same numbers.
     ``dashboard`` says where the rerun dashboard goes (default: ``dashboard.rrd`` in ``run_dir``).
-    ``progress(step, steps, tracking_m)`` is called every 250 steps.
+    ``progress(step, steps, tracking_m)`` is called every 250 steps. Raises ConfigError for a fault
+    only MAVLink vehicles can have (``MAVLINK_ONLY``).
     """
     m, prof = loaded.mission, loaded.profile
+    for i, fault in enumerate(m.faults):
+        if fault.kind in MAVLINK_ONLY:
+            raise ConfigError(f"{fault.kind} needs MAVLink vehicles (their links and failsafes); use swarmctl fly",
+                              source=str(loaded.path), key=f"faults[{i}].kind")
     rng_world, rng_comms, agent_seed = seeds(m.seed)
     world = World(m, prof, rng_world)
     agents = SwarmAgents(loaded, rng_comms, agent_seed, m.steps, engine)

@@ -192,12 +192,22 @@ class StubFormation:
     def start(self) -> None:
         self.started += 1
 
-    def step(self, k: int) -> None:
+    def step(self, k: int, active: list[bool]) -> None:
         self.ran += 1
         from swarmctl.link import setpoints as sp
 
-        for v in self.vehicles:
-            v.outbox.append(sp.position_setpoint((1.0, 2.0, v.z_down_m), v.boot_ms(), v.address))
+        for v, on in zip(self.vehicles, active, strict=True):
+            if on:
+                v.outbox.append(sp.position_setpoint((1.0, 2.0, v.z_down_m), v.boot_ms(), v.address))
+
+    def health(self, i: int) -> str | None:
+        return None
+
+    def closest(self) -> None:
+        return None
+
+    def stopped(self, k: int) -> frozenset[int]:
+        return frozenset()
 
 
 def fly(
@@ -391,6 +401,7 @@ def test_leaving_offboard_during_the_formation_is_a_failsafe() -> None:
         v.link.send(v.outbox)
         v.outbox = []
     assert isinstance(flight.error, FlightAborted) and "left Offboard (now HOLD)" in str(flight.error)
+    assert "every vehicle has left the formation" in str(flight.error)
     assert 0 < drive.ran < 10 and "failsafe" in events(flight, 1) and not px.armed
 
 
