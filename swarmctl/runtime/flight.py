@@ -541,7 +541,7 @@ class Flight:
             # It may still hear us (a one-way cut): then a LAND reaches it. It rejoins once heard again.
             return f"no HEARTBEAT for {silent:.1f} s", True, True
         stale = now - v.position_t
-        if stale > cfg.telemetry_timeout_s:
+        if stale > cfg.telemetry_timeout_s and v.heard_t > v.position_t:  # heartbeats, but no positions
             return f"no position for {stale:.1f} s", True, False
         texts = v.tel.statustexts
         for wall, text in texts[v.texts_seen :]:

@@ -47,9 +47,28 @@ class ScriptedPx4:
     landed_for: float = 0.0
     climb_m_s: float = 3.0
     auto_disarm: bool = True
+    answer_params: bool = True
+    params: dict[str, float] = field(default_factory=dict)
+    last_setpoint_us: int = 0
+    silent: tuple[float, float] | None = None
+    """(from, to) s of its own clock: a cut link, both ways (nothing in, nothing out)."""
+    silent_out: tuple[float, float] | None = None
+    """(from, to) s: only its telemetry is cut (it still hears)."""
+    switch: tuple[float, str, str | None] | None = None
+    """(at s, new mode, STATUSTEXT of severity 2 or None): the vehicle changes mode by itself."""
+
+    def _cut(self, window: tuple[float, float] | None) -> bool:
+        return window is not None and window[0] <= self.t_us * 1e-6 < window[1]
 
     def tick(self) -> None:
         out: list[tuple[str, dict[str, Any]]] = []
+        if self._cut(self.silent):
+            self.link.drain()  # lost on the way
+            self._move()
+            self.t_us += int(T * 1e6)
+            if self.mode == "OFFBOARD" and self.t_us - self.last_setpoint_us > 1_000_000:
+                self.mode = "HOLD"
+            return
         for msg in self.link.drain():
             kind = msg.get_type()
             if kind == "COMMAND_LONG":
@@ -99,10 +118,26 @@ class ScriptedPx4:
                     )
             elif kind == "SET_POSITION_TARGET_LOCAL_NED":
                 self.received.append((kind, (msg.type_mask, msg.z)))
+                self.last_setpoint_us = self.t_us
+            elif kind == "PARAM_SET" and self.answer_params:
+                name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+                self.params[name.rstrip("\x00")] = msg.param_value
+                out.append(("PARAM_VALUE", {"param_id": msg.param_id, "param_value": msg.param_value,
+                                            "param_type": msg.param_type, "param_count": 1, "param_index": 0}))
+        if self.switch is not None and self.t_us * 1e-6 >= self.switch[0]:
+            _, self.mode, text = self.switch
+            self.switch = None
+            if text is not None:
+                out.append(("STATUSTEXT", {"severity": 2, "text": text, "id": 0, "chunk_seq": 0}))
+        if self.mode == "OFFBOARD" and self.t_us - self.last_setpoint_us > 1_000_000:
+            self.mode = "HOLD"  # PX4's offboard loss (COM_OF_LOSS_T 1 s, action Hold)
+            out.append(("STATUSTEXT", {"severity": 2, "text": "Failsafe: offboard signal lost, Hold", "id": 0,
+                                       "chunk_seq": 0}))
         self._move()
         self.t_us += int(T * 1e6)
         out += self._telemetry()
-        self.link.send(out)
+        if not self._cut(self.silent_out):
+            self.link.send(out)
 
     def _apply(self, msg: Any) -> None:
         c = msg.command
@@ -203,8 +238,10 @@ class StubFormation:
     def health(self, i: int) -> str | None:
         return None
 
-    def closest(self) -> None:
-        return None
+    def closest(self) -> tuple[float, int, int] | None:
+        return self.too_close if self.ran >= 3 else None
+
+    too_close: tuple[float, int, int] | None = None
 
     def stopped(self, k: int) -> frozenset[int]:
         return frozenset()
@@ -216,6 +253,7 @@ def fly(
     steps: int = 5,
     stop_at: str | None = None,
     max_ticks: int = 2000,
+    too_close: tuple[float, int, int] | None = None,
     **cfg: Any,
 ) -> tuple[Flight, list[ScriptedPx4], StubFormation]:
     """Run the sequence for len(pxs_kw) vehicles, one tick per 0.1 s of the manual clock."""
@@ -226,6 +264,7 @@ def fly(
         pxs.append(ScriptedPx4(vehicle, i + 1, **kw))
         vehicles.append(VehicleIO(i, swarm, VehicleTelemetry(f"vehicle {i + 1}", (245, 190)), altitude_m=6.0))
     drive = StubFormation(vehicles, steps)
+    drive.too_close = too_close
     stop = threading.Event()
     flight = Flight(
         vehicles, clock, clock.now, drive, stop, FlightConfig(streams_hz=stream_plan(10.0)[:2], **cfg)
@@ -418,3 +457,75 @@ def test_no_heartbeat_is_a_timeout_naming_the_link() -> None:
         ticks += 1
     assert isinstance(flight.error, LinkTimeout) and "no HEARTBEAT within 3 s on memory" in str(flight.error)
     assert 29 <= ticks <= 32 and math.isclose(clock.now(), ticks * T)
+
+
+def _when(flight: Flight, event: str, vehicle: int | None = None) -> float:
+    return next(e["t"] for e in flight.events if e["event"] == event and e.get("vehicle") == vehicle)
+
+
+def test_failsafe_parameters_are_set_and_read_back_before_the_preflight() -> None:
+    wanted = (("COM_OF_LOSS_T", 1.0), ("NAV_DLL_ACT", 3))
+    flight, (px,), _ = fly([{}], failsafe_params=wanted)
+    assert flight.error is None and "failsafe_params" in events(flight, 1)
+    assert px.params["COM_OF_LOSS_T"] == 1.0
+    assert cmds.param_from_wire(px.params["NAV_DLL_ACT"], 6) == 3.0  # INT32 travels bytewise
+    flight, (px,), drive = fly([{"answer_params": False}], failsafe_params=wanted)
+    assert isinstance(flight.error, PreflightError) and flight.error.check == "failsafe"
+    assert "could not set COM_OF_LOSS_T = 1.0 (no PARAM_VALUE)" in str(flight.error) and drive.started == 0
+
+
+def test_a_vehicle_whose_link_is_cut_leaves_and_rejoins_from_the_air() -> None:
+    # Vehicle 2's link is cut both ways for 3 s during the formation: it holds (offboard loss); swarmctl
+    # declares it lost after heartbeat_timeout_s, flies on with vehicle 1 and puts 2 back into Offboard.
+    flight, (one, two), drive = fly([{}, {"silent": (12.0, 15.0)}], steps=250)
+    assert flight.error is None and drive.ran == 250
+    assert events(flight, 1).count("offboard") == 1 and "vehicle_lost" not in events(flight, 1)
+    lost = next(e for e in flight.events if e["event"] == "vehicle_lost")
+    assert lost["vehicle"] == 2 and "no HEARTBEAT" in lost["reason"] and lost["rejoin"]
+    assert 12.0 + 1.5 <= lost["t"] <= 12.0 + 1.5 + 1.0  # its last heartbeat came just before the cut
+    assert 15.0 <= _when(flight, "rejoin_start", 2) <= 15.5
+    assert _when(flight, "vehicle_rejoined", 2) - 15.0 < 1.5  # stream 0.5 s, then Offboard
+    # One takeoff, two Offboard switches; the LAND sent when it was declared lost went into the cut.
+    assert two.commands().count(22) == 1 and two.commands().count(176) == 2 and two.commands().count(21) == 1
+    assert not one.armed and not two.armed  # both landed at the end
+
+
+def test_a_vehicle_that_still_hears_is_landed_and_rejoins_from_the_ground() -> None:
+    # Only its telemetry is cut: the LAND sent when it is declared lost reaches it. Heard again, it is
+    # on the ground: preflight, arm, take off, Offboard.
+    flight, (_, two), drive = fly([{}, {"silent_out": (12.0, 18.0)}], steps=350)
+    assert flight.error is None and drive.ran == 350
+    assert two.commands().count(21) == 2 and two.commands().count(22) == 2  # LAND while lost, and at the end
+    assert events(flight, 2).count("arm") == 2 and events(flight, 2).count("offboard") == 2
+    assert "vehicle_rejoined" in events(flight, 2)
+
+
+def test_an_emergency_stop_holds_everyone_then_lands() -> None:
+    flight, pxs, drive = fly([{}, {}], steps=50, too_close=(0.2, 0, 1), hard_separation_m=0.3)
+    assert type(flight.error).__name__ == "EmergencyStop" and "0.20 m apart" in str(flight.error)
+    assert drive.ran == 3
+    stop_t = _when(flight, "emergency_stop")
+    for i, px in enumerate(pxs):
+        assert _when(flight, "land", i + 1) - stop_t == pytest.approx(1.0, abs=0.25)  # estop_hold_s
+        assert not px.armed and px.z == 0.0
+
+
+@pytest.mark.parametrize(
+    ("switch", "reason", "landed_by_us"),
+    [
+        ((12.0, "HOLD", "Geofence breached, Hold"), "failsafe: Geofence breached, Hold", True),
+        ((12.0, "POSCTL", None), "left Offboard (now POSCTL)", False),  # a pilot took over: not fought
+    ],
+)
+def test_a_vehicle_that_leaves_offboard_on_its_own_is_retired(
+    switch: tuple[float, str, str | None], reason: str, landed_by_us: bool
+) -> None:
+    flight, (one, two), drive = fly([{}, {"switch": switch}], steps=200)
+    assert flight.error is None and drive.ran == 200 and "vehicle_lost" not in events(flight, 1)
+    lost = next(e for e in flight.events if e["event"] == "vehicle_lost")
+    assert lost["vehicle"] == 2 and lost["reason"] == reason and not lost["rejoin"] and lost["land"] is landed_by_us
+    assert lost["t"] - 12.0 < 1.2  # the report (or the next heartbeat) is seen at once
+    assert "rejoin_start" not in events(flight, 2)
+    # Landed by swarmctl at once, it is disarmed before the flight's end and needs no landing there.
+    assert two.commands().count(21) == 1 and ("land" not in events(flight, 2)) is landed_by_us
+    assert not two.armed
