@@ -180,3 +180,31 @@ def test_the_compiled_screen_and_message_check_match_the_core() -> None:
         data[:, messages.STAMP] = rng.integers(-1, 5, 6)
         m = messages.AgentMessage(data, 6)
         np.testing.assert_array_equal(messages.plausible(m), kernel.plausible(m))
+
+
+def test_sim_refuses_faults_that_need_mavlink_vehicles() -> None:
+    import pytest
+
+    from swarmctl.errors import ConfigError
+
+    for i, fault in enumerate(({"kind": "link_cut", "vehicles": [1], "start": 5.0, "end": 8.0},
+                               {"kind": "controller_stopped", "vehicle": 2, "at": 5.0},
+                               {"kind": "low_battery", "vehicles": [1], "at": 5.0, "remaining": 5})):
+        faults = [{"kind": "message_loss", "probability": 0.1}] * i + [fault]
+        with pytest.raises(ConfigError, match=rf"faults\[{i}\]\.kind: {fault['kind']} needs MAVLink vehicles"):
+            run_headless(mission("track", faults=faults))
+
+
+def test_late_messages_in_a_latency_window_are_ridden_out() -> None:
+    # Every neighbour message arrives 5 periods (0.5 s) late from 60 s to 90 s, then on time again.
+    late = run_headless(mission("track", faults=[{"kind": "message_latency", "steps": 5, "start": 60.0, "end": 90.0}]))
+    base = run_headless(mission("track"))
+    t = np.arange(late.series["tracking"].shape[0]) * 0.1
+    before, inside = t < 60.0, (t >= 60.0) & (t < 90.0)
+    assert np.array_equal(base.series["tracking"][before], late.series["tracking"][before])
+    assert not np.array_equal(base.series["target_position"][inside], late.series["target_position"][inside])
+    e = late.metrics["errors"]
+    assert late.series["tracking"][inside].max() < 0.3 and e["tracking"]["tail_mean"] < 0.1, e["tracking"]
+    assert e["target_position"]["tail_mean"] < 0.25, e["target_position"]
+    # 5 steps late, every message is held back: the slots keep their older messages meanwhile.
+    assert late.metrics["messages"]["delivered"] < base.metrics["messages"]["delivered"]

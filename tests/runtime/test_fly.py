@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import random
 import signal
 import socket
 import subprocess
@@ -26,7 +25,7 @@ from swarmctl.mavlink import dialect
 from swarmctl.rundir import load_run
 from swarmctl.runtime.fly import FlyResult, run_fly
 from swarmctl.runtime.sim import run_headless
-from tests.conftest import MISSIONS, ROOT, mission
+from tests.conftest import MISSIONS, ROOT, free_port_block, mission
 
 T = 0.1
 PER_VEHICLE = [
@@ -375,27 +374,8 @@ def test_fly_and_sitl_help_and_bad_input(tmp_path: Path, capsys: pytest.CaptureF
     assert "swarmctl fly flies PX4 vehicles; profile crazyflie is crazyflie" in capsys.readouterr().err
 
 
-def _free_block(n: int) -> int:
-    rng = random.Random()
-    for _ in range(100):
-        base = rng.randrange(20000, 31000)
-        socks = []
-        try:
-            for port in [*range(base, base + n), *range(base + 40, base + 40 + n)]:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
-
-
 def test_sitl_serves_n_vehicles_until_ctrl_c() -> None:
-    base = _free_block(2)
+    base = free_port_block(2)
     proc = _swarmctl("sitl", "--vehicles", "2", "--base-port", str(base))
     try:
         assert proc.stdout is not None
@@ -416,7 +396,7 @@ def test_sitl_serves_n_vehicles_until_ctrl_c() -> None:
 
 
 def test_fly_an_external_lockstep_emulator_by_base_port(tmp_path: Path) -> None:
-    base = _free_block(4)
+    base = free_port_block(4)
     doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())
     doc["vehicles"]["base_port"] = base
     doc["duration"] = 10
