@@ -34,3 +34,5 @@ world:
   obstacles:
     - {center: [-1.5, 0.5], radius: 0.2}
 metrics: {tail_fraction: 0.25}
+safety:
+  hard_separation: 0.2           # m: closer than this and every vehicle holds, then lands (closest headless: 0.33 m)

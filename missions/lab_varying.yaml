@@ -32,3 +32,5 @@ sensors:
 world:
   process_noise: 0.0001
 metrics: {tail_fraction: 0.25}
+safety:
+  hard_separation: 0.2           # m: closer than this and every vehicle holds, then lands (closest headless: 0.33 m)

@@ -51,6 +51,7 @@ from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
 from .clock import Clock, MonotonicClock
 from .flight import Flight, FlightConfig, VehicleIO, preflight_problems, stream_plan
+from .metrics import closest_pair
 from .run import RunOutput, SwarmAgents, run_metrics
 from .sim import RunResult, seeds
 from .sitl_child import EmulatorProcess, open_child_link
@@ -556,15 +557,7 @@ class Formation:
         return None
 
     def closest(self) -> tuple[float, int, int] | None:
-        pos = np.column_stack([self._pos, self._alt])
-        ok = np.flatnonzero(np.isfinite(pos).all(axis=1))
-        if len(ok) < 2:
-            return None
-        diff = pos[ok, None, :] - pos[None, ok, :]
-        dist = np.sqrt((diff * diff).sum(axis=-1))
-        np.fill_diagonal(dist, np.inf)
-        a, b = np.unravel_index(int(np.argmin(dist)), dist.shape)
-        return float(dist[a, b]), int(ok[a]), int(ok[b])
+        return closest_pair(np.column_stack([self._pos, self._alt]))  # the vehicles' own reports
 
     def stopped(self, k: int) -> frozenset[int]:
         t = k * self.period_us * 1e-6

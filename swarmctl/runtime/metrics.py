@@ -162,6 +162,20 @@ def min_separation(p3: FloatArray, block: int = 256) -> FloatArray:
     return out
 
 
+def closest_pair(p3: FloatArray) -> tuple[float, int, int] | None:
+    """(distance m, i, j) of the two closest vehicles of one step's positions (n, 3), rows with NaN left
+    out; None with fewer than two. The separation guard's check (docs/safety.md)."""
+    ok = np.flatnonzero(np.isfinite(p3).all(axis=1))
+    if len(ok) < 2:
+        return None
+    q = p3[ok]
+    diff = q[:, None, :] - q[None, :, :]
+    dist = np.sqrt((diff * diff).sum(axis=-1))
+    np.fill_diagonal(dist, np.inf)
+    a, b = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    return float(dist[a, b]), int(ok[a]), int(ok[b])
+
+
 def settle_time(series: FloatArray, threshold: float, period_s: float) -> float | None:
     """Earliest time (s) after which ``series`` stays below ``threshold``; None if it never does."""
     above = np.flatnonzero(series >= threshold)

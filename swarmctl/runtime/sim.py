@@ -16,6 +16,7 @@ from ..config.loader import LoadedMission
 from ..config.mission import MAVLINK_ONLY
 from ..dashboard import DashboardOptions
 from ..errors import ConfigError
+from .metrics import closest_pair
 from .run import RunOutput, SwarmAgents, run_metrics
 
 Progress = Callable[[int, int, float], None]
@@ -68,10 +69,16 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
     out = RunOutput(loaded, agents, run_dir, overrides, dashboard or DashboardOptions(), wall_clock)
     try:
         start = time.perf_counter()
+        limit = m.safety.hard_separation
+        stop: dict[str, Any] | None = None
         for k in range(steps):
             meas = first if k == 0 else world.sense()
             cmd = agents.step(meas, world.alive, p=world.position, v=world.velocity, alt=world.altitude,
                               p0=world.target.position, v0=world.target.velocity, visible=world.visible)
+            stop = None if limit is None else _too_close(world, limit, k * m.period)
+            if stop is not None:
+                out.event(stop)
+                break  # emergency stop: the run ends here (over MAVLink everyone holds, then lands)
             world.step(cmd.velocity if velocity_kind else cmd.accel)
             out.poll()
             if progress is not None and k % 250 == 0:
@@ -79,7 +86,23 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
                 progress(k, steps, float(np.hypot(e_t[0], e_t[1])))
         wall = time.perf_counter() - start
         metrics, series, arrays, events = run_metrics(loaded, agents, transport="headless", wall_s=wall)
+        if stop is not None:
+            events.append(stop)
         out.finish(metrics)
     finally:
         out.close()
     return RunResult(metrics=metrics, series=series, arrays=arrays, events=events, run_dir=run_dir)
+
+
+def _too_close(world: World, limit: float, t: float) -> dict[str, Any] | None:
+    """The separation guard: an ``emergency_stop`` event if two vehicles in the world are closer than
+    ``limit`` m, else None."""
+    p3 = np.column_stack([world.position, world.altitude])
+    if world.alive is not None:
+        p3[~world.alive] = np.nan
+    closest = closest_pair(p3)
+    if closest is None or closest[0] >= limit:
+        return None
+    d, i, j = closest
+    return {"t": round(t, 6), "kind": "error", "event": "emergency_stop", "distance_m": round(d, 3),
+            "vehicles": [i + 1, j + 1]}

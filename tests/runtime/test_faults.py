@@ -208,3 +208,17 @@ def test_late_messages_in_a_latency_window_are_ridden_out() -> None:
     assert e["target_position"]["tail_mean"] < 0.25, e["target_position"]
     # 5 steps late, every message is held back: the slots keep their older messages meanwhile.
     assert late.metrics["messages"]["delivered"] < base.metrics["messages"]["delivered"]
+
+
+def test_the_separation_guard_stops_a_run_that_comes_too_close(tmp_path) -> None:
+    import json
+
+    # track.yaml's vehicles pass 0.10 m apart in the transient (it has no collision term): a 0.5 m hard
+    # limit stops the run there; the lab missions (collision term on) never trip their 0.2 m.
+    r = run_headless(mission("track", safety={"hard_separation": 0.5}), tmp_path / "run")
+    stops = [e for e in map(json.loads, (tmp_path / "run" / "events.jsonl").read_text().splitlines())
+             if e["event"] == "emergency_stop"]
+    assert len(stops) == 1 and stops[0]["distance_m"] < 0.5 and len(stops[0]["vehicles"]) == 2
+    assert r.series["tracking"].shape[0] == round(stops[0]["t"] / 0.1) + 1 < 1500
+    assert [e for e in r.events if e["event"] == "emergency_stop"] == stops
+    assert not any(e["event"] == "emergency_stop" for e in run_headless(mission("lab_constant")).events)
