@@ -80,3 +80,12 @@ def proximity(position3: FloatArray, reach: float) -> FloatArray:
     dist = np.linalg.norm(diff, axis=-1)
     near = (dist <= reach) & ~np.eye(position3.shape[0], dtype=bool)
     return np.where(near[..., None], diff[..., :2], np.nan)
+
+
+BYPASS_STREAM = 5
+"""Spawn index of the bypass edges' range noise under the mission seed (3 and 4 are the faults')."""
+
+
+def bypass_rng(seed: int) -> np.random.Generator:
+    """The generator of the bypass edges' range noise (``topology.rewire``), apart from every other stream."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(BYPASS_STREAM,)))

@@ -11,11 +11,11 @@ from numpy.typing import NDArray
 
 from swarmctl.config.mission import Mission
 from swarmctl.config.vehicle import VehicleProfile
-from swarmctl.core import graph
 from swarmctl.core.agent import Measurements
 
 from . import dynamics, sensors
 from .faults import Faults, fault_rng
+from .sensors import bypass_rng
 from .target import Target
 
 FloatArray = NDArray[np.float64]
@@ -50,18 +50,24 @@ class World:
         spread = mission.world.origin_spread
         self.origin = rng_setup.uniform(-spread, spread, (n, 2))
         self.target = Target(mission.target, mission.period, self._rng_target)
-        self.nbr, _, self.nbr_used = graph.neighbour_table(mission.adjacency())
+        table = mission.slots()
+        self.nbr, self.nbr_used = table.ids, table.used
+        self._primary_slots = table.primary_slots
         obstacles = mission.world.obstacles
         self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2)
         self._radii = np.array([o.radius for o in obstacles], dtype=float)
         self._odom_prev = self.odometry()
         self.visible = np.zeros(n, dtype=bool)
         s = mission.sensors
-        d_slots = self.nbr.shape[1]
+        d_slots = self._primary_slots
         self._noise_shape = (n, 4 + d_slots)
         self._noise_scale = np.array(
             [s.odometry_noise] * 2 + [s.target_noise] * 2 + [s.range_noise] * d_slots
         )
+        # The bypass edges' range noise has its own stream: the graph's own edges see the same noise
+        # with or without them.
+        self._rng_bypass = bypass_rng(mission.seed)
+        self._bypass_shape = (n, self.nbr.shape[1] - d_slots)
         self._footprint2 = sensors.footprint_radius(self.altitude, s.camera_fov_deg) ** 2
         self.kind = mission.controller.setpoint or profile.setpoint
         # The proximity sensor sees twice as far as d_safe, so that closing speeds are known in time.
@@ -106,7 +112,11 @@ class World:
         if lost is not None:
             delta = np.where(lost[:, None], np.nan, delta)
         p3 = self._p3
-        d = self.faults.ranges(sensors.ranges(p3, self.nbr, self.nbr_used, noise[:, 4:]), self.time_s)
+        range_noise = noise[:, 4:]
+        if self._bypass_shape[1]:
+            extra = self._rng_bypass.standard_normal(self._bypass_shape) * self.mission.sensors.range_noise
+            range_noise = np.hstack([range_noise, extra])
+        d = self.faults.ranges(sensors.ranges(p3, self.nbr, self.nbr_used, range_noise), self.time_s)
         self.alive = self.faults.alive(self.time_s)
         if self.alive is not None:  # a lost vehicle neither ranges nor is ranged, nor flies odometry
             d = np.where(self.alive[:, None] & self.alive[self.nbr], d, np.nan)

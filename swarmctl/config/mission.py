@@ -48,6 +48,9 @@ class TopologyConfig(Section):
     """a_i0 of every vehicle."""
     offsets: tuple[PosInt, ...] | None = None
     adjacency: tuple[tuple[NonNeg, ...], ...] | None = None
+    rewire: Bool = True
+    """Range and estimate the graph's bypass edges (a ring's i ~ i±2) too, and use one while a vehicle it
+    passes through is silent, so that a lost vehicle leaves the others connected (docs/safety.md)."""
 
 
 class ConstantVelocity(Section):
@@ -465,6 +468,10 @@ class Mission(Section):
         if t.kind == "circulant":
             return graph.circulant(n, list(t.offsets or ()), t.weight)
         return np.asarray(t.adjacency, dtype=float) * t.weight
+
+    def slots(self) -> graph.SlotTable:
+        """The agents' neighbour slots: the graph's edges, then (``topology.rewire``) its bypass edges."""
+        return graph.slot_table(self.adjacency(), self.topology.rewire)
 
     def target_weights(self) -> np.ndarray:
         """a_i0 (n,)."""

@@ -114,6 +114,18 @@ class AgentParams:
     """Refuse impossible measurements before they reach the filters (:func:`screen`)."""
     dz2: FloatArray | None = None
     """(B, D) squared altitude difference to each neighbour, m^2; None when all fly at one altitude."""
+    nbr_primary: BoolArray | None = None
+    """(B, D) slot is an edge of the estimation graph (the others are its bypass edges); None: all are."""
+    nbr_through: BoolArray | None = None
+    """(B, D, D) bypass slot d is reached through primary slot e (:func:`graph.slot_table`); None: no
+    bypass slots. A bypass slot serves the DKF, the consensus and the phase relay only while a vehicle
+    it passes through is silent; its RLSE runs whenever its messages arrive, so it is ready."""
+
+    @property
+    def edge_slots(self) -> BoolArray:
+        """(B, D) the slots that are edges of the estimation graph (not bypass edges): what the paper's
+        relative-localisation error and the dashboard's graph are about."""
+        return self.nbr_used if self.nbr_primary is None else self.nbr_primary
 
     @property
     def rows(self) -> IntArray:
@@ -147,6 +159,8 @@ class AgentParams:
             "nbr_altitude_m",
             "phase_weights",
             "dz2",
+            "nbr_primary",
+            "nbr_through",
         }
         kw = {}
         for name in self.__dataclass_fields__:
@@ -471,9 +485,15 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     """
     k, t, dth = s.k, p.period_s, p.phase_step_rad
     age = k - inbox.stamp
-    usable = p.nbr_used & (inbox.stamp >= 0) & (age <= p.message_max_age)
-    # Unusable slots become zeros, so that they drop out of every weighted sum below.
-    nb = AgentMessage(np.where(usable[..., None], inbox.data, 0.0), p.n_total)
+    fresh = p.nbr_used & (inbox.stamp >= 0) & (age <= p.message_max_age)
+    # The graph re-wired around silent neighbours: a bypass slot counts while one it passes through is silent.
+    through, primary = p.nbr_through, p.nbr_primary
+    rewired = through is not None and primary is not None
+    usable = fresh
+    if through is not None and primary is not None:
+        usable = fresh & (primary | (through & ~fresh[:, None, :]).any(axis=2))
+    # Stale slots become zeros, so that they drop out of every weighted sum below.
+    nb = AgentMessage(np.where(fresh[..., None], inbox.data, 0.0), p.n_total)
     x_bar_j = nb.x_bar
     v_j, v0_j = x_bar_j[..., VI], x_bar_j[..., V0]
 
@@ -482,8 +502,8 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     delta_i = m.delta if have_di.all() else np.where(have_di[:, None], m.delta, t * s.x_bar[:, VI])
     d_plane = m.ranges if p.dz2 is None else np.sqrt(np.maximum(m.ranges * m.ranges - p.dz2, 0.0))
     hist = s.history.record(k, delta_i, have_di, d_plane)
-    stamp_j = np.where(usable, inbox.stamp, -1.0)
-    have_dj = usable & np.isfinite(nb.delta[..., 0] + nb.delta[..., 1])
+    stamp_j = np.where(fresh, inbox.stamp, -1.0)
+    have_dj = fresh & np.isfinite(nb.delta[..., 0] + nb.delta[..., 1])
     rlse, edge_step = s.rlse, s.rlse_stamp
     # a first message: start just before it
     edge_step = np.where((edge_step < 0) & (stamp_j >= 0), stamp_j - 1.0, edge_step)
@@ -512,6 +532,8 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     q_valid = usable & nb.q_valid
     target_aligned = x_bar_j[..., :4].copy()
     target_aligned[..., P] += shift
+    if rewired:
+        target_aligned = np.where(usable[..., None], target_aligned, 0.0)
     q_aligned = np.where(q_valid[..., None], nb.q + shift, 0.0)
     ind_var = s.ind_var
     if p.adaptive_indirect:

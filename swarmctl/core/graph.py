@@ -104,6 +104,73 @@ def neighbour_table(adjacency: FloatArray) -> tuple[NDArray[np.int64], FloatArra
     return ids, weights, used
 
 
+def bypass(adjacency: FloatArray) -> FloatArray:
+    """Adjacency (n, n) of the edges that close the graph around a lost vehicle: i ~ j when both are
+    neighbours of some k but not of each other (a ring's i ~ i±2). Weight: the graph's mean edge weight.
+
+    An agent uses such an edge only while a vehicle it passes through is silent (:func:`slot_table`),
+    so that losing any one vehicle leaves the others connected (a ring of n becomes a ring of n - 1).
+    """
+    a = (adjacency != 0) | (adjacency.T != 0)
+    hops = (a.astype(np.int64) @ a.astype(np.int64)) > 0
+    out = hops & ~a
+    np.fill_diagonal(out, False)
+    w = adjacency[adjacency != 0]
+    return out * (float(w.mean()) if w.size else 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class SlotTable:
+    """Neighbour slots of the estimation graph plus its bypass edges (shapes: n vehicles, D slots).
+
+    ``ids``, ``weights``, ``used`` as :func:`neighbour_table`; the first ``primary_slots`` columns are
+    the graph's own edges, the rest its bypass edges. ``through`` (n, D, D) is None without bypass
+    edges; else ``through[i, d, e]`` says that bypass slot d's vehicle is reached through primary slot
+    e's vehicle.
+    """
+
+    ids: NDArray[np.int64]
+    weights: FloatArray
+    used: NDArray[np.bool_]
+    primary_slots: int
+    through: NDArray[np.bool_] | None
+
+    @property
+    def primary(self) -> NDArray[np.bool_]:
+        """(n, D) slot is one of the graph's own edges."""
+        out = self.used.copy()
+        out[:, self.primary_slots:] = False
+        return out
+
+
+def slot_table(adjacency: FloatArray, rewire: bool = True) -> SlotTable:
+    """The slots of ``adjacency`` (its edges first, in the columns :func:`neighbour_table` gives them)
+    followed by the :func:`bypass` edges when ``rewire``."""
+    ids, weights, used = neighbour_table(adjacency)
+    extra = bypass(adjacency) if rewire else None
+    if extra is None or not extra.any():
+        return SlotTable(ids, weights, used, ids.shape[1], None)
+    xi, xw, xu = neighbour_table(extra)
+    d0 = ids.shape[1]
+    ids2 = np.hstack([ids, xi])
+    link = adjacency != 0
+    through = np.zeros((ids.shape[0], ids2.shape[1], ids2.shape[1]), dtype=bool)
+    for i in range(ids.shape[0]):
+        for d in np.flatnonzero(xu[i]):
+            j = xi[i, d]
+            through[i, d0 + d, :d0] = used[i] & link[ids[i], j]
+    return SlotTable(ids2, np.hstack([weights, xw]), np.hstack([used, xu]), d0, through)
+
+
+def usable_graph(table: SlotTable, fresh: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """(n, D) slots an agent uses: a fresh primary slot, or a fresh bypass slot while a vehicle it
+    passes through is not fresh (``fresh`` (n, D): a recent message sits in the slot)."""
+    if table.through is None:
+        return fresh & table.used
+    gone = table.through & ~fresh[:, None, :]
+    return fresh & (table.primary | gone.any(axis=2))
+
+
 @dataclass(frozen=True, slots=True)
 class GainCheck:
     """Theorem 2 gain condition k_p T < k_v < 4 / (lambda_n T U_trac).

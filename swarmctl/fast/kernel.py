@@ -275,6 +275,9 @@ def _update(
     max_speed,
     lead,
     yield_d,
+    primary,
+    through,
+    has_through,
 ):  # pragma: no cover - compiled
     b_n, d_n = used.shape
     n = phase_theta.shape[1]
@@ -300,6 +303,7 @@ def _update(
     # Masks are float 0/1 here: a dtype argument inside a compiled function is unpickled on every call.
     qv = np.zeros(d_n)
     usable = np.zeros(d_n)
+    fresh = np.zeros(d_n)
     age = np.zeros(d_n)
     qa = np.zeros((d_n, 2))
     prec = np.zeros(d_n)
@@ -315,6 +319,16 @@ def _update(
             st = inbox[b, d, STAMP]
             age[d] = k - st
             ok_d = used[b, d] and st >= 0 and age[d] <= max_age
+            fresh[d] = 1.0 if ok_d else 0.0
+        for d in range(d_n):
+            ok_d = fresh[d] > 0.5
+            if has_through and ok_d and not primary[b, d]:
+                # a bypass slot: only while a vehicle it passes through is silent
+                gone = False
+                for e in range(d_n):
+                    if through[b, d, e] and fresh[e] < 0.5:
+                        gone = True
+                ok_d = gone
             usable[d] = 1.0 if ok_d else 0.0
             if ok_d:
                 n_use += 1
@@ -324,19 +338,20 @@ def _update(
         hb[b, slot_k, 0], hb[b, slot_k, 1], hb[b, slot_k, 2] = di0, di1, 1.0 if have_di else 0.0
         for d in range(d_n):
             u = usable[d] > 0.5
-            vj[d, 0] = inbox[b, d, 12] if u else 0.0
-            vj[d, 1] = inbox[b, d, 13] if u else 0.0
-            v00 = inbox[b, d, 10] if u else 0.0
-            v01 = inbox[b, d, 11] if u else 0.0
-            dj0 = inbox[b, d, 3] if u else 0.0
-            dj1 = inbox[b, d, 4] if u else 0.0
-            have_dj = u and math.isfinite(dj0 + dj1)
+            f = fresh[d] > 0.5
+            vj[d, 0] = inbox[b, d, 12] if f else 0.0
+            vj[d, 1] = inbox[b, d, 13] if f else 0.0
+            v00 = inbox[b, d, 10] if f else 0.0
+            v01 = inbox[b, d, 11] if f else 0.0
+            dj0 = inbox[b, d, 3] if f else 0.0
+            dj1 = inbox[b, d, 4] if f else 0.0
+            have_dj = f and math.isfinite(dj0 + dj1)
             r = ranges[b, d]
             dp = math.sqrt(max(r * r - dz2[b, d], 0.0)) if has_dz2 else r
             d_plane[b, d] = dp
             hb[b, slot_k, 3 + d] = dp
             # agent.update: advance the edge's RLSE state to the neighbour's newest delta_j
-            stamp = inbox[b, d, STAMP] if u else -1.0
+            stamp = inbox[b, d, STAMP] if f else -1.0
             es = edge_step[b, d]
             if es < 0 and stamp >= 0:
                 es = stamp - 1.0
@@ -400,8 +415,8 @@ def _update(
             qa[d, 1] = inbox[b, d, 6] + s1 if q_ok else 0.0
             ta[d, 0] = (inbox[b, d, 8] if u else 0.0) + s0
             ta[d, 1] = (inbox[b, d, 9] if u else 0.0) + s1
-            ta[d, 2] = v00
-            ta[d, 3] = v01
+            ta[d, 2] = v00 if u else 0.0
+            ta[d, 3] = v01 if u else 0.0
             if adaptive:
                 iv = iv_out[b, d]
                 if math.isnan(iv):
@@ -568,6 +583,8 @@ def _update(
 _EMPTY2 = np.zeros((1, 1))
 _EMPTY3 = np.zeros((1, 1, 2))
 _EMPTY1 = np.zeros(1)
+_EMPTY_B2 = np.zeros((1, 1), dtype=np.bool_)
+_EMPTY_B3 = np.zeros((1, 1, 1), dtype=np.bool_)
 
 
 def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) -> tuple[AgentState, Command]:
@@ -636,6 +653,9 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) 
         p.max_speed,
         p.velocity_lead_s,
         col.yield_distance * col.d_safe if col else 0.0,
+        p.nbr_primary if p.nbr_primary is not None else _EMPTY_B2,
+        p.nbr_through if p.nbr_through is not None else _EMPTY_B3,
+        p.nbr_through is not None and p.nbr_primary is not None,
     )
     (p_new, g_new, d_prev, x_hat, cov, ind_var, theta_next, pt, ps, accel, velocity, u_trac, p_cur, edge_step,
      hist) = out

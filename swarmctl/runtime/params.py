@@ -18,7 +18,8 @@ def agent_params(mission: Mission, profile: VehicleProfile) -> AgentParams:
     """
     n, t = mission.vehicles.count, mission.period
     adj = mission.adjacency()
-    nbr, weight, used = graph.neighbour_table(adj)
+    table = mission.slots()
+    nbr, weight, used = table.ids, table.weights, table.used
     alt = mission.altitudes(profile.altitude)
     f, est, c, s = mission.formation, mission.estimator, mission.controller, mission.sensors
     if f.phase_graph == "complete":
@@ -44,6 +45,8 @@ def agent_params(mission: Mission, profile: VehicleProfile) -> AgentParams:
         nbr=nbr,
         nbr_weight=weight,
         nbr_used=used,
+        nbr_primary=None if table.through is None else table.primary,
+        nbr_through=table.through,
         target_weight=mission.target_weights(),
         altitude_m=alt,
         nbr_altitude_m=np.where(used, alt[nbr], alt[:, None]),

@@ -130,7 +130,7 @@ def run_metrics(
     events = sorted(events + mx.visibility_events(arrays["visible"], m.period), key=lambda ev: ev["step"])
     params = agents.params
     if ground_truth and steps > 0:
-        series = mx.error_series(arrays, params.nbr, params.nbr_used, m.formation.radius)
+        series = mx.error_series(arrays, params.nbr, params.edge_slots, m.formation.radius)
         summary = mx.summarize(
             series,
             tail_fraction=m.metrics.tail_fraction,
@@ -195,7 +195,7 @@ class RunOutput:
         self.dashboard: Dashboard | None = None
         live = bool(dashboard.urls)
         if live or (dashboard.record and run_dir is not None):
-            scene = Scene.of(loaded, agents.params.nbr, agents.params.nbr_used, mavlink)
+            scene = Scene.of(loaded, agents.params.nbr, agents.params.edge_slots, mavlink)
             self.dashboard = Dashboard(scene, dashboard, run_dir / "dashboard.rrd" if run_dir is not None else None)
         self.interval_s = 0.1 if live else FLUSH_S
         self.sent = 0
@@ -224,7 +224,7 @@ class RunOutput:
         if rec.count > k0:
             a = {k: v[k0:rec.count] for k, v in rec.arrays.items()}
             params = self.agents.params
-            series = mx.error_series(a, params.nbr, params.nbr_used, self.radius)
+            series = mx.error_series(a, params.nbr, params.edge_slots, self.radius)
             events = mx.separation_events(a["theta"], self.radius, self.safe, self.loaded.mission.period, k0=k0,
                                           was_close=self._close)
             self._close = bool(mx.desired_separation(a["theta"][-1:], self.radius)[0] < self.safe)

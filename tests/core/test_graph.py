@@ -76,3 +76,32 @@ def test_the_papers_interval_is_not_sufficient():
     chk = graph.theorem2(0.1, 20.0, 0.1, 1.0, eig)
     assert chk.ok  # inside the paper's interval (k_v < 24)
     assert chk.spectral_radius > 1  # yet the error dynamics diverge (k_v > 12.005)
+
+
+def test_bypass_edges_keep_the_graph_connected_when_vehicles_are_lost() -> None:
+    ring = graph.ring(6, 1.0)
+    t = graph.slot_table(ring)
+    assert t.primary_slots == 2 and t.ids.shape == (6, 4)
+    assert sorted(t.ids[0, 2:]) == [2, 4]  # i ~ i +- 2
+    assert np.array_equal(graph.slot_table(ring, rewire=False).ids, graph.neighbour_table(ring)[0])
+    assert graph.slot_table(graph.complete(5, 1.0)).through is None  # nothing to bypass
+    for lost in ([1], [1, 4], [0, 3], [2]):
+        fresh = t.used & ~np.isin(t.ids, lost)
+        fresh[lost] = False
+        use = graph.usable_graph(t, fresh)
+        keep = [i for i in range(6) if i not in lost]
+        a = np.zeros((6, 6))
+        for i in keep:
+            a[i, t.ids[i][use[i]]] = 1.0
+        sub = a[np.ix_(keep, keep)]
+        assert graph.is_connected(sub + sub.T), lost
+        # Nobody uses a bypass edge while the vehicles it passes are heard.
+        assert not graph.usable_graph(t, t.used)[:, 2:].any()
+
+
+def test_a_bypass_slot_counts_only_while_the_vehicle_between_is_silent() -> None:
+    t = graph.slot_table(graph.ring(4, 1.0))  # vehicle 0: slots 1, 3 and the bypass to 2 (through 1 or 3)
+    fresh = t.used.copy()
+    assert graph.usable_graph(t, fresh)[0].tolist() == [True, True, False]
+    fresh[0, 0] = False  # vehicle 1 silent
+    assert graph.usable_graph(t, fresh)[0].tolist() == [False, True, True]

@@ -26,7 +26,8 @@ def test_thirty_percent_message_loss_keeps_tracking() -> None:
     e = lossy.metrics["errors"]
     assert e["tracking"]["tail_mean"] < 0.2, e
     sent, delivered = lossy.metrics["messages"]["sent"], lossy.metrics["messages"]["delivered"]
-    assert abs(1 - delivered / sent - 0.3) < 0.01, (sent, delivered)
+    # Binomial: each of the `sent` messages is lost with p = 0.3, so the loss ratio is within 4 sigma.
+    assert abs(1 - delivered / sent - 0.3) < 4 * np.sqrt(0.3 * 0.7 / sent), (sent, delivered)
 
 
 def test_a_fault_window_is_a_window_and_changes_no_other_random_stream() -> None:
@@ -135,8 +136,11 @@ def test_corrupt_and_replayed_neighbour_messages_are_dropped_and_counted() -> No
     for engine in ("numpy", "compiled"):
         r = run_headless(mission("track", faults=faults), engine=engine)
         msgs, steps = r.metrics["messages"], 1500
-        # Vehicles 2 and 3 each talk to their two ring neighbours.
-        expect_bad, expect_old = 0.2 * steps * 2, 0.1 * steps * 2
+        # Vehicles 2 and 3 each talk to every slot that holds them: two ring neighbours and one bypass edge.
+        slots = mission("track").mission.slots()
+        hearers = [int(((slots.ids == v) & slots.used).sum()) for v in (1, 2)]
+        assert hearers == [3, 3]
+        expect_bad, expect_old = 0.2 * steps * hearers[0], 0.1 * steps * hearers[1]
         assert abs(msgs["rejected_implausible"] - expect_bad) < 0.15 * expect_bad, (engine, msgs)
         assert abs(msgs["rejected_stale"] - expect_old) < 0.2 * expect_old, (engine, msgs)
         assert msgs["delivered"] == msgs["sent"] - msgs["rejected_implausible"] - msgs["rejected_stale"]
@@ -222,3 +226,27 @@ def test_the_separation_guard_stops_a_run_that_comes_too_close(tmp_path) -> None
     assert r.series["tracking"].shape[0] == round(stops[0]["t"] / 0.1) + 1 < 1500
     assert [e for e in r.events if e["event"] == "emergency_stop"] == stops
     assert not any(e["event"] == "emergency_stop" for e in run_headless(mission("lab_constant")).events)
+
+
+SIX = {"count": 6, "initial_positions": [[1, -3], [-3, 1], [-1, 2], [-2, -1], [2, 2], [3, -1]], "altitude": 15}
+
+
+def test_the_ring_closes_around_lost_vehicles() -> None:
+    # Vehicles 2 and 5 of a ring of six are lost at 60 s: the ring splits into 6-1 and 3-4. With the
+    # bypass edges (topology.rewire, the default) it closes into the ring 1-3-4-6: the four spread evenly
+    # and track; without them each half spreads on its own.
+    lost = [{"kind": "vehicle_lost", "vehicle": 2, "at": 60.0}, {"kind": "vehicle_lost", "vehicle": 5, "at": 60.0}]
+    out = {}
+    for rewire, engine in ((True, "numpy"), (True, "compiled"), (False, "compiled")):
+        topology = {"kind": "ring", "weight": 0.3333, "target_weight": 0.3333, "rewire": rewire}
+        r = run_headless(mission("track", duration=150.0, vehicles=SIX, faults=lost, topology=topology), engine=engine)
+        t = np.arange(r.series["tracking"].shape[0]) * 0.1
+        alive = r.arrays["alive"] > 0.5
+        gaps = max(_phase_gap_error(r.arrays["theta"][k], alive[k]) for k in np.flatnonzero(t >= 120))
+        out[rewire, engine] = (gaps, float(r.series["tracking"][t >= 110].max()), r.metrics["tail_min_separation_m"])
+    (gap, track, sep), (gap_c, track_c, _), (gap_split, track_split, sep_split) = out.values()
+    msg = f"re-wired: gaps {gap:.3g} rad, tracking {track:.3f} m, sep {sep:.2f} m; split: {gap_split:.3g}, " \
+          f"{track_split:.3f}, {sep_split:.2f}"
+    assert gap < 0.05 and track < 0.1 and sep > 4.0, msg
+    assert abs(gap_c - gap) < 1e-6 and abs(track_c - track) < 1e-6, msg  # the compiled twin agrees
+    assert gap_split > 0.5 and track_split > track and sep_split < sep, msg
