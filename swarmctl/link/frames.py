@@ -5,13 +5,19 @@ message here); a lockstep swarm receives some twenty messages per step, so the f
 a third of a millisecond per step. :class:`FrameCodec` splits a datagram on the packet lengths, checks
 each CRC (with the dialect's CRC extras, in C), and unpacks the payload with the generated class's own
 ``struct`` layout into a :class:`Frame`, which has the accessors and attributes of a pymavlink message
-(about 4 µs). Packets it does not handle (MAVLink 1, unknown ids, a bad CRC) make the caller
-fall back to pymavlink's parser for that datagram. Signed packets (MAVLink 2 signing, :mod:`.signing`)
-are split too; with a :class:`~.signing.Verifier` set, packets whose signature is missing (when
-``require_signed``), wrong or replayed are dropped and counted in ``rejected``. Encoding is the
-reverse: the generated layout, MAVLink 2 zero truncation, header and CRC (and the signature with a
-:class:`~.signing.Signer` set). tests/mavlink/test_frames.py checks both byte for byte and
-field for field against pymavlink.
+(about 4 µs). A datagram it does not handle as a whole (MAVLink 1, unknown ids, a bad CRC, garbage)
+goes to :meth:`FrameCodec.scan`, which resynchronises like the emulator's parser
+(:mod:`sitl.mavlink.codec`): at every magic byte it tries a packet, takes it if its CRC holds and
+otherwise moves on by one byte, so a valid packet behind garbage in the same datagram is never lost
+(pymavlink's byte-stream parser skips a whole claimed length after a bad candidate and keeps its state
+across datagrams, which lost many of them). A packet cut at the end of a datagram is handed back, for
+the caller to put before the sender's next datagram: a bridge that forwards a serial byte stream over
+UDP splits packets anywhere. Signed packets (MAVLink 2 signing, :mod:`.signing`) are split and scanned
+too; with a :class:`~.signing.Verifier` set, packets whose
+signature is missing (when ``require_signed``), wrong or replayed are dropped and counted in
+``rejected``. Encoding is the reverse: the generated layout, MAVLink 2 zero truncation, header and CRC
+(and the signature with a :class:`~.signing.Signer` set). tests/mavlink/test_link_codec.py checks both
+byte for byte and field for field against pymavlink.
 """
 
 from __future__ import annotations
@@ -21,11 +27,14 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
-from .signing import OK, SIGNATURE_LEN, Signer, Verifier
+from .signing import OK, SIGNATURE_LEN, UNSIGNED, Signer, Verifier
 
 MAGIC_V2 = 0xFD
+MAGIC_V1 = 0xFE
 HEADER = 10
 """Bytes before the payload (magic .. msgid)."""
+HEADER_V1 = 6
+"""MAVLink 1: bytes before the payload (magic, length, seq, sysid, compid, msgid)."""
 
 
 def _crc16() -> Any:
@@ -114,6 +123,13 @@ class FrameCodec:
         """With a verifier: unsigned packets are dropped too."""
         self.rejected = [0, 0, 0, 0]
         """Dropped packets by :mod:`.signing` reason (index UNSIGNED, BAD_SIGNATURE, REPLAY)."""
+        # What scan() skipped (counted on the garbage path only, so the clean path pays nothing):
+        self.bad_crc = 0
+        """Candidates (a magic byte) whose CRC did not match: resynchronised on the next byte."""
+        self.unknown = 0
+        """Candidates of a message id the dialect does not define, or with unknown incompatibility flags."""
+        self.truncated = 0
+        """Candidates whose claimed length runs past the end of the datagram."""
 
     def _layout(self, msgid: int) -> _Layout | None:
         layout = self._layouts.get(msgid)
@@ -235,3 +251,108 @@ class FrameCodec:
             out.append(frame)
             i = end
         return out
+
+    def scan(self, data: bytes) -> tuple[list[Frame], bytes]:
+        """Every valid MAVLink 1/2 packet of a datagram, resynchronising after garbage, and the tail that may
+        be the start of a packet continued in the next datagram (from the first candidate after the last
+        packet that runs past the end; at most 279 bytes; empty if none).
+
+        At each magic byte (0xFD, 0xFE) a packet is tried: a known message id, a length that fits the
+        datagram and a matching CRC make it one, and the scan goes on after it; anything else (a stray
+        magic byte, a cut or corrupted packet, an unknown id whose length cannot be trusted) moves on by
+        one byte, so the packets after it still count. Signing as in :meth:`split`. Slower than
+        :meth:`split` (it looks for the next magic byte instead of trusting lengths), so it is the
+        fallback for datagrams :meth:`split` refuses. A tail put before the next datagram cannot hide a
+        packet of that datagram either: the scan resynchronises in it like anywhere else.
+        """
+        out: list[Frame] = []
+        tail = -1
+        n = len(data)
+        find = data.find
+        crc = self._crc
+        verifier = self.verifier
+        i = 0
+        v2, v1 = find(b"\xfd"), find(b"\xfe")  # the next magic bytes at or after i (-1: none left)
+        while True:
+            if 0 <= v2 < i:
+                v2 = find(b"\xfd", i)
+            if 0 <= v1 < i:
+                v1 = find(b"\xfe", i)
+            if v2 < 0 and v1 < 0:
+                break
+            i = v1 if v2 < 0 or 0 <= v1 < v2 else v2
+            if data[i] == MAGIC_V2:
+                # (past the end when not even the header is there)
+                end = i + HEADER + 2 + (data[i + 1] + (SIGNATURE_LEN if data[i + 2] & 1 else 0) if i + 2 < n else 0)
+                if end > n:
+                    self.truncated += 1
+                    if tail < 0:
+                        tail = i
+                    i += 1
+                    continue
+                plen = data[i + 1]
+                flags = data[i + 2]
+                msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+                layout = self._layout(msgid)
+                if layout is None or flags & 0xFE:
+                    self.unknown += 1
+                    i += 1
+                    continue
+                start = i + HEADER
+                seq, sysid, compid = data[i + 4], data[i + 5], data[i + 6]
+            else:
+                end = i + HEADER_V1 + 2 + (data[i + 1] if i + 1 < n else 0)
+                if end > n:
+                    self.truncated += 1
+                    if tail < 0:
+                        tail = i
+                    i += 1
+                    continue
+                plen = data[i + 1]
+                msgid = data[i + 5]
+                layout = self._layout(msgid)
+                if layout is None:
+                    self.unknown += 1
+                    i += 1
+                    continue
+                flags = 0
+                start = i + HEADER_V1
+                seq, sysid, compid = data[i + 2], data[i + 3], data[i + 4]
+            body_end = start + plen
+            if crc(data[i + 1 : body_end] + bytes((layout.crc_extra,))) != data[body_end] | data[body_end + 1] << 8:
+                self.bad_crc += 1
+                i += 1
+                continue
+            if verifier is not None and (flags or self.require_signed):
+                verdict = verifier.check(data, i, end) if flags else UNSIGNED  # MAVLink 1 is never signed
+                if verdict != OK:
+                    self.rejected[verdict] += 1
+                    i, tail = end, -1  # a packet all the same: any tail starts after it
+                    continue
+            out.append(self._frame(layout, msgid, sysid, compid, seq, data[start:body_end], data[i:end]))
+            i = end
+            tail = -1
+        return out, (data[tail:] if tail >= 0 else b"")
+
+    @staticmethod
+    def _frame(layout: _Layout, msgid: int, sysid: int, compid: int, seq: int, body: bytes, buf: bytes) -> Frame:
+        """A Frame from a checked payload (MAVLink 2 truncation undone, extra bytes ignored)."""
+        if len(body) < layout.size:
+            body += bytes(layout.size - len(body))
+        elif len(body) > layout.size:
+            body = body[: layout.size]
+        values = layout.unpack(body)
+        frame = Frame(layout.name, msgid, sysid, compid, seq, buf)
+        attrs = frame.__dict__
+        if layout.flat is not None:
+            attrs.update(zip(layout.flat, values, strict=True))
+            return frame
+        k = 0
+        for field, count, is_char in layout.fields:
+            if count == 1:
+                value = values[k]
+                attrs[field] = value.split(b"\0", 1)[0].decode("ascii", "replace") if is_char else value
+            else:
+                attrs[field] = values[k : k + count]
+            k += count
+        return frame

@@ -1,11 +1,12 @@
 """The pymavlink implementation of :class:`~swarmctl.link.base.Link`.
 
 pymavlink's generated dialect (swarmctl, MAVLink 2) defines every packet: datagrams are framed by
-:mod:`.frames` from its layouts (pymavlink's parser handles byte streams and anything unusual); the
-byte transport below is UDP, TCP, a serial port or memory (:mod:`.transport`). The link keeps only the
-traffic of its vehicle: the system id is given, or learnt from the first autopilot HEARTBEAT (compid
-1, a real autopilot type), and packets of any other system are counted and dropped, so other
-simulators or vehicles on a shared port cannot leak in (notes G9, G15).
+:mod:`.frames` from its layouts, which also resynchronises after garbage inside a datagram
+(pymavlink's parser handles byte streams only); the byte transport below is UDP, TCP, a serial port
+or memory (:mod:`.transport`). The link keeps only the traffic of its vehicle: the system id is
+given, or learnt from the first autopilot HEARTBEAT (compid 1, a real autopilot type), and packets
+of any other system are counted and dropped, so other simulators or vehicles on a shared port cannot
+leak in (notes G9, G15).
 
 With a :class:`~.signing.SigningConfig` every packet sent is signed (MAVLink 2 signing), signed packets
 of the vehicle are verified (bad signatures and replays dropped and counted in ``stats.rejected``), and
@@ -29,6 +30,8 @@ from .url import LinkUrl, parse_url
 
 MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
+MAX_TAILS = 16
+"""Senders whose cut packet a link keeps for their next datagram (the oldest is forgotten first)."""
 
 
 class MavlinkLink:
@@ -76,9 +79,14 @@ class MavlinkLink:
         self.signing = False
         if signing is not None:
             self.set_signing(signing)
-        # Datagrams hold whole packets, so they can take the fast path; byte streams need pymavlink's
-        # parser, which keeps partial packets between reads.
+        # Datagrams hold whole packets, so they take the fast path (FrameCodec.split) and, when a datagram
+        # holds anything else, FrameCodec.scan, which resynchronises after garbage inside the datagram and
+        # hands back a cut packet at its end (a serial-to-UDP bridge splits packets anywhere), put before
+        # the same sender's next datagram; byte streams need pymavlink's parser, which keeps partial
+        # packets between reads.
         self._datagrams = not isinstance(transport, StreamTransport)
+        self._tails: dict[Any, bytes] = {}
+        """Per sender: the end of its last datagram that may be a packet continued in the next one."""
         self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
 
     def set_signing(self, signing: SigningConfig) -> None:
@@ -141,9 +149,18 @@ class MavlinkLink:
         out: list[Any] = []
         parse = self._mav.parse_buffer
         split = self._frames.split
+        datagrams = self._datagrams
+        tails = self._tails
         for data, sender in self.transport.read():
-            msgs = split(data) if self._datagrams else None
-            if msgs is None:
+            if datagrams:
+                msgs = None if tails and sender in tails else split(data)
+                if msgs is None:  # not clean packets only: resynchronise around the garbage
+                    msgs, tail = self._frames.scan(tails.pop(sender, b"") + data if tails else data)
+                    if tail:
+                        if len(tails) >= MAX_TAILS:
+                            tails.pop(next(iter(tails)))
+                        tails[sender] = tail
+            else:
                 msgs = parse(data)
             if not msgs:
                 continue
@@ -169,6 +186,12 @@ class MavlinkLink:
             rejected = self._frames.rejected
             self.stats.rejected = sum(rejected) + int(self._mav.signing.reject_count)
         return out
+
+    @property
+    def garbage(self) -> dict[str, int]:
+        """What the datagram parser skipped: candidates with a bad CRC, unknown ids or flags, cut short."""
+        f = self._frames
+        return {"bad_crc": f.bad_crc, "unknown": f.unknown, "truncated": f.truncated}
 
     def fileno(self) -> int | None:
         return self.transport.fileno()

@@ -151,6 +151,7 @@ class _Loop:
             else:
                 self.selector.register(fd, selectors.EVENT_READ, v)
         self.next_heartbeat = -math.inf
+        self.next_heartbeat_flight = -math.inf
         self.ticks = 0
         self.tick_wall: list[float] = []
         """Wall time spent in each tick's own work (ingest to send), s."""
@@ -180,11 +181,18 @@ class _Loop:
     def wait(self, timeout_s: float) -> None:
         self.poll(timeout_s)
 
+    def flight_time(self) -> float:
+        raise NotImplementedError
+
     def send(self, extra: Callable[[VehicleIO], list[Any]] | None = None) -> None:
-        now = self.clock.now()
-        heartbeat = now >= self.next_heartbeat
+        # At least once a second of flight time (the vehicles' link-loss failsafe counts in their own
+        # time, which in lockstep runs many times faster than the wall) and of wall time (while lockstep
+        # time stands still).
+        now, flight = self.clock.now(), self.flight_time()
+        heartbeat = now >= self.next_heartbeat or flight >= self.next_heartbeat_flight
         if heartbeat:
             self.next_heartbeat = now + HEARTBEAT_S
+            self.next_heartbeat_flight = flight + HEARTBEAT_S
         for v in self.vehicles:
             specs = v.outbox
             v.outbox = []
