@@ -189,7 +189,7 @@ def test_datagram_split_decodes_like_pymavlink(d: Any) -> None:
             assert a == pytest.approx(b, nan_ok=True), (theirs.get_type(), field)
 
 
-def test_packets_the_fast_path_cannot_vouch_for_go_to_pymavlink(d: Any) -> None:
+def test_packets_the_fast_path_cannot_vouch_for_fall_back_to_the_scanner(d: Any) -> None:
     codec = FrameCodec(d, 245, 190)
     good = FrameCodec(d, 1, 1).encode(*cmds.step_ack(V2, 5))
     assert codec.split(good) is not None
