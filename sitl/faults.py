@@ -22,9 +22,14 @@ def fault_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(FAULT_STREAM,)))
 
 
+EPS_T = 1e-9
+"""s: mission times k * period are compared with this slack (0.1 * 3 is 0.30000000000000004)."""
+
+
 class Faults:
     """The sensor faults of ``mission`` (a Mission), applied at mission time ``t`` (message loss is the
-    bus's: swarmctl.runtime.run.SwarmAgents)."""
+    bus's: swarmctl.runtime.run.SwarmAgents), and the schedule of its MAVLink faults (link cuts, lost
+    vehicles, low batteries) that the emulator's world applies (sitl.mavlink.world_sensors)."""
 
     def __init__(self, mission: Any, rng: np.random.Generator) -> None:
         self.uwb = [f for f in mission.faults if f.kind == "uwb_outliers"]
@@ -34,6 +39,8 @@ class Faults:
         self.dropouts = [f for f in mission.faults if f.kind == "odometry_dropout"]
         self.jumps = [f for f in mission.faults if f.kind == "origin_jump"]
         self.losses = [f for f in mission.faults if f.kind == "vehicle_lost"]
+        self.cuts = [f for f in mission.faults if f.kind == "link_cut"]
+        self.batteries = sorted((f for f in mission.faults if f.kind == "low_battery"), key=lambda f: f.at)
         self.n = mission.vehicles.count
         self.period_s = mission.period
         self._rng = rng
@@ -121,6 +128,38 @@ class Faults:
             return None
         out = np.ones(self.n, dtype=bool)
         for f in self.losses:
-            if f.at <= t + 1e-9 and (f.returns_at is None or t + 1e-9 < f.returns_at):
+            if f.at <= t + EPS_T and (f.returns_at is None or t + EPS_T < f.returns_at):
                 out[f.vehicle - 1] = False
+        return out
+
+    def link_cut(self, t: float) -> tuple[NDArray[np.bool_], NDArray[np.bool_]] | None:
+        """(up, down), each (n,): vehicles whose MAVLink uplink (to the vehicle) / downlink (from it) is
+        cut at ``t``, by ``link_cut`` windows and by ``vehicle_lost`` (both ways). None: the mission has
+        neither fault."""
+        if not self.cuts and not self.losses:
+            return None
+        up = np.zeros(self.n, dtype=bool)
+        down = np.zeros(self.n, dtype=bool)
+        for f in self.cuts:
+            if f.start <= t + EPS_T and (f.end is None or t + EPS_T < f.end):
+                who = self._who(f.vehicles)
+                if f.direction in ("up", "both"):
+                    up |= who
+                if f.direction in ("down", "both"):
+                    down |= who
+        alive = self.alive(t)
+        if alive is not None:
+            up |= ~alive
+            down |= ~alive
+        return up, down
+
+    def battery(self, t: float) -> FloatArray | None:
+        """(n,) remaining battery, per cent, set by the latest ``low_battery`` fault due by ``t`` (NaN: none
+        yet). None: the mission has no such fault."""
+        if not self.batteries:
+            return None
+        out = np.full(self.n, np.nan)
+        for f in self.batteries:  # in time order: a later fault overrides an earlier one
+            if f.at <= t + EPS_T:
+                out[self._who(f.vehicles)] = f.remaining
         return out

@@ -66,6 +66,51 @@ class VehicleProfile:
 
 
 @dataclass(frozen=True)
+class Geofence:
+    """Keep-in fence of every vehicle, enforced as PX4 enforces an uploaded fence (action GF_ACTION).
+
+    Horizontal limits are in the common world frame (x north, y east, m): a circle around
+    ``circle_center`` of ``circle_radius`` and/or a ``polygon`` (vertices in order, >= 3). Altitudes
+    are m above home (every home is on the ground, z = 0). Every part is optional; a vehicle is
+    outside when it violates any given one. ``min_altitude`` counts only once the vehicle has climbed
+    above it after takeoff (so taking off and landing never breach it).
+    """
+
+    circle_center: tuple[float, float] | None = None
+    circle_radius: float | None = None
+    polygon: tuple[tuple[float, float], ...] | None = None
+    min_altitude: float | None = None
+    max_altitude: float | None = None
+
+    def __post_init__(self) -> None:
+        if (self.circle_center is None) != (self.circle_radius is None):
+            raise ValueError("a geofence circle needs both circle_center and circle_radius")
+        if self.circle_center is not None and self.circle_radius is not None:
+            center = tuple(float(c) for c in self.circle_center)
+            if len(center) != 2 or not all(math.isfinite(c) for c in center):
+                raise ValueError("circle_center must be a finite (x, y)")
+            if not (self.circle_radius > 0.0 and math.isfinite(self.circle_radius)):
+                raise ValueError("circle_radius must be positive")
+            object.__setattr__(self, "circle_center", center)
+            object.__setattr__(self, "circle_radius", float(self.circle_radius))
+        if self.polygon is not None:
+            poly = np.asarray(self.polygon, dtype=np.float64)
+            if poly.ndim != 2 or poly.shape[0] < 3 or poly.shape[1] != 2 or not np.all(np.isfinite(poly)):
+                raise ValueError("polygon must be at least 3 finite (x, y) vertices")
+            object.__setattr__(self, "polygon", tuple((float(x), float(y)) for x, y in poly))
+        for name in ("min_altitude", "max_altitude"):
+            value = getattr(self, name)
+            if value is not None and not (value >= 0.0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a finite height >= 0")
+        if (
+            self.min_altitude is not None
+            and self.max_altitude is not None
+            and self.max_altitude <= self.min_altitude
+        ):
+            raise ValueError("max_altitude must be above min_altitude")
+
+
+@dataclass(frozen=True)
 class EmulatorConfig:
     """Everything needed to build an :class:`~sitl.mavlink.Emulator`.
 
@@ -98,6 +143,8 @@ class EmulatorConfig:
     """MAVLink 2 signing key (32 bytes): outgoing packets are signed, signed incoming ones verified."""
     require_signing: bool = False
     """Drop every incoming packet that is not validly signed with ``signing_key`` (and not a replay)."""
+    geofence: Geofence | None = None
+    """Keep-in fence of every vehicle (GF_MAX_HOR_DIST / GF_MAX_VER_DIST apply with or without it)."""
 
     def __post_init__(self) -> None:
         spawn = np.asarray(self.spawn_world, dtype=np.float64)

@@ -31,7 +31,7 @@ from sitl.mavlink.codec import Codec, Inbound, MessageSpec
 from sitl.mavlink.config import ClockMode, EmulatorConfig, profile_limits, spawn_array
 from sitl.mavlink.params import PARAM_DEFS, ParamTable
 from sitl.mavlink.physics import Limits, PointMassSwarm, _zero_nan, wrap_pi
-from sitl.mavlink.px4 import MODE_INDEX, Mode, SystemStatus
+from sitl.mavlink.px4 import MODE_INDEX, BatteryWarning, FailsafeAction, Mode, SystemStatus
 from sitl.mavlink.sensing import SwarmSensorFrame, SwarmSensorProvider
 from swarmctl.link import signing
 from swarmctl.mavlink import dialect as swarm_dialect
@@ -44,6 +44,7 @@ try:  # the compiled guard of the state machine and quiet-tick batches (numba); 
 except ImportError:  # pragma: no cover - numba is optional
     _quiet_tick = _quiet_ticks = None
 _TAKEOFF, _RTL, _OFFBOARD = (MODE_INDEX[m] for m in (Mode.TAKEOFF, Mode.RTL, Mode.OFFBOARD))
+_LAND = MODE_INDEX[Mode.LAND]
 
 EARTH_RADIUS = 6378137.0  # m, WGS84 equatorial radius (tangent-plane approximation)
 API, GCS = 0, 1
@@ -57,6 +58,14 @@ PARAM_BURST = 5  # PARAM_VALUEs per 20 ms while answering PARAM_REQUEST_LIST
 MAX_LOGGED_SENDERS = 256  # distinct (vehicle, reason, sender) signing rejections logged; later ones only counted
 STATUSTEXT_REPEAT_S = 1.0  # identical STATUSTEXTs of one vehicle are not repeated faster than this
 RESEND_STEP_S = 0.5  # wall s between repeated SWARM_STEP while waiting for acks (UDP may drop one)
+# Battery model: a 4S LiPo whose voltage follows the remaining charge linearly between PX4's default
+# BAT_V_EMPTY and BAT_V_CHARGED per cell (16.2 V full, as reported before the battery was modelled).
+BAT_CELLS = 4
+BAT_V_EMPTY = 3.6  # V per cell
+BAT_V_CHARGED = 4.05  # V per cell
+# The lockstep clock is the simulator's, not the vehicle's radio: a cut link still carries it (see cut_link).
+_SWARM_STEP_ID = swarm_dialect.MSG_ID_SWARM_STEP
+_SWARM_STEP_ACK_ID = swarm_dialect.MSG_ID_SWARM_STEP_ACK
 
 # Plausibility bounds of offboard setpoints: anything beyond is a bug in the client, not a command.
 SP_MAX_POS = 1.0e5  # m
@@ -136,6 +145,7 @@ class VehicleState:
     velocity: tuple[float, float, float]  # m/s, NED
     position_world: tuple[float, float, float]  # m, common world frame
     yaw_deg: float
+    battery_remaining: float = 1.0  # fraction of capacity
 
 
 @dataclass
@@ -148,6 +158,8 @@ class _Link:
     peers: dict[tuple[str, int], float] = field(default_factory=dict)
     outbox: list[bytes] = field(default_factory=list)
     last_heartbeat_wall: float = 0.0
+    cut_in: bool = False  # link fault: nothing arriving here reaches the vehicle (but the lockstep clock)
+    cut_out: bool = False  # link fault: nothing the vehicle sends here leaves (but the lockstep clock)
 
 
 @dataclass
@@ -191,6 +203,10 @@ class Stats:
     """Setpoints with a finite but impossible value (|pos| > 1e5 m, |vel| > 100 m/s, ...)."""
     rejected_setpoint: int = 0
     """Other refused setpoints: unsupported frame, force, everything ignored."""
+    cut_in: int = 0
+    """Incoming packets dropped because the vehicle's uplink is cut (:meth:`Emulator.cut_link`)."""
+    cut_out: int = 0
+    """Outgoing packets dropped because the vehicle's downlink is cut."""
 
     @property
     def rejected(self) -> int:
@@ -279,6 +295,24 @@ class Emulator:
         self.sp_time_us = np.full(n, -(1 << 60), dtype=np.int64)
         self._statustext_last: dict[tuple[int, str], float] = {}
         self._pending_after_ack: list[Callable[[], None]] = []
+        # Failsafes checked once per step period (_step_checks): data-link loss, geofence, battery.
+        self._gcs_heard_us = np.full(n, -1, dtype=np.int64)  # sim time of the last GCS HEARTBEAT (-1 never)
+        self._any_gcs = False
+        self._dll_latched = np.zeros(n, dtype=bool)  # action applied; cleared by the next GCS HEARTBEAT
+        # No vehicle can lose its GCS before this sim time: a lower bound (heartbeats only move the true
+        # deadlines later), recomputed when passed, on a parameter change, a first heartbeat or a latch.
+        self._dll_next_us = 1 << 62
+        self._dll_dirty = True
+        self._dll_version = -1
+        self.battery = np.ones(n)  # remaining charge, fraction of capacity
+        self._bat_watch = False  # some battery is below every threshold's range maximum (0.5)
+        self._bat_warned = np.zeros(n, dtype=np.int64)  # highest BatteryWarning announced
+        self._bat_acted = np.zeros(n, dtype=np.int64)  # highest BatteryWarning whose action ran
+        self._gf_breached = np.zeros(n, dtype=bool)  # action applied; cleared once back inside
+        self._gf_above_min = np.zeros(n, dtype=bool)  # climbed above the fence's min_altitude
+        self._fence_version = -1
+        self._fence_on = False
+        self._init_fence()
 
         # Links and stream scheduler.
         self._links: list[_Link] = []
@@ -419,6 +453,7 @@ class Emulator:
                 velocity=(float(v[0]), float(v[1]), float(v[2])),
                 position_world=(float(w[0]), float(w[1]), float(w[2])),
                 yaw_deg=math.degrees(float(self.phys.yaw[i])),
+                battery_remaining=float(self.battery[i]),
             )
 
     def registered_clients(self) -> list[tuple[int, int, int]]:
@@ -430,6 +465,51 @@ class Emulator:
         """Set a parameter of vehicle i locally (as PARAM_SET would); returns the stored value."""
         with self._lock:
             return self.params.set(i, name, value)
+
+    def flight_status(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mode, armed) of every vehicle, (n,) copies; mode indexes :data:`sitl.mavlink.px4.MODES`."""
+        with self._lock:
+            return self.mode.copy(), self.armed.copy()
+
+    # ------------------------------------------------------------------ injected faults
+
+    def cut_link(self, i: int, up: bool = True, down: bool = True) -> None:
+        """Cut every link of vehicle i: ``up`` drops each packet arriving for it before any handler,
+        ``down`` sends nothing from it (heartbeats, streams, acks, replies, UWB/detection messages).
+
+        The vehicle's autopilot runs on: its offboard-loss and data-link-loss failsafes see the silence.
+        The lockstep clock is not the vehicle's radio and passes a cut both ways (SWARM_STEP out,
+        SWARM_STEP_ACK in), so lockstep neither deadlocks nor races ahead of a client during a cut.
+        ``up`` and ``down`` both False restores the link. Dropped packets count in ``stats.cut_in`` /
+        ``stats.cut_out``.
+        """
+        with self._lock:
+            for link in self._vehicle_links(i):
+                link.cut_in, link.cut_out = bool(up), bool(down)
+
+    def restore_link(self, i: int) -> None:
+        """End a :meth:`cut_link` of vehicle i."""
+        self.cut_link(i, False, False)
+
+    def link_cut(self, i: int) -> tuple[bool, bool]:
+        """(up, down): whether vehicle i's uplink / downlink is cut."""
+        link = self._api_links[i]
+        return link.cut_in, link.cut_out
+
+    def set_battery(self, i: int, remaining_pct: float) -> None:
+        """Set vehicle i's remaining battery charge, per cent (0..100; a failing cell, a swap).
+
+        Crossing BAT_LOW_THR / BAT_CRIT_THR / BAT_EMERGEN_THR (fractions) announces the level at once;
+        the COM_LOW_BAT_ACT action of a level runs once, at the next step period in which the vehicle is
+        airborne. Below BAT_CRIT_THR the battery is unhealthy and arming is refused.
+        """
+        if not math.isfinite(remaining_pct):
+            raise ValueError("remaining_pct must be finite")
+        with self._lock:
+            self.battery[i] = min(max(float(remaining_pct), 0.0), 100.0) / 100.0
+            self._bat_watch = bool((self.battery < 0.5).any())  # 0.5: the thresholds' maximum
+            self._battery_update()
+            self._status_dirty = True
 
     # ------------------------------------------------------------------ real-time mode
 
@@ -608,6 +688,10 @@ class Emulator:
                 continue
             packets = link.outbox
             link.outbox = []
+            if link.cut_out:
+                packets = self._cut_packets(packets)
+                if not packets:
+                    continue
             if self._signer is not None:
                 packets = self._sign(link, packets)
             self.stats.packets_out += len(packets)
@@ -626,6 +710,12 @@ class Emulator:
                 for dg in datagrams:
                     self._sendto(link, dg, addr)
 
+    def _cut_packets(self, packets: list[bytes]) -> list[bytes]:
+        """What a cut downlink still carries: SWARM_STEP only (msgid at bytes 7..9 of a MAVLink 2 frame)."""
+        kept = [p for p in packets if p[7] | p[8] << 8 | p[9] << 16 == _SWARM_STEP_ID]
+        self.stats.cut_out += len(packets) - len(kept)
+        return kept
+
     def _next_seq(self, link: int) -> int:
         seq = int(self._seq[link]) & 0xFF
         self._seq[link] += 1
@@ -642,6 +732,9 @@ class Emulator:
 
     def _reply(self, link: _Link, addr: tuple[str, int], name: str, /, **values: Any) -> None:
         """Send one message straight to ``addr`` (answers addressed to one client)."""
+        if link.cut_out:
+            self.stats.cut_out += 1
+            return
         pkt = self._frame(link, name, **values)
         if self._signer is not None:
             pkt = self._sign(link, [pkt])[0]
@@ -695,11 +788,15 @@ class Emulator:
     def _vehicle_links(self, i: int) -> list[_Link]:
         return [lk for lk in self._links if lk.vehicle == i]
 
-    def _statustext(self, i: int, text: str, severity: int = 6) -> None:
-        """STATUSTEXT on every link of vehicle i (severity: MAV_SEVERITY, 6 INFO, 2 CRITICAL)."""
+    def _statustext(self, i: int, text: str, severity: int = 6, event: bool = False) -> None:
+        """STATUSTEXT on every link of vehicle i (severity: MAV_SEVERITY, 6 INFO, 2 CRITICAL).
+
+        Identical texts are rate-limited (wall clock) unless ``event``: a failsafe that fires once per
+        occurrence must be reported each time, also when lockstep runs many occurrences per wall second.
+        """
         now = time.monotonic()
         key = (i, text)
-        if now - self._statustext_last.get(key, -math.inf) < STATUSTEXT_REPEAT_S:
+        if not event and now - self._statustext_last.get(key, -math.inf) < STATUSTEXT_REPEAT_S:
             return
         self._statustext_last[key] = now
         raw = text.encode("ascii", "replace")[:50]
@@ -712,8 +809,12 @@ class Emulator:
         allowed = self.config.allowed_client_sysids
         known_peer = False
         checks = self._checks
+        cut = link.cut_in
         for msg in self.codec.parse(data, None if checks is None else checks[link.index]):
             self.stats.packets_in += 1
+            if cut and msg.msgid != _SWARM_STEP_ACK_ID:  # a cut uplink: only the lockstep clock passes
+                self.stats.cut_in += 1
+                continue
             if msg.sysid in self._foreign_sysids:
                 continue
             if (
@@ -754,7 +855,18 @@ class Emulator:
         return not component or fields.get("target_component", 0) in (0, 1)
 
     def _on_heartbeat(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
-        pass  # only refreshes the peer (done in _on_datagram)
+        # Refreshes the peer (done in _on_datagram); a ground station's also keeps the data link alive
+        # (PX4's GCS-connection check looks at HEARTBEATs of type GCS only, on any link).
+        if msg.fields["type"] != MAV_TYPE_GCS:
+            return
+        i = link.vehicle
+        if self._gcs_heard_us[i] < 0 or self._dll_latched[i]:
+            self._dll_dirty = True  # a vehicle starts being watched: its deadline may be the earliest
+        self._gcs_heard_us[i] = self._t_us
+        self._any_gcs = True
+        if self._dll_latched[i]:
+            self._dll_latched[i] = False
+            self._statustext(i, "Connection to ground control station regained", event=True)
 
     def _on_ping(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
         f = msg.fields
@@ -1082,12 +1194,16 @@ class Emulator:
                 reason = f"mode {mode.name} prevents arming"
             elif mode == Mode.OFFBOARD and not self._stream_fresh(i):
                 reason = "no offboard signal"
+            elif self.battery[i] < self.params.get(i, "BAT_CRIT_THR"):
+                reason = "battery critically low"  # PX4's battery check fails below BAT_CRIT_THR
             if reason is not None:
                 self._statustext(i, f"Arming denied: {reason}", 4)
                 return False
         self.armed[i] = True
         self.failsafe[i] = False
         self.arm_time_us[i] = self._t_us
+        # As PX4, a battery level already reached at arming (a forced arm) triggers no action in flight.
+        self._bat_acted[i] = max(int(self._bat_acted[i]), int(self._bat_warned[i]))
         self.airborne_since_arm[i] = not self.landed[i]
         if mode == Mode.HOLD:
             self.hold_pt[i] = self.phys.p[i]
@@ -1168,29 +1284,40 @@ class Emulator:
             self.land_xy[i] = (0.0, 0.0)
 
     def _offboard_lost(self, i: int) -> None:
-        action = int(self.params.get(i, "COM_OBL_RC_ACT"))
+        action = px4.offboard_loss_action(int(self.params.get(i, "COM_OBL_RC_ACT")))
+        self._failsafe(i, action)
+        self._statustext(i, f"Failsafe: offboard signal lost, {px4.FAILSAFE_NAMES[action]}", 2, event=True)
+
+    def _failsafe(self, i: int, action: FailsafeAction) -> None:
+        """Apply a failsafe action to vehicle i (NONE/WARN: nothing; the caller reports it).
+
+        A failsafe never steps down from a more severe mode the vehicle is already in: Hold or Return
+        leave a landing alone, Hold leaves a return alone (PX4 keeps the most severe active action).
+        """
+        if action <= FailsafeAction.WARN:
+            return
+        mode = int(self.mode[i])
+        if action in (FailsafeAction.HOLD, FailsafeAction.RTL) and (
+            mode == _LAND or (mode == _RTL and action == FailsafeAction.HOLD)
+        ):
+            self.failsafe[i] = True
+            return
         self.failsafe[i] = True
-        if action == 3:
+        if action == FailsafeAction.RTL:
             self._enter_mode(i, Mode.RTL)
-            what = "Return"
-        elif action == 4:
+        elif action == FailsafeAction.LAND:
             self._enter_mode(i, Mode.LAND)
-            what = "Land"
-        elif action == 6:
+        elif action == FailsafeAction.TERMINATE:
             self.terminated[i] = True
             self.armed[i] = False
             self.mode[i] = MODE_INDEX[Mode.TERMINATION]
-            what = "Terminate"
-        elif action == 7:
+        elif action == FailsafeAction.DISARM:
             self.armed[i] = False
             self.failsafe[i] = False
             self._enter_mode(i, Mode.HOLD)
-            what = "Disarm"
         else:
-            # 0-2 (Position/Altitude/Stabilized) need RC, which the emulator has not: Hold.
             self._enter_mode(i, Mode.HOLD)
-            what = "Hold"
-        self._statustext(i, f"Failsafe: offboard signal lost, {what}", 2)
+        self._status_dirty = True
 
     def _on_set_mode(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
         f = msg.fields
@@ -1464,6 +1591,8 @@ class Emulator:
         boundary = self._tick % self.substeps == 0
         if boundary:
             self._step += 1
+            if self._any_gcs or self._bat_watch or self._fence_version != self.params.version or self._fence_on:
+                self._step_checks(now)
             if self.sensors is not None:
                 self._emit_sensors(self.sensors.sense(self._step, self.phys.p + self.spawn))
             if self.config.clock is ClockMode.LOCKSTEP:
@@ -1539,6 +1668,161 @@ class Emulator:
         preflight &= now - self.arm_time_us >= t_prflt * 1e6
         for i in np.nonzero(preflight)[0]:
             self._disarm(int(i), "Disarmed by auto preflight disarming")
+
+    # ------------------------------------------------------------------ failsafes checked per step period
+
+    def _step_checks(self, now: int) -> None:
+        """Data-link loss, geofence and battery failsafes, once per step period (sim time ``now``, µs).
+
+        Per step rather than per physics tick: they are slow conditions (seconds, metres), PX4 checks
+        them at a few Hz too, and the quiet-tick batches stay free of them.
+        """
+        if self._any_gcs:
+            self._check_data_link(now)
+        if self._fence_version != self.params.version:
+            self._fence_on = self._fence_configured()
+        if self._fence_on:
+            self._check_geofence()
+        if self._bat_watch:
+            self._check_battery()
+
+    def _check_data_link(self, now: int) -> None:
+        heard = self._gcs_heard_us
+        prm = self.params
+        if now <= self._dll_next_us and not self._dll_dirty and self._dll_version == prm.version:
+            return  # with a GCS heartbeating, nearly every step ends here
+        # The earliest sim time a watched vehicle can have been silent for COM_DL_LOSS_T.
+        self._dll_dirty, self._dll_version = False, prm.version
+        watch = (heard >= 0) & ~self._dll_latched & (prm.column("NAV_DLL_ACT") != 0)
+        deadline = heard + (prm.column("COM_DL_LOSS_T") * 1e6).astype(np.int64)
+        self._dll_next_us = int(deadline[watch].min()) if watch.any() else 1 << 62
+        if now <= self._dll_next_us:
+            return
+        silent = (heard >= 0) & (now - heard > prm.column("COM_DL_LOSS_T") * 1e6)
+        due = silent & ~self._dll_latched & self.armed & ~self.landed & (prm.column("NAV_DLL_ACT") != 0)
+        if not due.any():
+            return  # silent, but on the ground: checked again next step
+        self._dll_dirty = True
+        for i in np.nonzero(due)[0].tolist():
+            self._dll_latched[i] = True
+            action = px4.data_link_loss_action(int(prm.get(i, "NAV_DLL_ACT")))
+            if action == FailsafeAction.NONE:
+                continue
+            self._failsafe(i, action)
+            self._statustext(i, f"Failsafe: no connection to GCS, {px4.FAILSAFE_NAMES[action]}", 2, event=True)
+
+    def _init_fence(self) -> None:
+        """Precompute the configured fence (world frame) for the vectorised checks."""
+        fence = self.config.geofence
+        self._fence = fence
+        self._fence_edges: tuple[np.ndarray, ...] | None = None
+        if fence is not None and fence.polygon is not None:
+            v = np.asarray(fence.polygon, dtype=np.float64)
+            w = np.roll(v, -1, axis=0)  # edge k runs from vertex k to vertex k+1
+            dy = w[:, 1] - v[:, 1]
+            # Horizontal edges never cross the ray's y: their slope factor is unused (0 avoids 0/0).
+            inv = np.divide(w[:, 0] - v[:, 0], dy, out=np.zeros_like(dy), where=dy != 0.0)
+            self._fence_edges = (v[:, 0], v[:, 1], w[:, 1], inv)
+
+    def _fence_configured(self) -> bool:
+        self._fence_version = self.params.version
+        prm = self.params
+        if not (prm.column("GF_ACTION") != 0).any():
+            return False
+        return self._fence is not None or bool(
+            (prm.column("GF_MAX_HOR_DIST") > 0).any() or (prm.column("GF_MAX_VER_DIST") > 0).any()
+        )
+
+    def _outside_fence(self) -> np.ndarray:
+        """(n,) vehicles outside the fence or the GF_MAX_* limits now."""
+        p = self.phys.p
+        alt = -p[:, 2]  # m above home
+        prm = self.params
+        hor, ver = prm.column("GF_MAX_HOR_DIST"), prm.column("GF_MAX_VER_DIST")
+        out = ((hor > 0) & (np.hypot(p[:, 0], p[:, 1]) > hor)) | ((ver > 0) & (alt > ver))
+        fence = self._fence
+        if fence is None:
+            return out
+        x = p[:, 0] + self.spawn[:, 0]  # world frame
+        y = p[:, 1] + self.spawn[:, 1]
+        if fence.circle_center is not None and fence.circle_radius is not None:
+            cx, cy = fence.circle_center
+            out |= np.hypot(x - cx, y - cy) > fence.circle_radius
+        if self._fence_edges is not None:
+            # Ray casting towards +x: an odd number of edge crossings is inside.
+            x0, y0, y1, inv = self._fence_edges
+            yy = y[:, None]
+            spans = (y0 > yy) != (y1 > yy)
+            crossing = spans & (x[:, None] < x0 + (yy - y0) * inv)
+            out |= crossing.sum(axis=1) % 2 == 0
+        if fence.max_altitude is not None:
+            out |= alt > fence.max_altitude
+        if fence.min_altitude is not None:
+            out |= self._gf_above_min & (alt < fence.min_altitude)
+        return out
+
+    def _check_geofence(self) -> None:
+        mode = self.mode
+        flying = self.armed & ~self.landed
+        fence = self._fence
+        if fence is not None and fence.min_altitude is not None:
+            # The floor counts once the vehicle climbed above it; a landing or a new takeoff starts over.
+            self._gf_above_min &= flying
+            self._gf_above_min |= flying & (-self.phys.p[:, 2] > fence.min_altitude)
+        if not flying.any() and not self._gf_breached.any():
+            return
+        outside = self._outside_fence()
+        landing = (mode == _LAND) | ((mode == _RTL) & (self.rtl_phase == 2))
+        new = outside & flying & ~landing & ~self._gf_breached
+        self._gf_breached &= outside & self.armed  # re-armed once back inside (or disarmed)
+        for i in np.nonzero(new)[0].tolist():
+            action = px4.geofence_action(int(self.params.get(i, "GF_ACTION")))
+            if action == FailsafeAction.NONE:
+                continue
+            self._gf_breached[i] = True
+            self._failsafe(i, action)
+            self._statustext(i, f"Geofence breached, {px4.FAILSAFE_NAMES[action]}", 2, event=True)
+
+    def _battery_levels(self) -> np.ndarray:
+        """(n,) BatteryWarning level of each battery under the BAT_*_THR thresholds."""
+        prm = self.params
+        b = self.battery
+        return (
+            (b < prm.column("BAT_LOW_THR")).astype(np.int64)
+            + (b < prm.column("BAT_CRIT_THR"))
+            + (b < prm.column("BAT_EMERGEN_THR"))
+        )
+
+    def _battery_update(self) -> None:
+        """Announce newly reached battery levels (each once); a recharged battery warns again."""
+        levels = self._battery_levels()
+        lower = levels < self._bat_warned
+        if lower.any():
+            self._bat_warned[lower] = levels[lower]
+            np.minimum(self._bat_acted, levels, out=self._bat_acted)
+        for i in np.nonzero(levels > self._bat_warned)[0].tolist():
+            self._bat_warned[i] = levels[i]
+            self._battery_warning(i, BatteryWarning(int(levels[i])))
+
+    def _battery_warning(self, i: int, level: BatteryWarning) -> None:
+        if level == BatteryWarning.LOW:
+            self._statustext(i, "Low battery level", 4, event=True)
+        elif level == BatteryWarning.CRITICAL:
+            self._statustext(i, "Critical battery level", 2, event=True)
+        elif level == BatteryWarning.EMERGENCY:
+            self._statustext(i, "Emergency battery level", 2, event=True)
+
+    def _check_battery(self) -> None:
+        self._battery_update()  # the thresholds may have changed
+        due = (self._bat_warned > self._bat_acted) & self.armed & ~self.landed
+        for i in np.nonzero(due)[0].tolist():
+            level = BatteryWarning(int(self._bat_warned[i]))
+            self._bat_acted[i] = level
+            action = px4.battery_action(int(self.params.get(i, "COM_LOW_BAT_ACT")), level)
+            if action <= FailsafeAction.WARN:
+                continue  # announced when the level was reached
+            self._failsafe(i, action)
+            self._statustext(i, f"Failsafe: battery {level.name.lower()}, {px4.FAILSAFE_NAMES[action]}", 2, event=True)
 
     def _loss_t_us(self) -> np.ndarray:
         if self._loss_version != self.params.version:
@@ -1726,17 +2010,27 @@ class Emulator:
         r["onboard_control_sensors_present"] = px4.SENSORS_PRESENT
         r["onboard_control_sensors_enabled"] = px4.SENSORS_PRESENT
         health = np.full(len(v), px4.SENSORS_HEALTH_OK, dtype=np.uint32)
-        armable = self._armable(v)
+        critical = self._battery_critical(v)
+        health[critical] &= ~np.uint32(px4.SENSOR_BATTERY)
+        armable = self._armable(v) & ~critical
         health[~armable] &= ~np.uint32(px4.SENSOR_PREARM_CHECK)
         r["onboard_control_sensors_health"] = health
         r["load"] = 200  # 20 %
-        r["voltage_battery"] = 16200
+        r["voltage_battery"] = self._battery_mv(v)
         r["current_battery"] = -1
-        r["battery_remaining"] = 100
+        r["battery_remaining"] = np.round(self.battery[v] * 100.0)
         return r
 
     def _armable(self, v: np.ndarray) -> np.ndarray:
         return ~px4.PREVENT_ARMING_TABLE[self.mode[v]] & ~self.terminated[v]
+
+    def _battery_critical(self, v: np.ndarray) -> np.ndarray:
+        """Batteries below BAT_CRIT_THR: unhealthy, and PX4 refuses to arm on them."""
+        return self.battery[v] < self.params.column("BAT_CRIT_THR")[v]
+
+    def _battery_mv(self, v: np.ndarray) -> np.ndarray:
+        """Pack voltage, mV, from the remaining charge (linear per-cell model)."""
+        return np.round(BAT_CELLS * 1000.0 * (BAT_V_EMPTY + (BAT_V_CHARGED - BAT_V_EMPTY) * self.battery[v]))
 
     def _enc_extended_sys_state(self, v: np.ndarray) -> np.ndarray:
         r = self._rows("EXTENDED_SYS_STATE", len(v))
@@ -1861,14 +2155,15 @@ class Emulator:
         r["current_consumed"] = -1
         r["energy_consumed"] = -1
         r["temperature"] = 32767  # INT16_MAX: unknown
-        volts = np.full(10, 65535, dtype=np.uint16)
-        volts[0] = 16200
+        volts = np.full((len(v), 10), 65535, dtype=np.uint16)
+        volts[:, 0] = self._battery_mv(v)
         r["voltages"] = volts
         r["current_battery"] = -1
         r["battery_function"] = 1  # MAV_BATTERY_FUNCTION_ALL
         r["type"] = 1  # MAV_BATTERY_TYPE_LIPO
-        r["battery_remaining"] = 100
-        r["charge_state"] = 1  # MAV_BATTERY_CHARGE_STATE_OK
+        r["battery_remaining"] = np.round(self.battery[v] * 100.0)
+        # MAV_BATTERY_CHARGE_STATE: OK 1, LOW 2, CRITICAL 3, EMERGENCY 4 (the warning level + 1)
+        r["charge_state"] = self._battery_levels()[v] + 1
         return r
 
     def _enc_vfr_hud(self, v: np.ndarray) -> np.ndarray:

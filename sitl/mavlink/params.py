@@ -68,8 +68,22 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "auto-disarm delay after landing, s (<= 0 off)"),
     _f("COM_DISARM_PRFLT", 10.0, -1.0, 30.0, "auto-disarm delay when armed but not taking off, s (<= 0 off)"),
     _i("COM_RCL_EXCEPT", 0, 0, 31, "RC-loss exceptions (stored only)"),
-    _i("NAV_DLL_ACT", 0, 0, 6, "GCS-loss action (stored only; 0 disabled)"),
+    _i("COM_DL_LOSS_T", 10, 5, 300, "GCS data-link loss timeout (no GCS HEARTBEAT), s"),
+    _i("NAV_DLL_ACT", 0, 0, 6, "GCS-loss action (0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm)"),
     _f("RTL_RETURN_ALT", 60.0, 0.0, 150.0, "minimum RTL return altitude above home, m"),
+    _i(
+        "COM_LOW_BAT_ACT",
+        0,
+        0,
+        3,
+        "battery failsafe (0 warning, 1 Return, 2 Land, 3 Return at critical / Land at emergency)",
+    ),
+    _f("BAT_LOW_THR", 0.15, 0.12, 0.5, "low battery threshold, fraction of capacity"),
+    _f("BAT_CRIT_THR", 0.07, 0.05, 0.5, "critical battery threshold, fraction (arming refused below)"),
+    _f("BAT_EMERGEN_THR", 0.05, 0.03, 0.5, "emergency battery threshold, fraction"),
+    _i("GF_ACTION", 2, 0, 5, "geofence breach action (0 none, 1 warning, 2 Hold, 3 Return, 4 Terminate, 5 Land)"),
+    _f("GF_MAX_HOR_DIST", 0.0, 0.0, 10000.0, "maximum horizontal distance from home, m (0 off)"),
+    _f("GF_MAX_VER_DIST", 0.0, 0.0, 10000.0, "maximum height above home, m (0 off)"),
 )
 
 PARAM_INDEX: dict[str, int] = {p.name: i for i, p in enumerate(PARAM_DEFS)}

@@ -174,3 +174,68 @@ CAPABILITIES = (
 
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
 """Reported PX4 version v1.15.0, type 255 (official release), as QGC parses it."""
+
+
+class FailsafeAction(IntEnum):
+    """What a failsafe does, ordered by severity (PX4's failsafe framework ``Action``)."""
+
+    NONE = 0
+    WARN = 1
+    HOLD = 2
+    RTL = 3
+    LAND = 4
+    TERMINATE = 5
+    DISARM = 6
+
+
+FAILSAFE_NAMES = {
+    FailsafeAction.WARN: "Warning",
+    FailsafeAction.HOLD: "Hold",
+    FailsafeAction.RTL: "Return",
+    FailsafeAction.LAND: "Land",
+    FailsafeAction.TERMINATE: "Terminate",
+    FailsafeAction.DISARM: "Disarm",
+}
+
+_A = FailsafeAction
+# COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized need RC, which the emulator has not: Hold, as 5.
+_OFFBOARD_LOSS = {0: _A.HOLD, 1: _A.HOLD, 2: _A.HOLD, 3: _A.RTL, 4: _A.LAND, 5: _A.HOLD, 6: _A.TERMINATE,
+                  7: _A.DISARM}
+# NAV_DLL_ACT (4 was a removed "auto recovery": PX4 treats unknown values as no action).
+_DATA_LINK_LOSS = {1: _A.HOLD, 2: _A.RTL, 3: _A.LAND, 5: _A.TERMINATE, 6: _A.DISARM}
+_GEOFENCE = {1: _A.WARN, 2: _A.HOLD, 3: _A.RTL, 4: _A.TERMINATE, 5: _A.LAND}
+
+
+def offboard_loss_action(com_obl_rc_act: int) -> FailsafeAction:
+    """COM_OBL_RC_ACT -> action (unknown values: Hold)."""
+    return _OFFBOARD_LOSS.get(com_obl_rc_act, _A.HOLD)
+
+
+def data_link_loss_action(nav_dll_act: int) -> FailsafeAction:
+    """NAV_DLL_ACT -> action (0 and unknown values: none)."""
+    return _DATA_LINK_LOSS.get(nav_dll_act, _A.NONE)
+
+
+def geofence_action(gf_action: int) -> FailsafeAction:
+    """GF_ACTION -> action (0: none)."""
+    return _GEOFENCE.get(gf_action, _A.NONE)
+
+
+class BatteryWarning(IntEnum):
+    """PX4 battery warning levels (battery_status.warning); BATTERY_STATUS.charge_state is this + 1."""
+
+    NONE = 0
+    LOW = 1
+    CRITICAL = 2
+    EMERGENCY = 3
+
+
+def battery_action(com_low_bat_act: int, level: BatteryWarning) -> FailsafeAction:
+    """COM_LOW_BAT_ACT at a warning level, as PX4's Failsafe::fromBatteryWarningActParam:
+    1 Return at critical and emergency, 2 Land at both, 3 Return at critical and Land at emergency,
+    0 (and the low level always) a warning only."""
+    if level <= BatteryWarning.LOW or com_low_bat_act not in (1, 2, 3):
+        return _A.WARN if level > BatteryWarning.NONE else _A.NONE
+    if com_low_bat_act == 2 or (com_low_bat_act == 3 and level == BatteryWarning.EMERGENCY):
+        return _A.LAND
+    return _A.RTL

@@ -8,11 +8,17 @@ metrics need (true positions, velocities, the target, visibility) at every step 
 Frames: mission world x is NED north, y is NED east, altitude is -z (the ground is z = 0); the
 emulator spawns vehicle i at ``initial_positions[i]`` (its home, the origin of its local NED frame).
 
-The mission clock (target motion, occlusion windows) starts at the first step period in which every
-vehicle is armed in Offboard, i.e. when the swarm takes control; until then the target waits at its
-initial position. From that step on, the noise comes from the same generators, in the same order, as
-a headless run of the mission with the same seed (:func:`swarmctl.runtime.sim.seeds`), so a lockstep
+The mission clock (target motion, occlusion windows, faults) starts at the first step period in which
+every vehicle is armed in Offboard, i.e. when the swarm takes control; until then the target waits at
+its initial position. From that step on, the noise comes from the same generators, in the same order,
+as a headless run of the mission with the same seed (:func:`swarmctl.runtime.sim.seeds`), so a lockstep
 flight sees the headless run's range and camera noise.
+
+The mission's MAVLink faults act on the emulator at mission time t = k * period (k = mission step;
+nothing before the clock starts), on the schedule of :class:`sitl.faults.Faults`: ``link_cut`` cuts a
+vehicle's link (:meth:`Emulator.cut_link`), ``vehicle_lost`` cuts it both ways and takes the vehicle
+out of the sensor world (no ranges to or from it, no detection of the target) while its autopilot flies
+on its own failsafes, ``low_battery`` sets its battery (:meth:`Emulator.set_battery`).
 """
 
 from __future__ import annotations
@@ -26,33 +32,60 @@ from numpy.typing import NDArray
 
 from sitl import sensors
 from sitl.faults import Faults, fault_rng
-from sitl.mavlink.config import ClockMode, EmulatorConfig, PortLayout, VehicleProfile
-from sitl.mavlink.px4 import Mode
+from sitl.mavlink.config import ClockMode, EmulatorConfig, Geofence, PortLayout, VehicleProfile
+from sitl.mavlink.px4 import MODE_INDEX, MODES, Mode
 from sitl.mavlink.sensing import SwarmSensorFrame
 from sitl.target import Target
 from swarmctl.config.mission import Mission
 from swarmctl.config.vehicle import VehicleProfile as Airframe
-from swarmctl.core import graph
 from swarmctl.runtime.sim import seeds
 
 FloatArray = NDArray[np.float64]
 
+MODE_NAMES: tuple[str, ...] = (*(m.name for m in MODES), "UNKNOWN")
+"""Names of the truth's ``mode`` codes: PX4 mode names (HOLD, LAND, OFFBOARD, ...) by index; the last,
+UNKNOWN, is recorded when no emulator is attached."""
+_UNKNOWN_MODE = len(MODES)
+_OFFBOARD = MODE_INDEX[Mode.OFFBOARD]
+
 
 class _Vehicles(Protocol):
-    """What the provider reads from the emulator it is attached to (``sitl.mavlink.Emulator``)."""
+    """What the provider reads from and does to the emulator it is attached to (``sitl.mavlink.Emulator``)."""
 
-    def vehicle(self, i: int) -> Any: ...
+    def flight_status(self) -> tuple[np.ndarray, np.ndarray]: ...
 
     def velocities(self) -> np.ndarray: ...
+
+    def cut_link(self, i: int, up: bool = True, down: bool = True) -> None: ...
+
+    def restore_link(self, i: int) -> None: ...
+
+    def set_battery(self, i: int, remaining_pct: float) -> None: ...
+
+
+def geofence(mission: Mission) -> Geofence | None:
+    """The emulator's fence from ``mission.geofence`` (world frame, altitudes above home; None: none)."""
+    g = mission.geofence
+    if g is None:
+        return None
+    return Geofence(
+        circle_center=None if g.circle is None else (float(g.circle.center[0]), float(g.circle.center[1])),
+        circle_radius=None if g.circle is None else float(g.circle.radius),
+        polygon=None if g.polygon is None else tuple((float(x), float(y)) for x, y in g.polygon),
+        min_altitude=None if g.min_altitude is None else float(g.min_altitude),
+        max_altitude=None if g.max_altitude is None else float(g.max_altitude),
+    )
 
 
 def emulator_config(
     mission: Mission, airframe: Airframe, *, ports: PortLayout, clock: ClockMode, **kwargs: Any
 ) -> EmulatorConfig:
     """The emulator for a mission: one vehicle per ``initial_positions`` entry (x north, y east),
-    sysids 1..n, the mission period as step period and the vehicle profile's limits as airframe caps."""
+    sysids 1..n, the mission period as step period, the vehicle profile's limits as airframe caps and
+    the mission's geofence."""
     n = mission.vehicles.count
     caps = VehicleProfile(max_speed_xy=airframe.max_speed, max_acc_xy=airframe.max_accel)
+    kwargs.setdefault("geofence", geofence(mission))
     return EmulatorConfig(
         spawn_world=tuple((float(x), float(y)) for x, y in mission.vehicles.initial_positions),
         ports=ports,
@@ -81,7 +114,12 @@ class WorldSensors:
         self._rng_idle = rng_setup.spawn(1)[0]  # noise before the mission starts: leaves the others untouched
         self.target = Target(mission.target, mission.period, rng_target)
         self.faults = Faults(mission, fault_rng(mission.seed))
-        self.nbr, _, self.used = graph.neighbour_table(mission.adjacency())
+        # The agents' slots: the graph's edges, then (topology.rewire) its bypass edges, as World ranges them.
+        table = mission.slots()
+        self.nbr, self.used = table.ids, table.used
+        self._primary_slots = table.primary_slots
+        self._rng_bypass = sensors.bypass_rng(mission.seed)  # the bypass edges' own noise stream, as World's
+        self._bypass_shape = (self.n, self.nbr.shape[1] - table.primary_slots)
         obstacles = mission.world.obstacles
         self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2)
         self._radii = np.array([o.radius for o in obstacles], dtype=float)
@@ -92,66 +130,96 @@ class WorldSensors:
         self.start_step: int | None = None
         """Emulator step at which the mission clock started (None: not yet)."""
         self._rows: list[tuple[Any, ...]] = []
+        self._cut = np.zeros((self.n, 2), dtype=bool)  # (up, down) applied to the emulator
+        self._battery = np.full(self.n, np.nan)  # per cent applied to the emulator (NaN: untouched)
+        self._no_status = (np.full(self.n, _UNKNOWN_MODE, dtype=np.int64), np.zeros(self.n, dtype=bool))
 
     def attach(self, emulator: _Vehicles) -> None:
         """Read modes and velocities from ``emulator``; without it the mission starts at the first period."""
         self._emulator = emulator
 
-    def _swarm_in_control(self) -> bool:
-        emu = self._emulator
-        if emu is None:
-            return True
-        for i in range(self.n):
-            state = emu.vehicle(i)
-            if not state.armed or state.mode != Mode.OFFBOARD:
-                return False
-        return True
+    def _apply_faults(self, emu: _Vehicles, t: float) -> None:
+        """Bring the emulator's link cuts and batteries to the mission's schedule at mission time ``t``."""
+        cut = self.faults.link_cut(t)
+        if cut is not None:
+            want = np.column_stack(cut)
+            for i in np.nonzero((want != self._cut).any(axis=1))[0].tolist():
+                up, down = bool(want[i, 0]), bool(want[i, 1])
+                if up or down:
+                    emu.cut_link(i, up, down)
+                else:
+                    emu.restore_link(i)
+            self._cut = want
+        battery = self.faults.battery(t)
+        if battery is not None:
+            for i in np.nonzero(np.isfinite(battery) & (battery != self._battery))[0].tolist():
+                emu.set_battery(i, float(battery[i]))
+                self._battery[i] = battery[i]
 
     def sense(self, step: int, positions_world: np.ndarray) -> SwarmSensorFrame:
         """Sensor frame of emulator step ``step`` from the true positions (n, 3), world NED, m."""
-        if self.start_step is None and self._swarm_in_control():
-            self.start_step = step
+        emu = self._emulator
+        mode, armed = self._no_status if emu is None else emu.flight_status()
+        if self.start_step is None and (emu is None or bool((armed & (mode == _OFFBOARD)).all())):
+            self.start_step = step  # the swarm took control: every vehicle armed in Offboard
         k = -1 if self.start_step is None else step - self.start_step
+        t = k * self.period_s
+        alive = None
+        if k >= 0:
+            alive = self.faults.alive(t)
+            if emu is not None:
+                self._apply_faults(emu, t)
         while self.target.k < k:
             self.target.step()
         s = self.mission.sensors
         rng = self._rng_sense if k >= 0 else self._rng_idle
         # One draw per step, shaped as World.sense's (its odometry columns stay unused: the
         # autopilot's odometry is the emulator's exact state).
-        noise = rng.standard_normal((self.n, 4 + self.nbr.shape[1]))
+        noise = rng.standard_normal((self.n, 4 + self._primary_slots))
         p = np.asarray(positions_world, dtype=np.float64)
         xy = p[:, :2]
         p3 = p.copy()
         p3[:, 2] = -p[:, 2]  # altitude up, as World.position3 (only differences of it matter)
         alt = p3[:, 2]
-        d = sensors.ranges(p3, self.nbr, self.used, s.range_noise * noise[:, 4:])
+        range_noise = s.range_noise * noise[:, 4:]
+        if self._bypass_shape[1]:
+            extra = (self._rng_bypass if k >= 0 else self._rng_idle).standard_normal(self._bypass_shape)
+            range_noise = np.hstack([range_noise, s.range_noise * extra])
+        d = sensors.ranges(p3, self.nbr, self.used, range_noise)
         if k >= 0:
-            d = self.faults.ranges(d, k * self.period_s)
+            d = self.faults.ranges(d, t)
+        if alive is not None:  # a lost vehicle neither ranges nor is ranged (as World.sense)
+            d = np.where(alive[:, None] & alive[self.nbr], d, np.nan)
         p0 = self.target.position.copy()
         visible = sensors.visible(
-            xy, alt, p0, s.camera_fov_deg, self._centers, self._radii, self.faults.occluded(k * self.period_s)
+            xy, alt, p0, s.camera_fov_deg, self._centers, self._radii, self.faults.occluded(t)
         )
+        if alive is not None:
+            visible = visible & alive
         rel = np.empty((self.n, 3))
         rel[:, :2] = p0[None, :] - xy - s.target_noise * noise[:, 2:4]  # minus the headless q_i0 noise
         rel[:, 2] = alt  # the target is on the ground, z = 0
         if k >= 0:
             # the camera vector points at the target (p_0 - p_i): a false one is off by the same bias
-            rel = self.faults.detections(rel, k * self.period_s)
+            rel = self.faults.detections(rel, t)
         std = s.range_noise
         ranges = [
             [(j, r, std) for j, r in zip(peers, row, strict=True) if r == r]  # NaN: slot unused
             for peers, row in zip(self._peers, d.tolist(), strict=True)
         ]
-        vel = self._emulator.velocities() if self._emulator is not None else self._no_velocity
-        self._rows.append((step, k, p3, vel, p0, self.target.velocity.copy(), visible))
+        vel = emu.velocities() if emu is not None else self._no_velocity
+        self._rows.append((step, k, p3, vel, p0, self.target.velocity.copy(), visible, mode, armed))
         return SwarmSensorFrame(
             ranges=ranges, target_ned=rel, target_valid=visible, target_std=self._target_std
         )
 
     def truth(self) -> dict[str, np.ndarray]:
         """Per emulator step: ``step`` (S,), ``mission_step`` (S,; -1 before the start), ``p``/``v`` (S, n, 3)
-        world NED m and m/s, ``p0``/``v0`` (S, 2) target world x/y, ``visible`` (S, n)."""
+        world NED m and m/s, ``p0``/``v0`` (S, 2) target world x/y, ``visible`` (S, n), ``mode`` (S, n)
+        codes into ``mode_names`` (e.g. ``mode_names[mode[s, i]] == "HOLD"``) and ``armed`` (S, n), read
+        at the step boundary after the step's failsafes."""
         n = self.n
+        names = np.array(MODE_NAMES)
         if not self._rows:
             return {
                 "step": np.zeros(0, dtype=np.int64),
@@ -161,6 +229,9 @@ class WorldSensors:
                 "p0": np.zeros((0, 2)),
                 "v0": np.zeros((0, 2)),
                 "visible": np.zeros((0, n), dtype=bool),
+                "mode": np.zeros((0, n), dtype=np.int64),
+                "armed": np.zeros((0, n), dtype=bool),
+                "mode_names": names,
             }
         cols = list(zip(*self._rows, strict=True))
         p = np.stack(cols[2])
@@ -173,6 +244,9 @@ class WorldSensors:
             "p0": np.stack(cols[4]),
             "v0": np.stack(cols[5]),
             "visible": np.stack(cols[6]),
+            "mode": np.stack(cols[7]).astype(np.int64),
+            "armed": np.stack(cols[8]),
+            "mode_names": names,
         }
 
     def save_truth(self, path: Path) -> None:
