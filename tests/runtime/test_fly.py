@@ -30,6 +30,7 @@ from tests.conftest import MISSIONS, ROOT, free_port_block, mission
 T = 0.1
 PER_VEHICLE = [
     "connected",
+    "failsafe_params",
     "preflight_ok",
     "arm",
     "takeoff",
