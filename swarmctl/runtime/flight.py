@@ -627,6 +627,10 @@ class Flight:
             problems = preflight_problems(tel, self.cfg)
             if problems:
                 raise PreflightError(f"cannot rejoin: {problems[0][1]}", vehicle=v.vid, check=problems[0][0])
+            if tel.mode == "OFFBOARD":
+                # PX4 goes back to the user's mode after a failsafe landing: Offboard, which refuses to arm
+                # without a setpoint stream. Arm in Hold, as at the start.
+                yield from self.command(v, cmds.set_mode("HOLD"))
             yield from self._arm(v)
             yield from self._takeoff(v)
         yield from self._offboard(v)
