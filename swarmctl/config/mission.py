@@ -130,6 +130,9 @@ class DkfConfig(Section):
     """How much an aligned neighbour measurement counts: by its learnt error, or like a direct one (paper)."""
     min_measurement_std: Pos = 0.001
     """m: floor of the noise std the filter assumes (noise-free missions still need R > 0)."""
+    consensus_gate: Pos | None = 10.0
+    """m: a neighbour whose aligned target estimate is farther than this from the agent's own prediction
+    is left out of its consensus and indirect measurements (null: every neighbour counts, as the paper)."""
 
 
 class EstimatorConfig(Section):
@@ -169,6 +172,10 @@ class ControllerConfig(Section):
     collision: CollisionConfig | None = None
     range_gate: Pos | None = 0.1
     """An edge enters u_trac only while | |p_hat_ij| - d_ij | <= range_gate * d_ij (null: always, as the paper)."""
+    formation_gate: Pos | None = 10.0
+    """m: an edge enters u_trac only while |p_hat_ij - (p*_i - p*_j)| <= formation_gate, so that a vehicle far
+    out of place (back from an absence) flies back to its slot instead of pulling its neighbours to it (null:
+    always, as the paper). Keep it above the formation errors of the start: about 2 rho on track.yaml."""
     allow_unproven_gains: Bool = False
 
 

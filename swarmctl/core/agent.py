@@ -61,6 +61,9 @@ class AgentParams:
     """Bound on trace(Gamma)."""
     consensus_gain: float
     """DKF epsilon."""
+    consensus_gate: float | None = None
+    """m: neighbours whose aligned target estimate is farther than this from the agent's own prediction
+    are left out of its DKF (once it has an estimate of its own); None: all count (the paper)."""
     p0: float
     """DKF P_0 = p0 I."""
     transition: FloatArray
@@ -106,6 +109,8 @@ class AgentParams:
     """Weight indirect target measurements by their learnt error (False: the paper's R_j0 = R)."""
     range_gate: float | None = None
     """Use an edge in the controller only while | |p_hat_ij| - d_ij | <= range_gate * d_ij (None: always)."""
+    formation_gate: float | None = None
+    """m: use an edge in the controller only while |p_hat_ij - (p*_i - p*_j)| <= formation_gate (None: always)."""
     outlier_gate: float | None = None
     """RLSE consistency gate (relative_localization.update); None: every range is used (the paper)."""
     std_range: float = 0.0
@@ -529,11 +534,17 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     # eqs. z_x_change and correctDKF
     lag = (age * usable * t)[..., None]
     shift = (lag * (v_j - v0_j) + p_ij) * usable[..., None]
-    q_valid = usable & nb.q_valid
     target_aligned = x_bar_j[..., :4].copy()
     target_aligned[..., P] += shift
-    if rewired:
-        target_aligned = np.where(usable[..., None], target_aligned, 0.0)
+    dkf_use = usable
+    if p.consensus_gate is not None:
+        # A neighbour that sees the target somewhere else entirely (back from an absence with a stale
+        # filter, or diverged) must not drag us along; an agent without an estimate of its own takes theirs.
+        off = np.hypot(target_aligned[..., 0] - s.x_bar[:, None, 0], target_aligned[..., 1] - s.x_bar[:, None, 1])
+        dkf_use = usable & ((off <= p.consensus_gate) | ~s.initialised[:, None])
+    if rewired or p.consensus_gate is not None:
+        target_aligned = np.where(dkf_use[..., None], target_aligned, 0.0)
+    q_valid = dkf_use & nb.q_valid
     q_aligned = np.where(q_valid[..., None], nb.q + shift, 0.0)
     ind_var = s.ind_var
     if p.adaptive_indirect:
@@ -555,7 +566,7 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
         q_valid=q_valid,
         q_precision=precision,
         target_aligned=target_aligned,
-        usable=usable,
+        usable=dkf_use,
     )
     # delta_i,k = T v_i,k-1 under eq. dynamic, while H x_k = T v_i,k = T v_i,k-1 + T^2 u_i,k-1.
     x_hat, cov = target_filter.correct(
@@ -597,14 +608,30 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: Inbox) -> tupl
     if p.range_gate is not None:
         # An edge steers the vehicle only once its estimate agrees with the measured range.
         a_ij = a_ij * (np.abs(np.hypot(p_ij[..., 0], p_ij[..., 1]) - d_plane) <= p.range_gate * d_plane)
+    p_star_ij = p_star[:, :1] - p_star[:, 1:]
+    if p.formation_gate is not None:
+        # A neighbour far out of its place comes back on its own: it does not drag this vehicle along.
+        out_of_place = np.hypot(p_ij[..., 0] - p_star_ij[..., 0], p_ij[..., 1] - p_star_ij[..., 1])
+        a_ij = a_ij * (out_of_place <= p.formation_gate)
+    p_i0 = x_hat[:, P]
+    if p.formation_gate is not None:
+        # Far from its slot (back from an absence), a vehicle approaches no faster than it can brake at
+        # U_trac: the target term's position error is shaped as sqrt(2 U_trac d) k_v / k_p beyond the knee.
+        e = p_i0 - p_star[:, 0]
+        d = np.hypot(e[:, 0], e[:, 1])
+        far = d > p.formation_gate
+        if far.any():
+            want = p.kv * np.sqrt(2.0 * p.u_trac * d) / p.kp
+            scale = np.where(far, np.minimum(1.0, want / np.maximum(d, 1e-12)), 1.0)
+            p_i0 = p_star[:, 0] + e * scale[:, None]
     u_trac = controller.tracking_term(
         p_ij,
-        p_star[:, :1] - p_star[:, 1:],
+        p_star_ij,
         v_i,
         v_j,
         v_star[:, :1] - v_star[:, 1:],
         a_ij,
-        x_hat[:, P],
+        p_i0,
         p_star[:, 0],
         x_hat[:, V0],
         v_star[:, 0],

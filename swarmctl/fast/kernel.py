@@ -278,6 +278,11 @@ def _update(
     primary,
     through,
     has_through,
+    initialised,
+    cgate,
+    has_cgate,
+    fgate,
+    has_fgate,
 ):  # pragma: no cover - compiled
     b_n, d_n = used.shape
     n = phase_theta.shape[1]
@@ -304,6 +309,7 @@ def _update(
     qv = np.zeros(d_n)
     usable = np.zeros(d_n)
     fresh = np.zeros(d_n)
+    dkf = np.zeros(d_n)
     age = np.zeros(d_n)
     qa = np.zeros((d_n, 2))
     prec = np.zeros(d_n)
@@ -314,7 +320,6 @@ def _update(
     gains = np.zeros(n)
     for b in range(b_n):
         # agent.update: ages and usable slots
-        n_use = 0
         for d in range(d_n):
             st = inbox[b, d, STAMP]
             age[d] = k - st
@@ -330,8 +335,6 @@ def _update(
                         gone = True
                 ok_d = gone
             usable[d] = 1.0 if ok_d else 0.0
-            if ok_d:
-                n_use += 1
         have_di = math.isfinite(delta[b, 0] + delta[b, 1])
         di0 = delta[b, 0] if have_di else t * x_bar[b, 4]
         di1 = delta[b, 1] if have_di else t * x_bar[b, 5]
@@ -409,14 +412,21 @@ def _update(
             lag = age[d] * t if u else 0.0
             s0 = (lag * (vj[d, 0] - v00) + p_cur[b, d, 0]) if u else 0.0
             s1 = (lag * (vj[d, 1] - v01) + p_cur[b, d, 1]) if u else 0.0
-            q_ok = u and inbox[b, d, Q_VALID] > 0.5
-            qv[d] = 1.0 if q_ok else 0.0
-            qa[d, 0] = inbox[b, d, 5] + s0 if q_ok else 0.0
-            qa[d, 1] = inbox[b, d, 6] + s1 if q_ok else 0.0
             ta[d, 0] = (inbox[b, d, 8] if u else 0.0) + s0
             ta[d, 1] = (inbox[b, d, 9] if u else 0.0) + s1
             ta[d, 2] = v00 if u else 0.0
             ta[d, 3] = v01 if u else 0.0
+            # agent.update: the consensus gate (a neighbour far off our own prediction is left out)
+            if u and has_cgate and initialised[b]:
+                if not math.hypot(ta[d, 0] - x_bar[b, 0], ta[d, 1] - x_bar[b, 1]) <= cgate:
+                    u = False
+            dkf[d] = 1.0 if u else 0.0
+            if not u:
+                ta[d, 0], ta[d, 1], ta[d, 2], ta[d, 3] = 0.0, 0.0, 0.0, 0.0
+            q_ok = u and inbox[b, d, Q_VALID] > 0.5
+            qv[d] = 1.0 if q_ok else 0.0
+            qa[d, 0] = inbox[b, d, 5] + s0 if q_ok else 0.0
+            qa[d, 1] = inbox[b, d, 6] + s1 if q_ok else 0.0
             if adaptive:
                 iv = iv_out[b, d]
                 if math.isnan(iv):
@@ -435,15 +445,17 @@ def _update(
         q0 = (target[b, 0] if valid[b] else 0.0) * w_own
         q1 = (target[b, 1] if valid[b] else 0.0) * w_own
         diff = np.zeros(4)
+        n_dkf = 0
         for d in range(d_n):
             w = prec[d] * qv[d]
             lam_q += w
             q0 += qa[d, 0] * w
             q1 += qa[d, 1] * w
-            if usable[d] > 0.5:
+            if dkf[d] > 0.5:
+                n_dkf += 1
                 for i in range(4):
                     diff[i] += ta[d, i]
-        n_d = (1.0 + n_use) if have_di else 0.0
+        n_d = (1.0 + n_dkf) if have_di else 0.0
         lam_d = n_d / (std_d * std_d)
         p00, p02, p22 = cov_bar[b, 0, 0], cov_bar[b, 0, 2], cov_bar[b, 2, 2]
         m00 = lam_q * p00 + 1.0
@@ -473,7 +485,7 @@ def _update(
             x_hat[b, 2 * i] = x_bar[b, 2 * i] + (k0[i] * r00 + kk1[i] * r10)
             x_hat[b, 2 * i + 1] = x_bar[b, 2 * i + 1] + (k0[i] * r01 + kk1[i] * r11)
         for i in range(4):
-            x_hat[b, i] += eps * (diff[i] - n_use * x_bar[b, i])
+            x_hat[b, i] += eps * (diff[i] - n_dkf * x_bar[b, i])
         # agent.update: merge the relayed phase tables; pattern.advance
         count = 0
         for j in range(n):
@@ -517,8 +529,15 @@ def _update(
         zi = radius * complex(math.cos(theta[b]), math.sin(theta[b]))
         vi_s = zi * step
         ui_s = vi_s * step
-        ep0 = target_w[b] * (x_hat[b, 0] - zi.real)
-        ep1 = target_w[b] * (x_hat[b, 1] - zi.imag)
+        e0, e1 = x_hat[b, 0] - zi.real, x_hat[b, 1] - zi.imag
+        if has_fgate:
+            # agent.update: far from its slot, the error is shaped as sqrt(2 U_trac d) k_v / k_p
+            dd = math.hypot(e0, e1)
+            if dd > fgate:
+                sc = min(1.0, kv * math.sqrt(2.0 * u_trac_max * dd) / kp / max(dd, 1e-12))
+                e0, e1 = e0 * sc, e1 * sc
+        ep0 = target_w[b] * e0
+        ep1 = target_w[b] * e1
         ev0 = target_w[b] * (x_hat[b, 4] - x_hat[b, 2] - vi_s.real)
         ev1 = target_w[b] * (x_hat[b, 5] - x_hat[b, 3] - vi_s.imag)
         for d in range(d_n):
@@ -533,6 +552,9 @@ def _update(
                 continue
             th_j = inbox[b, d, THETA] + age[d] * dth
             zj = radius * complex(math.cos(th_j), math.sin(th_j))
+            if has_fgate and not math.hypot(p_cur[b, d, 0] - (zi.real - zj.real),
+                                            p_cur[b, d, 1] - (zi.imag - zj.imag)) <= fgate:
+                continue  # agent.update: the formation gate
             vj_s = zj * step
             ep0 += a * (p_cur[b, d, 0] - (zi.real - zj.real))
             ep1 += a * (p_cur[b, d, 1] - (zi.imag - zj.imag))
@@ -656,6 +678,11 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) 
         p.nbr_primary if p.nbr_primary is not None else _EMPTY_B2,
         p.nbr_through if p.nbr_through is not None else _EMPTY_B3,
         p.nbr_through is not None and p.nbr_primary is not None,
+        s.initialised,
+        p.consensus_gate or 0.0,
+        p.consensus_gate is not None,
+        p.formation_gate or 0.0,
+        p.formation_gate is not None,
     )
     (p_new, g_new, d_prev, x_hat, cov, ind_var, theta_next, pt, ps, accel, velocity, u_trac, p_cur, edge_step,
      hist) = out

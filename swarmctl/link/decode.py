@@ -8,14 +8,19 @@ and velocities are the vehicle's local NED frame (m, m/s), origin at its home.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
 
 from .commands import MAV_MODE_FLAG_SAFETY_ARMED, px4_mode_name
 
 Vec3 = tuple[float, float, float]
 
+MAV_FRAME_GLOBAL = 0
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_BODY_NED = 8
 MAV_FRAME_BODY_FRD = 12
@@ -103,6 +108,19 @@ class StatusText:
     text: str
 
 
+class ProximitySample(NamedTuple):
+    """OBSTACLE_DISTANCE: the obstacle of each of its 72 elements, seen from the vehicle.
+
+    ``points`` (72, 2), read-only: row j is the vector from the vehicle to the obstacle of element j,
+    NED north and east, m (its distance along the element's centre bearing); NaN rows where the element
+    holds no obstacle (nothing in range, or unknown). ``max_range_m``: the sensor's max_distance.
+    """
+
+    t_us: int
+    points: NDArray[np.float64]
+    max_range_m: float
+
+
 class SwarmStep(NamedTuple):
     """Lockstep tick of the emulator: step ``step`` ended at simulated time ``t_us``."""
 
@@ -176,6 +194,54 @@ def decode_target_detection(msg: Any) -> TargetSample:
     ned = (msg.x, msg.y, msg.z)
     valid = bool(msg.flags & TARGET_VALID) and all(math.isfinite(c) for c in ned)
     return TargetSample(int(msg.time_usec), ned, float(msg.position_std), valid)
+
+
+OBSTACLE_ELEMENTS = 72
+"""Elements of OBSTACLE_DISTANCE.distances."""
+UINT16_MAX = 0xFFFF
+_NORTH_ALIGNED_FRAMES = (MAV_FRAME_GLOBAL, MAV_FRAME_LOCAL_NED)
+"""OBSTACLE_DISTANCE frames whose element 0 is north (GLOBAL is the default of a sender without the field)."""
+
+
+@functools.lru_cache(maxsize=16)
+def _bearings(increment_deg: float, offset_deg: float) -> NDArray[np.float64]:
+    """(72, 2) unit vectors (north, east) of the element centres: offset + j * increment, clockwise."""
+    a = np.radians(offset_deg + increment_deg * np.arange(OBSTACLE_ELEMENTS))
+    out = np.column_stack([np.cos(a), np.sin(a)])
+    out.flags.writeable = False
+    return out
+
+
+def decode_obstacle_distance(msg: Any) -> ProximitySample | None:
+    """OBSTACLE_DISTANCE in a north-aligned frame (MAV_FRAME_GLOBAL or MAV_FRAME_LOCAL_NED); None for a
+    body frame (it would need the attitude) or impossible content: a non-finite, zero or over-360 deg
+    increment (``increment_f`` when non-zero, else ``increment``), a non-finite or over-360 deg
+    ``angle_offset``, ``max_distance`` 0 or below ``min_distance``, or a distance that is neither
+    UINT16_MAX (unknown), ``max_distance + 1`` (nothing) nor within [0, max_distance].
+
+    Element j's obstacle lies on bearing ``angle_offset + j * increment`` (deg, clockwise from north,
+    the element's centre as PX4 reads it) at its distance (cm; 0 is touching and gives a zero vector).
+    """
+    if int(msg.frame) not in _NORTH_ALIGNED_FRAMES:
+        return None
+    inc_f = float(msg.increment_f)
+    inc = inc_f if inc_f != 0.0 else float(msg.increment)
+    offset = float(msg.angle_offset)
+    if not (0.0 < abs(inc) <= 360.0 and -360.0 <= offset <= 360.0):  # NaN fails both
+        return None
+    lo, hi = int(msg.min_distance), int(msg.max_distance)
+    if hi == 0 or lo > hi:
+        return None
+    d = np.asarray(msg.distances, dtype=np.float64)
+    if d.shape != (OBSTACLE_ELEMENTS,):
+        return None
+    seen = d <= hi
+    seen &= d != UINT16_MAX
+    if not (seen | (d == hi + 1) | (d == UINT16_MAX)).all():
+        return None
+    points = np.where(seen[:, None], (0.01 * d)[:, None] * _bearings(inc, offset), np.nan)
+    points.flags.writeable = False
+    return ProximitySample(int(msg.time_usec), points, 0.01 * hi)
 
 
 def decode_command_ack(msg: Any) -> CommandAck:

@@ -1,10 +1,10 @@
 """What the ground process knows about one vehicle, updated from its messages by a dispatch table.
 
 :class:`VehicleTelemetry` keeps the latest state (heartbeat, landed state, home, battery, sensor
-health), short histories of positions, UWB ranges and target detections (for sampling them at the
-control epochs), command acknowledgements and status texts. The receive path is a dictionary of
-handlers with an explicit ignore list: an unexpected message type is reported once, and a handler
-that fails is logged without stopping the others (skybrush's receive loop).
+health), short histories of positions, UWB ranges, target detections and proximity readings
+(OBSTACLE_DISTANCE; for sampling them at the control epochs), command acknowledgements and status
+texts. The receive path is a dictionary of handlers with an explicit ignore list: an unexpected
+message type is reported once, and a handler that fails is logged without stopping the others (skybrush's receive loop).
 """
 
 from __future__ import annotations
@@ -13,6 +13,9 @@ import logging
 from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from . import decode as dec
 from .commands import param_from_wire
@@ -86,6 +89,8 @@ class VehicleTelemetry:
         self.positions: deque[dec.PositionSample] = deque(maxlen=HISTORY)
         self.ranges: deque[dec.RangeSample] = deque(maxlen=HISTORY * 8)
         self.detections: deque[dec.TargetSample] = deque(maxlen=HISTORY)
+        self.proximity: deque[dec.ProximitySample] = deque(maxlen=HISTORY)
+        """OBSTACLE_DISTANCE readings in north-aligned frames, oldest first."""
         self.acks: list[dec.CommandAck] = []
         """Unconsumed COMMAND_ACKs addressed to this process."""
         self.statustexts: list[tuple[float, dec.StatusText]] = []
@@ -105,6 +110,7 @@ class VehicleTelemetry:
             "ODOMETRY": self._on_odometry,
             "UWB_RANGE": self._on_uwb_range,
             "TARGET_DETECTION": self._on_target,
+            "OBSTACLE_DISTANCE": self._on_obstacle_distance,
             "EXTENDED_SYS_STATE": self._on_extended_state,
             "SYS_STATUS": self._on_sys_status,
             "HOME_POSITION": self._on_home,
@@ -196,6 +202,14 @@ class VehicleTelemetry:
             self._reject("TARGET_DETECTION")
             return
         self.detections.append(sample)
+        self._stamp(sample.t_us)
+
+    def _on_obstacle_distance(self, msg: Any) -> None:
+        sample = dec.decode_obstacle_distance(msg)
+        if sample is None:  # a body frame (no attitude here) or impossible content
+            self._reject("OBSTACLE_DISTANCE")
+            return
+        self.proximity.append(sample)
         self._stamp(sample.t_us)
 
     def _on_extended_state(self, msg: Any) -> None:
@@ -304,4 +318,16 @@ class VehicleTelemetry:
                 return None
             if d.t_us <= t_us and d.valid:
                 return d
+        return None
+
+    def proximity_at(self, t_us: int, period_us: int) -> NDArray[np.float64] | None:
+        """The points (72, 2) of the newest proximity reading taken in (t_us - period_us, t_us]: vectors
+        from the vehicle to the obstacle of each OBSTACLE_DISTANCE element, NED north/east, m, NaN rows
+        where none (:class:`~.decode.ProximitySample`; read-only); None if no reading is that young."""
+        lo = t_us - period_us
+        for p in reversed(self.proximity):
+            if p.t_us <= lo:
+                return None
+            if p.t_us <= t_us:
+                return p.points
         return None

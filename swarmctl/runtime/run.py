@@ -8,6 +8,7 @@ the paper's error series over the recorded steps (:mod:`.metrics`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -81,6 +82,9 @@ class SwarmAgents:
         """Target detections refused in a row, per agent (core.agent.screen)."""
         self._drop = m.comms.drop
         self._latency = m.comms.latency_steps
+        self._alive_before: np.ndarray | None = None
+        self._fresh = self.impl.init(self.params, agent_seed)
+        """A new agent state: what a re-admitted agent's filters restart from."""
 
     @property
     def engine_name(self) -> str:
@@ -97,6 +101,11 @@ class SwarmAgents:
         ``alive`` (n,): the vehicles in the world (a lost one's messages go nowhere; None: all).
         """
         p, impl = self.params, self.impl
+        if alive is not None or self._alive_before is not None:
+            now = np.ones(p.batch, dtype=bool) if alive is None else np.asarray(alive, dtype=bool)
+            if self._alive_before is not None and (now & ~self._alive_before).any():
+                self.readmit(np.flatnonzero(now & ~self._alive_before))
+            self._alive_before = now
         meas, self._refused = impl.screen(p, self.state, meas, self._refused)
         state, msg = impl.prepare(p, self.state, meas)
         t = self.rec.count * p.period_s
@@ -114,6 +123,29 @@ class SwarmAgents:
         self.rec.record(x_hat=self.state.x, p_hat=p_hat, theta=theta_k, accel=cmd.accel,
                         vel_sp=cmd.velocity, u_trac=cmd.u_trac, alive=1.0 if alive is None else alive, **truth)
         return cmd
+
+
+    def readmit(self, rows: np.ndarray) -> None:
+        """Agents whose vehicles are back after an absence: what they predicted while cut off is stale
+        (the target and the neighbours moved on), so their relative positions (RLSE) and target filter
+        restart as at the beginning: the RLSE from zero, the DKF from its next detection or, until then,
+        from its neighbours (whose consensus gate keeps the stale estimate out of their own filters).
+        Their phase goes on: it advanced at the pattern's rate all along."""
+        s, f = self.state, self._fresh
+
+        def reset(now: np.ndarray, start: np.ndarray) -> np.ndarray:
+            out = now.copy()  # states are shared, never written in place
+            out[rows] = start[rows]
+            return out
+
+        rl, start = s.rlse, f.rlse
+        s.rlse = dataclasses.replace(rl, p_hat=reset(rl.p_hat, start.p_hat), gamma=reset(rl.gamma, start.gamma),
+                                     d_prev=reset(rl.d_prev, start.d_prev))
+        s.cov = reset(s.cov, f.cov)
+        s.ind_var = reset(s.ind_var, f.ind_var)
+        s.initialised = reset(s.initialised, f.initialised)
+        if s.rlse_stamp is not None:
+            s.rlse_stamp = reset(s.rlse_stamp, np.full_like(s.rlse_stamp, -1.0))
 
 
 def run_metrics(

@@ -6,6 +6,7 @@ import logging
 import math
 from typing import Any
 
+import numpy as np
 import pytest
 
 from swarmctl.link import decode as dec
@@ -154,3 +155,79 @@ def test_clock_offset_is_the_least_delay_seen(d: Any) -> None:
     tel.ingest([_lpn(d, 1000, 0.0)], wall_s=101.002)
     tel.ingest([_lpn(d, 1100, 0.0)], wall_s=101.101)
     assert tel.clock_offset_us == pytest.approx(100.001e6)
+
+
+def _obstacle(d: Any, t_us: int, distances: list[int], **kw: Any) -> Any:
+    """OBSTACLE_DISTANCE as the emulator sends it (north-aligned, 72 x 5 deg, 0..1.1 m) unless overridden."""
+    f = dict(sensor_type=0, increment=5, min_distance=0, max_distance=110, increment_f=5.0, angle_offset=0.0,
+             frame=1)
+    f.update(kw)
+    return d.MAVLink_obstacle_distance_message(t_us, f["sensor_type"], distances, f["increment"], f["min_distance"],
+                                               f["max_distance"], f["increment_f"], f["angle_offset"], f["frame"])
+
+
+def test_obstacle_distance_round_trip_gives_north_east_vectors(d: Any, mav: Any) -> None:
+    dist = [111] * 72  # max_distance + 1: nothing
+    dist[0], dist[18], dist[45], dist[71] = 100, 50, 42, 0  # north 1 m, east 0.5 m, south-west, touching
+    dist[30] = 0xFFFF  # unknown
+    wire = _obstacle(d, 1_200_000, dist).pack(mav)
+    msg = mav.parse_buffer(wire)[0]  # through the bytes: the 72 uint16 and the extensions survive
+    s = dec.decode_obstacle_distance(msg)
+    assert s is not None and s.t_us == 1_200_000 and s.max_range_m == pytest.approx(1.1)
+    assert s.points.shape == (72, 2) and not s.points.flags.writeable
+    seen = np.flatnonzero(np.isfinite(s.points[:, 0]))
+    assert list(seen) == [0, 18, 45, 71]
+    np.testing.assert_allclose(s.points[0], [1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(s.points[18], [0.0, 0.5], atol=1e-12)  # 90 deg clockwise from north: east
+    np.testing.assert_allclose(s.points[45], [-0.42 * math.sqrt(0.5)] * 2, atol=1e-12)
+    np.testing.assert_array_equal(s.points[71], [0.0, 0.0])
+    # A sender without the extensions (GLOBAL frame, integer increment) and one counting anticlockwise
+    # from east in 10 deg elements.
+    s = dec.decode_obstacle_distance(_obstacle(d, 0, [90] + [111] * 71, increment_f=0.0, frame=0, increment=5))
+    assert s is not None
+    np.testing.assert_allclose(s.points[0], [0.9, 0.0], atol=1e-12)
+    dist = [111] * 72
+    dist[9] = 100  # 90 - 90 deg: north
+    s = dec.decode_obstacle_distance(_obstacle(d, 0, dist, increment_f=-10.0, angle_offset=90.0))
+    assert s is not None
+    np.testing.assert_allclose(s.points[9], [1.0, 0.0], atol=1e-12)
+
+
+def test_obstacle_distance_rejects_body_frames_and_impossible_content(d: Any, mav: Any) -> None:
+    ok = [111] * 72
+    bad = {
+        "body frame (needs the attitude)": _obstacle(d, 0, ok, frame=12),
+        "NaN increment": _obstacle(d, 0, ok, increment_f=math.nan),
+        "infinite increment": _obstacle(d, 0, ok, increment_f=math.inf),
+        "no increment at all": _obstacle(d, 0, ok, increment=0, increment_f=0.0),
+        "over a full turn": _obstacle(d, 0, ok, increment_f=400.0),
+        "NaN offset": _obstacle(d, 0, ok, angle_offset=math.nan),
+        "huge offset": _obstacle(d, 0, ok, angle_offset=1e9),
+        "max_distance 0": _obstacle(d, 0, [0xFFFF] * 72, max_distance=0),
+        "min above max": _obstacle(d, 0, ok, min_distance=200),
+        "a distance neither in range, nothing nor unknown": _obstacle(d, 0, [500] + [111] * 71),
+    }
+    for name, msg in bad.items():
+        assert dec.decode_obstacle_distance(mav.parse_buffer(msg.pack(mav))[0]) is None, name
+    tel = VehicleTelemetry("v1", OWN)
+    tel.ingest(list(bad.values()), wall_s=0.0)
+    assert tel.rejected == {"OBSTACLE_DISTANCE": len(bad)} and not tel.proximity
+
+
+def test_proximity_is_used_only_within_one_period(d: Any) -> None:
+    tel = VehicleTelemetry("v1", OWN)
+    first, second = [111] * 72, [111] * 72
+    first[0], second[36] = 80, 30
+    tel.ingest([_obstacle(d, 100_000, first), _obstacle(d, 200_000, second)], wall_s=0.0)
+    got = tel.proximity_at(150_000, 100_000)
+    assert got is not None and np.nanmax(got[:, 0]) == pytest.approx(0.8)
+    got = tel.proximity_at(200_000, 100_000)
+    assert got is not None and list(np.flatnonzero(np.isfinite(got[:, 0]))) == [36]
+    np.testing.assert_allclose(got[36], [-0.3, 0.0], atol=1e-12)  # south
+    assert tel.proximity_at(300_000, 100_000) is None  # 0.1 s old: not younger than one period
+    assert tel.proximity_at(50_000, 100_000) is None  # from the future of that epoch
+    nothing = tel.proximity_at(250_000, 100_000)
+    assert nothing is not None  # a reading that sees nothing is not a missing reading
+    tel.ingest([_obstacle(d, 300_000, [111] * 72)], wall_s=0.0)
+    nothing = tel.proximity_at(300_000, 100_000)
+    assert nothing is not None and np.isnan(nothing).all()

@@ -111,7 +111,7 @@ def _phase_gap_error(theta: np.ndarray, alive: np.ndarray) -> float:
 def test_a_lost_vehicle_leaves_the_formation_which_respreads_and_takes_it_back() -> None:
     lost = [{"kind": "vehicle_lost", "vehicle": 2, "at": 60.0, "returns_at": 120.0}]
     for engine in ("numpy", "compiled"):
-        r = run_headless(mission("track", duration=170.0, faults=lost), engine=engine)
+        r = run_headless(mission("track", duration=230.0, faults=lost), engine=engine)
         t = np.arange(r.series["tracking"].shape[0]) * 0.1
         alive = r.arrays["alive"] > 0.5
         assert alive[(t >= 60) & (t < 120)].sum(axis=1).max() == 3 and alive[t >= 120].all()
@@ -126,6 +126,15 @@ def test_a_lost_vehicle_leaves_the_formation_which_respreads_and_takes_it_back()
             assert _phase_gap_error(theta[k], alive[k]) < 0.05, (engine, t[k])
         # While it was away nobody heard from it, and its own camera and ranges were off.
         assert not r.arrays["visible"][(t >= 60) & (t < 120), 1].any()
+        # It comes back 60 m behind the swarm with filters 60 m stale. Its agent restarts them
+        # (SwarmAgents.readmit); the others' consensus and formation gates keep its stale view and its
+        # distance out of their own filters and commands, so nobody is dragged away, and the four are
+        # together again (centre within 0.3 m of the target) within 100 s. Without the gates the swarm
+        # followed it: tracking error 25-36 m from 120 s to the end.
+        tracking = r.series["tracking"]
+        assert tracking[(t >= 120) & (t < 140)].max() < 16.0, engine  # ~ its own 60 m / 4 vehicles
+        assert tracking[t >= 220].max() < 0.3, engine
+        assert np.nanmin(r.series["min_separation"][t >= 120]) > 0.5, engine
 
 
 def test_corrupt_and_replayed_neighbour_messages_are_dropped_and_counted() -> None:
