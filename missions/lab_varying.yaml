@@ -33,4 +33,4 @@ world:
   process_noise: 0.0001
 metrics: {tail_fraction: 0.25}
 safety:
-  hard_separation: 0.2           # m: closer than this and every vehicle holds, then lands (closest headless: 0.33 m)
+  hard_separation: 0.08          # m: Crazyflies this close touch (92 mm across): all hold, then land. Closest: 0.33 m headless, 0.11 m over MAVLink

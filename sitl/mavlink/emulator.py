@@ -32,7 +32,14 @@ from sitl.mavlink.config import ClockMode, EmulatorConfig, profile_limits, spawn
 from sitl.mavlink.params import PARAM_DEFS, ParamTable
 from sitl.mavlink.physics import Limits, PointMassSwarm, _zero_nan, wrap_pi
 from sitl.mavlink.px4 import MODE_INDEX, BatteryWarning, FailsafeAction, Mode, SystemStatus
-from sitl.mavlink.sensing import SwarmSensorFrame, SwarmSensorProvider
+from sitl.mavlink.sensing import (
+    OBSTACLE_FRAME,
+    OBSTACLE_SENSOR_TYPE,
+    SECTOR_DEG,
+    SwarmSensorFrame,
+    SwarmSensorProvider,
+    obstacle_distances,
+)
 from swarmctl.link import signing
 from swarmctl.mavlink import dialect as swarm_dialect
 
@@ -268,6 +275,7 @@ class Emulator:
         self._ctl_acc = np.full((n, 3), np.nan)
         self._ctl_yaw = np.full(n, np.nan)
         self._ctl_yaw_rate = np.full(n, np.nan)
+        self._obstacle_rows: np.ndarray | None = None  # OBSTACLE_DISTANCE payloads, reused every period
 
         # Vehicle state machine.
         hold = MODE_INDEX[Mode.HOLD]
@@ -1971,6 +1979,32 @@ class Emulator:
                 fields["x"], fields["y"], fields["z"], fields["position_std"] = x, y, z, sd
                 rows.append(tuple(fields[name] for name in spec.dtype.names))  # type: ignore[union-attr]
             self._queue_rows(spec, np.array(rows, dtype=spec.dtype), valid.astype(np.int64), api)
+        if frame.proximity is not None:
+            self._emit_obstacle_distance(frame.proximity, frame.proximity_reach)
+
+    def _emit_obstacle_distance(self, vectors: np.ndarray, reach_m: float) -> None:
+        """One OBSTACLE_DISTANCE per vehicle on its API link (see :mod:`sitl.mavlink.sensing`), stamped
+        like UWB_RANGE; every field but the time and the distances comes from a cached row."""
+        max_cm = max(1, int(math.floor(reach_m * 100.0 + 1e-6)))
+        rows = self._obstacle_rows
+        if rows is None or int(rows["max_distance"][0]) != max_cm:
+            spec = self.codec.spec("OBSTACLE_DISTANCE")
+            rows = np.zeros(self.n, dtype=spec.dtype)
+            rows["sensor_type"] = OBSTACLE_SENSOR_TYPE
+            rows["increment"] = int(SECTOR_DEG)
+            rows["increment_f"] = SECTOR_DEG
+            rows["min_distance"] = 0
+            rows["max_distance"] = max_cm
+            rows["frame"] = OBSTACLE_FRAME
+            self._obstacle_rows = rows
+        rows["time_usec"] = self._t_us
+        rows["distances"] = obstacle_distances(vectors, max_cm)
+        links = np.arange(self.n, dtype=np.int64)  # API links are 0..n-1
+        seq = self._seq[links] & 0xFF
+        self._seq[links] += 1
+        packets = self.codec.frame_batch(self.codec.spec(330), rows, seq, self.sysids, 1)
+        for link, pkt in zip(self._api_links, packets, strict=True):
+            link.outbox.append(pkt)
 
     def _queue_rows(
         self, spec: MessageSpec, rows: np.ndarray, vehicles: np.ndarray, links: list[_Link]

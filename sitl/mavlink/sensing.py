@@ -1,21 +1,82 @@
-"""Swarm sensor hook: what the emulator sends as UWB_RANGE and TARGET_DETECTION every period.
+"""Swarm sensor hook: what the emulator sends as UWB_RANGE, TARGET_DETECTION and OBSTACLE_DISTANCE
+every period.
 
 The emulator calls ``provider.sense(step, positions_world)`` once per step period with the true
 vehicle positions in the common world frame (x north, y east, z down, metres; row i is vehicle i) and
 sends what the returned :class:`SwarmSensorFrame` says. Noise, dropouts and range limits are the
 provider's business; the emulator only transports the measurements.
+
+The proximity sensor (the collision-free term's omnidirectional range perception, headless
+``sitl.sensors.proximity``) goes out as the standard OBSTACLE_DISTANCE (id 330, what PX4's collision
+prevention consumes), one per vehicle and period, in :data:`OBSTACLE_FRAME` (MAV_FRAME_LOCAL_NED:
+north-aligned, so no yaw is involved): :data:`OBSTACLE_SECTORS` elements of :data:`SECTOR_DEG`, element
+j centred on bearing ``j * SECTOR_DEG`` clockwise from north (``angle_offset`` 0) and covering
+[centre - 2.5 deg, centre + 2.5 deg); each holds the horizontal distance (cm, rounded) of the nearest
+sensed point whose bearing falls in it, ``max_distance + 1`` where none does (:func:`obstacle_distances`).
+72 x 5 deg is the whole circle: ``increment_f`` could only give finer angles over a smaller arc.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from sitl import sensors
+
 RangeMeasurement = tuple[int, float, float]
 """(peer vehicle index, range m, range standard deviation m)."""
+
+
+OBSTACLE_SECTORS = 72
+"""Elements of OBSTACLE_DISTANCE.distances (fixed by the message)."""
+SECTOR_DEG = 360.0 / OBSTACLE_SECTORS
+"""Angular width of one element, deg (5: the whole circle)."""
+OBSTACLE_FRAME = 1
+"""MAV_FRAME_LOCAL_NED: element 0 is north, angles clockwise (east positive), whatever the yaw."""
+OBSTACLE_SENSOR_TYPE = 0
+"""MAV_DISTANCE_SENSOR_LASER: the stand-in is a 360 deg scanning rangefinder."""
+_SMALL_PROXIMITY = 36
+"""Vehicle-point pairs up to which :func:`obstacle_distances` loops in Python."""
+MAX_REACH_M = 655.34
+"""Longest proximity range that fits (cm in uint16, with max_distance + 1 still below UINT16_MAX)."""
+
+
+def obstacle_distances(vectors: np.ndarray, max_distance_cm: int) -> np.ndarray:
+    """OBSTACLE_DISTANCE.distances (n, 72) uint16 from sensed vectors (n, M, 2) (north, east, m; NaN: none).
+
+    Element j holds the nearest point whose bearing atan2(east, north) lies in
+    [5 j - 2.5, 5 j + 2.5) deg (mod 360), as its horizontal distance in cm rounded to the nearest and
+    capped at ``max_distance_cm``; ``max_distance_cm + 1`` where no point falls. A point at distance 0
+    (straight above or below) lands in element 0 with distance 0.
+    """
+    n = vectors.shape[0]
+    out = np.full((n, OBSTACLE_SECTORS), max_distance_cm + 1, dtype=np.uint16)
+    m = vectors.shape[1]
+    if n * m <= _SMALL_PROXIMITY:  # a small swarm: a loop over the points beats a dozen array calls
+        best: dict[int, int] = {}
+        for r, (x, y) in enumerate(vectors.reshape(-1, 2).tolist()):
+            if x - x == 0.0 and y - y == 0.0:  # finite (NaN and inf give NaN)
+                k = (r // m) * OBSTACLE_SECTORS
+                k += math.floor(math.degrees(math.atan2(y, x)) / SECTOR_DEG + 0.5) % OBSTACLE_SECTORS
+                cm = min(round(math.hypot(x, y) * 100.0), max_distance_cm)
+                if cm < best.get(k, 1 << 30):
+                    best[k] = cm
+        if best:
+            out.reshape(-1)[list(best)] = list(best.values())
+        return out
+    north, east = vectors[..., 0], vectors[..., 1]
+    rows, cols = np.nonzero(np.isfinite(north) & np.isfinite(east))
+    if len(rows) == 0:
+        return out
+    x, y = north[rows, cols], east[rows, cols]
+    cm = np.minimum(np.rint(np.hypot(x, y) * 100.0), max_distance_cm).astype(np.uint16)
+    sector = np.floor(np.degrees(np.arctan2(y, x)) / SECTOR_DEG + 0.5).astype(np.int64) % OBSTACLE_SECTORS
+    np.minimum.at(out.reshape(-1), rows * OBSTACLE_SECTORS + sector, cm)
+    return out
 
 
 @dataclass(frozen=True)
@@ -25,13 +86,17 @@ class SwarmSensorFrame:
     ``ranges[i]`` lists vehicle i's UWB ranges as (peer index, range m, std m);
     ``target_ned[i]`` is the target's position relative to vehicle i (target minus vehicle, NED
     axes, m), sent only where ``target_valid[i]``; ``target_std[i]`` its per-axis standard deviation
-    (m, NaN if unknown).
+    (m, NaN if unknown). ``proximity`` (n, M, 2), if given, holds vehicle i's sensed points as vectors
+    from the vehicle to each point (north, east, m; NaN rows: nothing), as ``sitl.sensors.proximity``;
+    it goes out as one OBSTACLE_DISTANCE per vehicle with ``proximity_reach`` (m) as its range.
     """
 
     ranges: Sequence[Sequence[RangeMeasurement]]
     target_ned: np.ndarray
     target_valid: np.ndarray
     target_std: np.ndarray
+    proximity: np.ndarray | None = None
+    proximity_reach: float = 0.0
 
     def __post_init__(self) -> None:
         n = len(self.ranges)
@@ -39,6 +104,12 @@ class SwarmSensorFrame:
             raise ValueError(f"target_ned must be ({n}, 3), got {self.target_ned.shape}")
         if self.target_valid.shape != (n,) or self.target_std.shape != (n,):
             raise ValueError("target_valid and target_std must have shape (n,)")
+        if self.proximity is not None:
+            shape = self.proximity.shape
+            if len(shape) != 3 or shape[0] != n or shape[2] != 2:
+                raise ValueError(f"proximity must be ({n}, M, 2), got {shape}")
+            if not 0.0 < self.proximity_reach <= MAX_REACH_M:
+                raise ValueError(f"proximity_reach must be in (0, {MAX_REACH_M}] m, got {self.proximity_reach}")
 
     @staticmethod
     def empty(n: int) -> SwarmSensorFrame:
@@ -67,7 +138,8 @@ class ExactSensors:
 
     ``target_world`` is the target's (3,) world position (None: no target);
     ``max_range`` (m) drops pairs farther apart (and is the detection range of the target);
-    ``range_std``/``target_std`` are only reported, not applied.
+    ``range_std``/``target_std`` are only reported, not applied; ``proximity_reach`` (m; None: no
+    proximity sensor) adds the exact proximity of every other vehicle within that 3-D distance.
     """
 
     def __init__(
@@ -76,11 +148,13 @@ class ExactSensors:
         max_range: float = float("inf"),
         range_std: float = 0.1,
         target_std: float = 0.5,
+        proximity_reach: float | None = None,
     ) -> None:
         self._target = None if target_world is None else np.asarray(target_world, dtype=np.float64).reshape(3)
         self.max_range = float(max_range)
         self.range_std = float(range_std)
         self.target_std = float(target_std)
+        self.proximity_reach = None if proximity_reach is None else float(proximity_reach)
 
     def sense(self, step: int, positions_world: np.ndarray) -> SwarmSensorFrame:
         p = np.asarray(positions_world, dtype=np.float64)
@@ -96,6 +170,12 @@ class ExactSensors:
         else:
             rel = self._target[None, :] - p
             valid = np.linalg.norm(rel, axis=1) <= self.max_range
+        reach = self.proximity_reach
         return SwarmSensorFrame(
-            ranges=ranges, target_ned=rel, target_valid=valid, target_std=np.full(n, self.target_std)
+            ranges=ranges,
+            target_ned=rel,
+            target_valid=valid,
+            target_std=np.full(n, self.target_std),
+            proximity=None if reach is None else sensors.proximity(p, reach),
+            proximity_reach=reach or 0.0,
         )

@@ -14,6 +14,12 @@ its initial position. From that step on, the noise comes from the same generator
 as a headless run of the mission with the same seed (:func:`swarmctl.runtime.sim.seeds`), so a lockstep
 flight sees the headless run's range and camera noise.
 
+With a collision term in the mission (``controller.collision``) every frame also carries the proximity
+sensor of :class:`sitl.world.World`: ``sitl.sensors.proximity`` of the true positions with reach
+2 d_safe (the emulator sends it as OBSTACLE_DISTANCE, :mod:`sitl.mavlink.sensing`). It is exact, as the
+headless one: no noise and no draw from any generator, so the other sensors' noise streams are the same
+with or without it.
+
 The mission's MAVLink faults act on the emulator at mission time t = k * period (k = mission step;
 nothing before the clock starts), on the schedule of :class:`sitl.faults.Faults`: ``link_cut`` cuts a
 vehicle's link (:meth:`Emulator.cut_link`), ``vehicle_lost`` cuts it both ways and takes the vehicle
@@ -103,10 +109,20 @@ class WorldSensors:
     ----------
     mission, airframe
         The validated mission and its vehicle profile.
+    proximity_reach
+        Range of the proximity sensor, m: None is the mission's (2 d_safe with a collision term, as
+        World; else no proximity sensor), a positive value always sends it, 0 never.
     """
 
-    def __init__(self, mission: Mission, airframe: Airframe) -> None:
+    def __init__(self, mission: Mission, airframe: Airframe, proximity_reach: float | None = None) -> None:
         self.mission = mission
+        if proximity_reach is None:  # as World: the sensor sees twice as far as d_safe
+            col = mission.controller.collision
+            proximity_reach = 2.0 * col.d_safe if col is not None else 0.0
+        if not (proximity_reach >= 0.0 and np.isfinite(proximity_reach)):
+            raise ValueError(f"proximity_reach must be >= 0 m, got {proximity_reach}")
+        self.proximity_reach: float | None = float(proximity_reach) if proximity_reach > 0.0 else None
+        """Range of the proximity sensor sent as OBSTACLE_DISTANCE, m (None: none)."""
         self.n = mission.vehicles.count
         self.period_s = mission.period
         # The same split as World: (dynamics, sensing, target, setup) from the world generator.
@@ -209,8 +225,16 @@ class WorldSensors:
         ]
         vel = emu.velocities() if emu is not None else self._no_velocity
         self._rows.append((step, k, p3, vel, p0, self.target.velocity.copy(), visible, mode, armed))
+        reach = self.proximity_reach
+        # Exact and drawn from no generator (as World.sense); every vehicle, a lost one too, is still there.
+        prox = sensors.proximity(p3, reach) if reach is not None else None
         return SwarmSensorFrame(
-            ranges=ranges, target_ned=rel, target_valid=visible, target_std=self._target_std
+            ranges=ranges,
+            target_ned=rel,
+            target_valid=visible,
+            target_std=self._target_std,
+            proximity=prox,
+            proximity_reach=reach or 0.0,
         )
 
     def truth(self) -> dict[str, np.ndarray]:

@@ -204,12 +204,12 @@ _NORTH_ALIGNED_FRAMES = (MAV_FRAME_GLOBAL, MAV_FRAME_LOCAL_NED)
 
 
 @functools.lru_cache(maxsize=16)
-def _bearings(increment_deg: float, offset_deg: float) -> NDArray[np.float64]:
-    """(72, 2) unit vectors (north, east) of the element centres: offset + j * increment, clockwise."""
-    a = np.radians(offset_deg + increment_deg * np.arange(OBSTACLE_ELEMENTS))
-    out = np.column_stack([np.cos(a), np.sin(a)])
-    out.flags.writeable = False
-    return out
+def _bearings(increment_deg: float, offset_deg: float) -> tuple[tuple[float, float], ...]:
+    """(north, east) unit vectors of the 72 element centres: offset + j * increment, clockwise."""
+    return tuple(
+        (math.cos(a), math.sin(a))
+        for a in (math.radians(offset_deg + increment_deg * j) for j in range(OBSTACLE_ELEMENTS))
+    )
 
 
 def decode_obstacle_distance(msg: Any) -> ProximitySample | None:
@@ -232,14 +232,20 @@ def decode_obstacle_distance(msg: Any) -> ProximitySample | None:
     lo, hi = int(msg.min_distance), int(msg.max_distance)
     if hi == 0 or lo > hi:
         return None
-    d = np.asarray(msg.distances, dtype=np.float64)
-    if d.shape != (OBSTACLE_ELEMENTS,):
+    distances = msg.distances
+    if len(distances) != OBSTACLE_ELEMENTS:
         return None
-    seen = d <= hi
-    seen &= d != UINT16_MAX
-    if not (seen | (d == hi + 1) | (d == UINT16_MAX)).all():
+    none = hi + 1
+    # Most elements say "nothing": a Python pass over the 72 beats a handful of array calls.
+    found = [(j, v) for j, v in enumerate(distances) if v != none and v != UINT16_MAX]
+    if found and max(v for _, v in found) > hi:
         return None
-    points = np.where(seen[:, None], (0.01 * d)[:, None] * _bearings(inc, offset), np.nan)
+    points = np.full((OBSTACLE_ELEMENTS, 2), np.nan)
+    if found:
+        unit = _bearings(inc, offset)
+        for j, v in found:
+            c, s = unit[j]
+            points[j] = (0.01 * v * c, 0.01 * v * s)
     points.flags.writeable = False
     return ProximitySample(int(msg.time_usec), points, 0.01 * hi)
 

@@ -56,6 +56,8 @@ from .run import RunOutput, SwarmAgents, run_metrics
 from .sim import RunResult, seeds
 from .sitl_child import EmulatorProcess, open_child_link
 
+PROXIMITY_SECTORS = 72
+"""OBSTACLE_DISTANCE sectors (5 deg each) the telemetry decodes into proximity vectors."""
 HEARTBEAT_S = 1.0
 """Wall seconds between this process's HEARTBEATs."""
 LOCKSTEP_STEP_TIMEOUT_S = 10.0
@@ -438,6 +440,8 @@ class Formation:
         self._vel = np.full((n, 2), np.nan)
         self._alt = np.full(n, np.nan)
         self.max_covariance = m.safety.max_covariance
+        self.proximity = m.controller.collision is not None
+        """The collision term needs each vehicle's proximity sensor (OBSTACLE_DISTANCE, 72 sectors)."""
         self.stops = [f for f in m.faults if f.kind == "controller_stopped"]
 
     def start(self) -> None:
@@ -497,6 +501,7 @@ class Formation:
         ranges = np.full((n, d), np.nan)
         target = np.full((n, 2), np.nan)
         valid = np.zeros(n, dtype=bool)
+        prox = np.full((n, PROXIMITY_SECTORS, 2), np.nan) if self.proximity else None
         for i, v in enumerate(self.vehicles):
             if active is not None and not active[i]:
                 self._pos[i] = self._vel[i] = np.nan
@@ -529,7 +534,11 @@ class Formation:
                 target[i, 0] = -det.ned[0]  # the agents want p_i - p_0: minus the camera's vector
                 target[i, 1] = -det.ned[1]
                 valid[i] = True
-        return Measurements(delta=delta, ranges=ranges, target=target, target_valid=valid, proximity=None)
+            if prox is not None:
+                seen = tel.proximity_at(t, period)
+                if seen is not None:
+                    prox[i] = seen  # (north, east) from the vehicle to what each sector sees, as headless
+        return Measurements(delta=delta, ranges=ranges, target=target, target_valid=valid, proximity=prox)
 
     def step(self, k: int, active: Sequence[bool]) -> None:
         epochs = [t0 + k * self.period_us for t0 in self.epoch0]
@@ -753,7 +762,7 @@ def run_fly(
             ranges=np.full((n, d), np.nan),
             target=np.full((n, 2), np.nan),
             target_valid=np.zeros(n, dtype=bool),
-            proximity=None,
+            proximity=np.full((n, PROXIMITY_SECTORS, 2), np.nan) if m.controller.collision is not None else None,
         )
     )
     child: EmulatorProcess | None = None
@@ -791,12 +800,6 @@ def run_fly(
             reference=None if external else (EmulatorConfig.ref_lat_deg, EmulatorConfig.ref_lon_deg),
         )
         flight = Flight(vehicles, clock, loop.flight_time, formation, stop, cfg, on_event=out.event)
-        if m.controller.collision is not None:
-            flight.event(
-                "collision_term_off",
-                kind="warning",
-                message="no MAVLink message carries proximity vectors: the collision term is off",
-            )
         sim0: list[float] = []
         wall0: list[float] = []
         """Flight and wall clocks at the first tick (the flight proper starts there)."""

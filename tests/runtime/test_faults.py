@@ -227,7 +227,7 @@ def test_the_separation_guard_stops_a_run_that_comes_too_close(tmp_path) -> None
     import json
 
     # track.yaml's vehicles pass 0.10 m apart in the transient (it has no collision term): a 0.5 m hard
-    # limit stops the run there; the lab missions (collision term on) never trip their 0.2 m.
+    # limit stops the run there; the lab missions (collision term on) never trip their 0.08 m.
     r = run_headless(mission("track", safety={"hard_separation": 0.5}), tmp_path / "run")
     stops = [e for e in map(json.loads, (tmp_path / "run" / "events.jsonl").read_text().splitlines())
              if e["event"] == "emergency_stop"]

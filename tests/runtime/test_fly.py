@@ -106,15 +106,20 @@ def test_lockstep_track_occlusion_keeps_tracking_through_the_window(runs: Any) -
     assert r.metrics["errors"]["target_position"]["tail_mean"] < 0.25
 
 
-def test_a_lab_mission_flies_with_velocity_setpoints_and_no_collision_term(runs: Any) -> None:
-    """Crazyflie profile, 1 m altitude, velocity setpoints: the built-in emulator flies any profile as PX4."""
+def test_a_lab_mission_flies_with_velocity_setpoints_and_the_collision_term(runs: Any) -> None:
+    """Crazyflie profile, 1 m altitude, velocity setpoints, the collision term fed by each vehicle's
+    OBSTACLE_DISTANCE: the built-in emulator flies any profile as PX4."""
     r = runs("lab_constant")
     _completed(r)
     e = r.metrics["errors"]
     assert e["tracking"]["tail_mean"] < 0.1 and e["formation"]["tail_mean"] < 0.25, json.dumps(e)
     assert e["relative_localization"]["tail_mean"] < 0.1 and e["target_position"]["tail_mean"] < 0.05
     assert r.metrics["tail_min_separation_m"] > 0.3
-    assert any(ev["event"] == "collision_term_off" for ev in r.events)
+    # The proximity sensor keeps them apart, if less than headless (0.33 m): the autopilot's velocity loop
+    # realises the collision term later. Measured 0.109 m at 9.1 s (0.086 m without the sensor); the lab's
+    # 0.08 m emergency stop never trips.
+    assert not any(ev["event"] in ("collision_term_off", "emergency_stop") for ev in r.events)
+    assert np.nanmin(r.series["min_separation"]) > 0.1
     log = dialect.mavlink_connection(str(r.run_dir / "vehicle2.tlog"))  # type: ignore[operator]
     masks = set()
     while (m := log.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
