@@ -29,6 +29,22 @@ def test_check_prints_the_derived_quantities(capsys):
     assert "k_p T = 0.09 < k_v < 4/(lambda_n T U_trac) = 34.29" in out
     assert "circling speed v_c = 2 rho sin(dtheta/2) / T = 2 m/s" in out
     assert "needed speed v_max0 + v_c = 1 + 2 = 3 m/s; profile max_speed 10 m/s: OK" in out
+    assert "safety: lost after 1.5 s without a heartbeat, rejoin on, emergency stop off, graph re-wiring on" in out
+    assert ("vehicle failsafes (set before arming): COM_OF_LOSS_T 1, COM_OBL_RC_ACT 5, COM_DL_LOSS_T 5, "
+            "NAV_DLL_ACT 3, COM_LOW_BAT_ACT 2, GF_ACTION 2") in out
+
+
+def test_check_prints_the_geofence_and_the_emergency_stop(tmp_path, capsys):
+    import yaml
+
+    doc = yaml.safe_load((MISSIONS / "lab_constant.yaml").read_text())
+    doc["geofence"] = {"circle": {"center": [0, 0], "radius": 5}, "max_altitude": 3}
+    path = tmp_path / "fenced.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    assert main(["check", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "emergency stop below 0.08 m" in out
+    assert "geofence (enforced by the built-in emulator): circle r = 5 m at [0, 0], altitude 0..3 m" in out
 
 
 def test_check_warns_about_the_papers_phase_graph(tmp_path, capsys):

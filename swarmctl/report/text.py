@@ -78,6 +78,29 @@ def check_lines(lm: LoadedMission) -> list[str]:
             + (f"inside {c.collision.yield_distance * c.collision.d_safe:.3g} m" if c.collision.priority else "off")
         ),
     ]
+    sf = m.safety
+    lines.append(
+        f"safety: lost after {sf.heartbeat_timeout:g} s without a heartbeat, rejoin "
+        + ("on" if sf.rejoin else "off") + ", emergency stop "
+        + (f"below {sf.hard_separation:g} m" if sf.hard_separation is not None else "off")
+        + ", graph re-wiring " + ("on" if m.topology.rewire else "off")
+    )
+    fs = prof.failsafe
+    lines.append(
+        "vehicle failsafes (set before arming): "
+        + ("left as they are" if fs is None else ", ".join(f"{k} {v:g}" for k, v in fs.px4_params().items()))
+    )
+    if m.geofence is not None:
+        g = m.geofence
+        parts = []
+        if g.circle is not None:
+            parts.append(f"circle r = {g.circle.radius:g} m at [{g.circle.center[0]:g}, {g.circle.center[1]:g}]")
+        if g.polygon is not None:
+            parts.append(f"polygon of {len(g.polygon)} vertices")
+        if g.min_altitude is not None or g.max_altitude is not None:
+            top = "inf" if g.max_altitude is None else f"{g.max_altitude:g}"
+            parts.append(f"altitude {g.min_altitude or 0:g}..{top} m")
+        lines.append("geofence (enforced by the built-in emulator): " + ", ".join(parts))
     if m.faults:
         lines.append("faults: " + ", ".join(f.kind for f in m.faults) + " (docs/safety.md)")
     if m.security.has_key:
