@@ -83,11 +83,13 @@ def test_kill_9_mid_flight_leaves_a_readable_run(tmp_path: Path) -> None:
             proc.kill()
         proc.communicate()
 
-    # The flight ran at 10 Hz from formation_start: this many steps were done when it was killed.
+    # The flight ran at 10 Hz from formation_start: this many steps were done when it was killed. Step 0
+    # runs at formation_start itself, and the tick after it is moved to the sensors' epoch (RealtimeLoop.
+    # realign), up to one period early: at most two steps more than the wall time says.
     flown = (killed_at - start["wall"]) / 0.1
     assert not (run_dir / "metrics.json").exists()
     rows = _rows(run_dir / "timeseries.csv")
-    assert flown - LOSS_S / 0.1 - 1 <= rows <= flown + 1, (rows, flown)
+    assert flown - LOSS_S / 0.1 - 1 <= rows <= flown + 2, (rows, flown)
 
     run = load_run(run_dir)
     assert not run.complete and run.steps == rows and "cut short" in run.notes[0]
