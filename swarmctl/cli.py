@@ -112,6 +112,38 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import time
+
+    from .config import load_mission
+    from .sweep import Setting, Sweep
+
+    try:
+        settings = tuple(Setting.parse(text) for text in args.settings)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    lm = load_mission(args.mission)
+    out = args.out or Path("sweeps") / f"{lm.mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    seeds = tuple(range(lm.mission.seed, lm.mission.seed + args.seeds))
+    sweep = Sweep(args.mission, settings, seeds, out, workers=args.workers)
+
+    def progress(done: int, total: int) -> None:
+        if not args.quiet:
+            print(f"swarmctl: sweep: {done}/{total} runs", file=sys.stderr, flush=True)
+
+    rows = sweep.run(progress)
+    from .sweep import summarize
+
+    failed = sum(r["status"] != "ok" for r in rows)
+    print(f"{len(rows)} runs ({failed} failed) in {out}/runs.csv; summary in {out}/summary.csv")
+    for line in summarize(rows, settings):
+        point = ", ".join(f"{s.key}={line[s.key]}" for s in settings) or lm.mission.name
+        print(f"  {point}: tracking median {line['tracking_median']:.3g} m (p95 {line['tracking_p95']:.3g}), "
+              f"formation {line['formation_median']:.3g} m, settle median {line['tracking_settle_median_s']:.3g} s"
+              + (f", {line['failed']} failed" if line["failed"] else ""))
+    return EXIT_OK if failed == 0 else 1
+
+
 def cmd_fly(args: argparse.Namespace) -> int:
     import signal
     import threading
@@ -365,6 +397,23 @@ def parser() -> argparse.ArgumentParser:
     cp.add_argument("--figure", type=Path, default=Path("compare.png"), metavar="PNG",
                     help="where to write the overlay figure (default compare.png)")
     cp.set_defaults(func=cmd_compare)
+
+    sw = sub.add_parser("sweep", help="run a mission over seeds and a grid of settings (Monte Carlo)",
+                        description="Run MISSION headless over --seeds seeds (from the mission's seed on) and every "
+                                    "combination of the --set values, on --workers local processes. Writes "
+                                    "runs.csv (one row per run, appended as runs end: started again on the same "
+                                    "--out, a sweep runs only what is missing), summary.csv (median and 95th "
+                                    "percentile of each error's tail mean per grid point) and errors.png "
+                                    "(docs/sweeps.md).")
+    sw.add_argument("mission", type=Path, help="mission file (YAML)")
+    sw.add_argument("--seeds", type=_count, default=10, metavar="N", help="seeds per grid point (default 10)")
+    sw.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=V1,V2,...",
+                    help="a mission key and the values to sweep, e.g. controller.kp=0.5,0.9,1.5 (repeatable)")
+    sw.add_argument("--workers", type=_count, default=1, metavar="N", help="local processes (default 1)")
+    sw.add_argument("--out", type=Path, metavar="DIR",
+                    help="sweep directory (default sweeps/<mission>-<time>; an existing one is resumed)")
+    sw.add_argument("--quiet", action="store_true", help="print only the summary")
+    sw.set_defaults(func=cmd_sweep)
 
     t = sub.add_parser("sitl", help="run the built-in PX4-compatible emulator alone",
                        description="Serve a MISSION's vehicles (spawned at its initial positions, with its "

@@ -1,0 +1,78 @@
+"""swarmctl sweep: the grid, the runs it makes (equal to single runs), resuming, bad settings."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import swarmctl.sweep as sweep_module
+from swarmctl.config.loader import read_yaml
+from swarmctl.runtime.sim import run_headless
+from swarmctl.sweep import Setting, Sweep, grid, overrides_for
+from tests.conftest import MISSIONS, ROOT, mission
+
+LAB = MISSIONS / "lab_constant.yaml"
+
+
+def test_settings_make_a_grid_of_nested_overrides() -> None:
+    s = [Setting.parse("controller.kp=0.5,0.9"), Setting.parse("estimator.rlse.forgetting=0.9,0.95,0.99")]
+    points = grid(s)
+    assert len(points) == 6 and points[0] == {"controller.kp": 0.5, "estimator.rlse.forgetting": 0.9}
+    raw = read_yaml(LAB)
+    o = overrides_for(raw, points[-1], seed=7)
+    assert o["seed"] == 7 and o["controller"]["kp"] == 0.9 and o["estimator"]["rlse"]["forgetting"] == 0.99
+    assert o["controller"]["collision"] == raw["controller"]["collision"]  # the rest of the section is kept
+    assert Setting.parse("formation.phase_init=random,bearing").values == ("random", "bearing")
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        Setting.parse("controller.kp")
+
+
+def test_a_sweep_runs_every_point_and_seed_as_single_runs_would(tmp_path: Path) -> None:
+    settings = (Setting("controller.kp", (0.5, 0.9)), Setting("duration", (10,)))
+    rows = Sweep(LAB, settings, (1, 2), tmp_path / "s", workers=2).run()
+    assert len(rows) == 4 and all(r["status"] == "ok" for r in rows)
+    row = next(r for r in rows if r["controller.kp"] == "0.9" and r["seed"] == "2")
+    direct = run_headless(mission("lab_constant", duration=10, seed=2,
+                                  controller={**read_yaml(LAB)["controller"], "kp": 0.9})).metrics["errors"]
+    for name in sweep_module.ERRORS:
+        assert float(row[f"{name}_tail_mean"]) == pytest.approx(direct[name]["tail_mean"], rel=1e-12), name
+    summary = list(csv.DictReader((tmp_path / "s" / "summary.csv").read_text().splitlines()))
+    assert [(s["controller.kp"], s["runs"]) for s in summary] == [("0.5", "2"), ("0.9", "2")]
+    assert (tmp_path / "s" / "errors.png").stat().st_size > 10_000
+
+
+def test_an_interrupted_sweep_runs_only_what_is_missing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    settings = (Setting("duration", (5,)),)
+    out = tmp_path / "s"
+    Sweep(LAB, settings, (1, 2, 3), out).run()
+    path = out / "runs.csv"
+    lines = path.read_text().splitlines(keepends=True)
+    # Killed while writing the third run's row: two complete rows and a cut one.
+    path.write_text("".join(lines[:3]) + lines[3][:40])
+    ran: list[int] = []
+    real = sweep_module.one_run
+
+    def counting(mission_path: str, overrides: dict) -> dict:
+        ran.append(overrides["seed"])
+        return real(mission_path, overrides)
+
+    monkeypatch.setattr(sweep_module, "one_run", counting)
+    rows = Sweep(LAB, settings, (1, 2, 3), out).run()
+    assert ran == [3] and [r["seed"] for r in rows] == ["1", "2", "3"]
+    assert path.read_text().splitlines()[:3] == [line.rstrip("\n") for line in lines[:3]]  # kept as they were
+    ran.clear()
+    Sweep(LAB, settings, (1, 2, 3), out).run()
+    assert ran == []  # a finished run is never run again
+
+
+def test_a_bad_setting_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    for setting, text in (("controller.kpp=1", "controller.kpp"), ("controller.kp=-1", "controller.kp"),
+                          ("controller.kp", "expected KEY=VALUE")):
+        p = subprocess.run([sys.executable, "-m", "swarmctl", "sweep", str(LAB), "--seeds", "1", "--set", setting,
+                            "--out", str(tmp_path / "x")], cwd=ROOT, capture_output=True, text=True)
+        assert p.returncode == 2, p.stderr
+        assert len(p.stderr.strip().splitlines()) == 1 and text in p.stderr and "Traceback" not in p.stderr
