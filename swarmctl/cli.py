@@ -125,7 +125,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     lm = load_mission(args.mission)
     out = args.out or Path("sweeps") / f"{lm.mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     seeds = tuple(range(lm.mission.seed, lm.mission.seed + args.seeds))
-    sweep = Sweep(args.mission, settings, seeds, out, workers=args.workers)
+    sweep = Sweep(args.mission, settings, seeds, out, workers=args.workers, transport=args.transport)
 
     def progress(done: int, total: int) -> None:
         if not args.quiet:
@@ -410,6 +410,9 @@ def parser() -> argparse.ArgumentParser:
     sw.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=V1,V2,...",
                     help="a mission key and the values to sweep, e.g. controller.kp=0.5,0.9,1.5 (repeatable)")
     sw.add_argument("--workers", type=_count, default=1, metavar="N", help="local processes (default 1)")
+    sw.add_argument("--transport", choices=("headless", "mavlink"), default="headless",
+                    help="headless (swarmctl sim, default) or mavlink (swarmctl fly against the built-in emulator, "
+                         "lockstep, each run on its own private ports)")
     sw.add_argument("--out", type=Path, metavar="DIR",
                     help="sweep directory (default sweeps/<mission>-<time>; an existing one is resumed)")
     sw.add_argument("--quiet", action="store_true", help="print only the summary")

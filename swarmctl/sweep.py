@@ -1,4 +1,5 @@
-"""Monte Carlo sweeps: one mission over seeds and a grid of settings, headless, on local processes.
+"""Monte Carlo sweeps: one mission over seeds and a grid of settings, on local processes (headless, or
+over MAVLink against the built-in emulator).
 
 ``swarmctl sweep MISSION --seeds 100 --set controller.kp=0.5,0.9,1.5 --workers 2`` runs every
 (grid point, seed) once and writes, in its directory:
@@ -95,14 +96,23 @@ def run_key(point: dict[str, Any], seed: int) -> str:
     return json.dumps({"settings": point, "seed": seed}, sort_keys=True)
 
 
-def one_run(mission: str, overrides: dict[str, Any]) -> dict[str, Any]:
-    """One headless run (in a worker process): its row of ``runs.csv`` without the settings."""
-    from .runtime.sim import run_headless
-
+def one_run(mission: str, overrides: dict[str, Any], transport: str = "headless") -> dict[str, Any]:
+    """One run (in a worker process): its row of ``runs.csv`` without the settings. ``transport``
+    ``headless`` is ``swarmctl sim``; ``mavlink`` is ``swarmctl fly`` against its own built-in emulator
+    (lockstep, on private loopback ports of its own, so that runs in parallel never share one)."""
     row: dict[str, Any] = {}
     try:
         lm = load_mission(mission, overrides)
-        r = run_headless(lm, None)
+        if transport == "mavlink":
+            from .runtime.fly import run_fly
+
+            r: Any = run_fly(lm, None)
+            if r.error is not None:
+                raise r.error
+        else:
+            from .runtime.sim import run_headless
+
+            r = run_headless(lm, None)
     except Exception as exc:  # one failed run is a row, not the end of the sweep
         row["status"] = f"error: {type(exc).__name__}: {exc}".replace("\n", " ")
         return row
@@ -142,6 +152,8 @@ class Sweep:
     seeds: tuple[int, ...]
     out: Path
     workers: int = 1
+    transport: str = "headless"
+    """``headless`` (``swarmctl sim``) or ``mavlink`` (``swarmctl fly`` against the built-in emulator)."""
 
     def plan(self) -> list[tuple[str, dict[str, Any], int, dict[str, Any]]]:
         """(key, grid point, seed, overrides) of every run, validated (a bad setting raises ConfigError)."""
@@ -189,11 +201,11 @@ class Sweep:
                  ) -> Iterator[tuple[tuple[str, dict[str, Any], int, dict[str, Any]], dict[str, Any]]]:
         if self.workers <= 1:
             for item in todo:
-                yield item, one_run(str(self.mission), item[3])
+                yield item, one_run(str(self.mission), item[3], self.transport)
             return
         with ProcessPoolExecutor(max_workers=self.workers) as pool:
             futures: list[tuple[tuple[str, dict[str, Any], int, dict[str, Any]], Future[dict[str, Any]]]] = [
-                (item, pool.submit(one_run, str(self.mission), item[3])) for item in todo
+                (item, pool.submit(one_run, str(self.mission), item[3], self.transport)) for item in todo
             ]
             for item, fut in futures:
                 yield item, fut.result()

@@ -56,9 +56,9 @@ def test_an_interrupted_sweep_runs_only_what_is_missing(tmp_path: Path, monkeypa
     ran: list[int] = []
     real = sweep_module.one_run
 
-    def counting(mission_path: str, overrides: dict) -> dict:
+    def counting(mission_path: str, overrides: dict, transport: str = "headless") -> dict:
         ran.append(overrides["seed"])
-        return real(mission_path, overrides)
+        return real(mission_path, overrides, transport)
 
     monkeypatch.setattr(sweep_module, "one_run", counting)
     rows = Sweep(LAB, settings, (1, 2, 3), out).run()
@@ -76,3 +76,15 @@ def test_a_bad_setting_is_one_line_and_exit_2(tmp_path: Path) -> None:
                             "--out", str(tmp_path / "x")], cwd=ROOT, capture_output=True, text=True)
         assert p.returncode == 2, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1 and text in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_sweep_over_mavlink_flies_each_run_against_its_own_emulator(tmp_path: Path) -> None:
+    from swarmctl.runtime.fly import run_fly
+
+    settings = (Setting("duration", (10,)),)
+    rows = Sweep(MISSIONS / "track.yaml", settings, (1, 2), tmp_path / "m", workers=2, transport="mavlink").run()
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    direct = run_fly(mission("track", duration=10, seed=2)).metrics["errors"]  # lockstep: the same numbers
+    row = rows[1]
+    for name in sweep_module.ERRORS:
+        assert float(row[f"{name}_tail_mean"]) == pytest.approx(direct[name]["tail_mean"], rel=1e-9), name
