@@ -40,7 +40,8 @@ class Bus:
         self._drop, self._latency, self._rng = drop, latency_steps, rng
         self._check = check
         # Room for the largest latency the run may switch to (message_latency faults).
-        self._history: deque[AgentMessage] = deque(maxlen=max(latency_steps, max_latency_steps) + 1)
+        self._max_latency = max(latency_steps, max_latency_steps)
+        self._history: deque[AgentMessage] = deque(maxlen=self._max_latency + 1)
         self._perfect = drop == 0 and latency_steps == 0
         self._all_used = bool(used.all())
         self._slots = int(used.sum())
@@ -69,8 +70,8 @@ class Bus:
 
     @latency.setter
     def latency(self, value: int) -> None:
-        if value > self._history.maxlen - 1:  # type: ignore[operator]
-            raise ValueError(f"latency {value} above the bus's maximum {self._history.maxlen - 1}")  # type: ignore[operator]
+        if value > self._max_latency:
+            raise ValueError(f"latency {value} above the bus's maximum {self._max_latency}")
         self._latency = value
         self._perfect = self._drop == 0 and value == 0
 
