@@ -281,15 +281,19 @@ class FrameCodec:
             if v2 < 0 and v1 < 0:
                 break
             i = v1 if v2 < 0 or 0 <= v1 < v2 else v2
-            if data[i] == MAGIC_V2:
-                # (past the end when not even the header is there)
+            is_v2 = data[i] == MAGIC_V2
+            # (past the end when not even the header is there)
+            if is_v2:
                 end = i + HEADER + 2 + (data[i + 1] + (SIGNATURE_LEN if data[i + 2] & 1 else 0) if i + 2 < n else 0)
-                if end > n:
-                    self.truncated += 1
-                    if tail < 0:
-                        tail = i
-                    i += 1
-                    continue
+            else:
+                end = i + HEADER_V1 + 2 + (data[i + 1] if i + 1 < n else 0)
+            if end > n:
+                self.truncated += 1
+                if tail < 0:
+                    tail = i
+                i += 1
+                continue
+            if is_v2:
                 plen = data[i + 1]
                 flags = data[i + 2]
                 msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
@@ -301,13 +305,6 @@ class FrameCodec:
                 start = i + HEADER
                 seq, sysid, compid = data[i + 4], data[i + 5], data[i + 6]
             else:
-                end = i + HEADER_V1 + 2 + (data[i + 1] if i + 1 < n else 0)
-                if end > n:
-                    self.truncated += 1
-                    if tail < 0:
-                        tail = i
-                    i += 1
-                    continue
                 plen = data[i + 1]
                 msgid = data[i + 5]
                 layout = self._layout(msgid)
