@@ -6,6 +6,8 @@ The ground truth stays here; :meth:`World.sense` returns only sensor data.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -19,6 +21,31 @@ from .sensors import bypass_rng
 from .target import Target
 
 FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Draws:
+    """What a world takes from its random streams, and where its target goes, over the next S steps:
+    the compiled headless loop (:mod:`swarmctl.fast.rollout`) gets them in one piece. Drawing S steps
+    at once gives the same numbers as S draws of one step.
+
+    Attributes
+    ----------
+    sense : (S, n, 4 + D') float
+        Per step: odometry (2), detection (2) and range noise of the graph's own D' slots, m.
+    bypass : (S, n, D - D') float
+        Range noise of the bypass slots, m.
+    accel : (S, n, 2) float
+        Process noise w, m/s^2 (zeros when Q_i = 0).
+    target_p, target_v : (S, 2) float
+        The target's position (m) and velocity (m/s) at each step, world frame.
+    """
+
+    sense: FloatArray
+    bypass: FloatArray
+    accel: FloatArray
+    target_p: FloatArray
+    target_v: FloatArray
 
 
 class World:
@@ -94,6 +121,20 @@ class World:
         """Each vehicle's position in its own private odometry frame (n, 2), m."""
         return self.position - self.origin
 
+    @property
+    def collision_reach(self) -> float | None:
+        """How far the proximity sensor sees, m (None: the mission has no collision term)."""
+        return self._collision_reach
+
+    def odometry_previous(self) -> FloatArray:
+        """(n, 2) the odometry positions at the last sense, m (the world's own buffer: the compiled
+        headless loop advances it in place)."""
+        return self._odom_prev
+
+    def camera_and_obstacles(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The squared camera footprint radii (n,), m^2, and the obstacles' centres (M, 2) and radii (M,), m."""
+        return self._footprint2, self._centers, self._radii
+
     def occluded(self) -> NDArray[np.bool_] | None:
         """(n,) vehicles inside an occlusion window now (None: no window is defined)."""
         return self.faults.occluded(self.time_s)
@@ -136,6 +177,22 @@ class World:
             target_valid=self.visible,
             proximity=prox,
         )
+
+    def draws(self, steps: int) -> Draws:
+        """The next ``steps`` steps' noise and target path, drawn now (the streams and the target move
+        on as if those steps had been sensed and flown). Only for a world without faults."""
+        sense = self._rng_sense.standard_normal((steps, *self._noise_shape)) * self._noise_scale
+        if self._bypass_shape[1]:
+            bypass = self._rng_bypass.standard_normal((steps, *self._bypass_shape)) * self.mission.sensors.range_noise
+        else:
+            bypass = np.zeros((steps, self.n, 0))
+        q = self.mission.world.process_noise
+        accel = self._rng_dyn.normal(0.0, np.sqrt(q), (steps, self.n, 2)) if q > 0 else np.zeros((steps, self.n, 2))
+        tp, tv = np.empty((steps, 2)), np.empty((steps, 2))
+        for s in range(steps):
+            tp[s], tv[s] = self.target.position, self.target.velocity
+            self.target.step()
+        return Draws(sense=sense, bypass=bypass, accel=accel, target_p=tp, target_v=tv)
 
     def step(self, setpoint: FloatArray) -> None:
         """Apply the setpoints (n, 2) of ``self.kind`` for one period and advance the target."""

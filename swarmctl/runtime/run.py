@@ -78,7 +78,7 @@ class SwarmAgents:
             m.faults, m.vehicles.count, np.random.default_rng(np.random.SeedSequence(m.seed, spawn_key=(4,)))
         )
         """The mission's message_corruption/_replay faults (their own stream: child 4 of the seed)."""
-        self._refused: np.ndarray | None = None
+        self.refused: np.ndarray | None = None
         """Target detections refused in a row, per agent (core.agent.screen)."""
         self._drop = m.comms.drop
         self._latency = m.comms.latency_steps
@@ -106,7 +106,7 @@ class SwarmAgents:
             if self._alive_before is not None and (now & ~self._alive_before).any():
                 self.readmit(np.flatnonzero(now & ~self._alive_before))
             self._alive_before = now
-        meas, self._refused = impl.screen(p, self.state, meas, self._refused)
+        meas, self.refused = impl.screen(p, self.state, meas, self.refused)
         state, msg = impl.prepare(p, self.state, meas)
         t = self.rec.count * p.period_s
         if self._loss:  # faults: message_loss windows (the comms model is the bus's)

@@ -19,6 +19,14 @@ from ..errors import ConfigError
 from .metrics import closest_pair
 from .run import RunOutput, SwarmAgents, run_metrics
 
+try:
+    from ..fast import rollout
+except ImportError:  # numba is optional: the Python loop runs everything
+    rollout = None  # type: ignore[assignment]
+
+PROGRESS_EVERY = 250
+"""Steps between two progress reports (the compiled loop's chunk)."""
+
 Progress = Callable[[int, int, float], None]
 """Called as ``progress(step, steps, tracking_m)`` every few hundred steps (``tracking_m``: the
 tracking error ||e_t|| at that step, m)."""
@@ -51,8 +59,9 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
     goes; None writes nothing. ``engine`` picks the agents' implementation
     (:func:`swarmctl.fast.engine`: ``auto``, ``numpy`` or ``compiled``); both give the same numbers.
     ``dashboard`` says where the rerun dashboard goes (default: ``dashboard.rrd`` in ``run_dir``).
-    ``progress(step, steps, tracking_m)`` is called every 250 steps. Raises ConfigError for a fault
-    only MAVLink vehicles can have (``MAVLINK_ONLY``).
+    ``progress(step, steps, tracking_m)`` is called every 250 steps. A mission the compiled loop can
+    run (:func:`swarmctl.fast.rollout.eligible`) goes 250 steps per compiled call. Raises
+    ConfigError for a fault only MAVLink vehicles can have (``MAVLINK_ONLY``).
     """
     m, prof = loaded.mission, loaded.profile
     for i, fault in enumerate(m.faults):
@@ -71,19 +80,30 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
         start = time.perf_counter()
         limit = m.safety.hard_separation
         stop: dict[str, Any] | None = None
-        for k in range(steps):
-            meas = first if k == 0 else world.sense()
-            cmd = agents.step(meas, world.alive, p=world.position, v=world.velocity, alt=world.altitude,
-                              p0=world.target.position, v0=world.target.velocity, visible=world.visible)
-            stop = None if limit is None else _too_close(world, limit, k * m.period)
+        compiled = rollout is not None and rollout.eligible(loaded, agents.engine_name)
+        k = 0
+        while k < steps:
+            if compiled and k > 0:
+                # The whole chunk in one compiled call, up to the next progress report.
+                end = min(steps, (k // PROGRESS_EVERY + 1) * PROGRESS_EVERY + 1)
+                at = rollout.run(agents, world, k, end, limit)
+                k = end - 1 if at is None else at
+                stop = None if at is None else _too_close(world, limit or 0.0, at * m.period)
+            else:
+                meas = first if k == 0 else world.sense()
+                cmd = agents.step(meas, world.alive, p=world.position, v=world.velocity, alt=world.altitude,
+                                  p0=world.target.position, v0=world.target.velocity, visible=world.visible)
+                stop = None if limit is None else _too_close(world, limit, k * m.period)
+                if stop is None:
+                    world.step(cmd.velocity if velocity_kind else cmd.accel)
             if stop is not None:
                 out.event(stop)
                 break  # emergency stop: the run ends here (over MAVLink everyone holds, then lands)
-            world.step(cmd.velocity if velocity_kind else cmd.accel)
             out.poll()
-            if progress is not None and k % 250 == 0:
+            if progress is not None and k % PROGRESS_EVERY == 0:
                 e_t = world.position.mean(axis=0) - world.target.position
                 progress(k, steps, float(np.hypot(e_t[0], e_t[1])))
+            k += 1
         wall = time.perf_counter() - start
         metrics, series, arrays, events = run_metrics(loaded, agents, transport="headless", wall_s=wall)
         if stop is not None:

@@ -1,0 +1,285 @@
+"""The headless loop compiled whole: the world, its sensors, every agent and the bus between them,
+many steps per call.
+
+:func:`swarmctl.runtime.sim.run_headless` steps a mission in Python: a few dozen numpy calls and two
+compiled agent calls per step, about 250 µs at n = 4 of which the agents' arithmetic is a tenth.
+For a mission whose world draws nothing that depends on the run (no faults but occlusion windows, a
+perfect bus), the noise and the target's path can be drawn before the steps
+(:meth:`sitl.world.World.draws`), and the steps then run in one compiled loop: :func:`run`. Each
+block below names the function it mirrors; tests/fast/test_rollout.py proves the two loops give the
+same numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numba import njit
+
+from ..core import agent as core
+from ..core.messages import PLAUSIBLE_LIMIT, STAMP
+from ..core.relative_localization import RlseState
+from . import kernel
+
+if TYPE_CHECKING:
+    from sitl.world import World
+
+    from ..config.loader import LoadedMission
+    from ..runtime.run import SwarmAgents
+
+_CACHE = True
+
+COMPILED_FAULTS = ("occlusion",)
+"""Fault kinds the compiled loop can run: they depend on the time alone, not on the run."""
+
+
+def eligible(loaded: LoadedMission, engine_name: str) -> bool:
+    """Whether a headless run of ``loaded`` may take the compiled loop: the compiled engine, no fault
+    whose draws depend on the run, and a bus that delivers every message at once."""
+    m = loaded.mission
+    return (engine_name == "compiled" and m.comms.drop == 0 and m.comms.latency_steps == 0
+            and all(f.kind in COMPILED_FAULTS for f in m.faults))
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _sense(p3, origin, odom_prev, noise, bypass, nbr, used, p0, footprint2, centers, radii, occluded,
+           reach):  # pragma: no cover - compiled
+    """sitl.world.World.sense without faults, for one step (``odom_prev`` updated in place)."""
+    n, d_n = nbr.shape
+    d_p = noise.shape[1] - 4
+    delta = np.empty((n, 2))
+    ranges = np.empty((n, d_n))
+    target = np.empty((n, 2))
+    visible = np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        for ax in range(2):
+            odom = p3[i, ax] - origin[i, ax]
+            delta[i, ax] = odom - odom_prev[i, ax] + noise[i, ax]
+            odom_prev[i, ax] = odom
+        # sensors.ranges
+        for s in range(d_n):
+            j = nbr[i, s]
+            acc = 0.0
+            for ax in range(3):
+                df = p3[i, ax] - p3[j, ax]
+                acc += df * df
+            w = noise[i, 4 + s] if s < d_p else bypass[i, s - d_p]
+            ranges[i, s] = abs(math.sqrt(acc) + w) if used[i, s] else np.nan
+        # sensors.sees (blocked_by for the obstacles)
+        r0, r1 = p3[i, 0] - p0[0], p3[i, 1] - p0[1]
+        seen = r0 * r0 + r1 * r1 <= footprint2[i]
+        if seen and centers.shape[0] > 0:
+            s0, s1 = p0[0] - p3[i, 0], p0[1] - p3[i, 1]
+            length2 = max(s0 * s0 + s1 * s1, 1e-300)
+            for c in range(centers.shape[0]):
+                c0, c1 = centers[c, 0] - p3[i, 0], centers[c, 1] - p3[i, 1]
+                f = min(max((c0 * s0 + c1 * s1) / length2, 0.0), 1.0)
+                g0 = p3[i, 0] + f * s0 - centers[c, 0]
+                g1 = p3[i, 1] + f * s1 - centers[c, 1]
+                if math.sqrt(g0 * g0 + g1 * g1) < radii[c]:
+                    seen = False
+        seen = seen and not occluded[i]
+        visible[i] = seen
+        target[i, 0] = r0 + noise[i, 2] if seen else np.nan
+        target[i, 1] = r1 + noise[i, 3] if seen else np.nan
+    # sensors.proximity
+    prox = np.full((n, n, 2), np.nan) if reach > 0 else np.empty((1, 1, 2))
+    if reach > 0:
+        for i in range(n):
+            for j in range(n):
+                if i == j:
+                    continue
+                e0, e1, e2 = p3[j, 0] - p3[i, 0], p3[j, 1] - p3[i, 1], p3[j, 2] - p3[i, 2]
+                if math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) <= reach:
+                    prox[i, j, 0] = e0
+                    prox[i, j, 1] = e1
+    return delta, ranges, target, visible, prox
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _clamp(x0, x1, bound):  # pragma: no cover - compiled
+    """sitl.dynamics.clamp_norm for one row (the scale is exactly 1 inside the bound)."""
+    scale = bound / max(math.hypot(x0, x1), bound)
+    return x0 * scale, x1 * scale
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _fly(p3, vel, setpoint, noise, is_velocity, dt, substeps, gain, max_speed, max_accel):
+    # pragma: no cover - compiled
+    """sitl.dynamics.step, in place."""
+    for i in range(p3.shape[0]):
+        v0, v1 = vel[i, 0], vel[i, 1]
+        x0, x1 = p3[i, 0], p3[i, 1]
+        for _ in range(substeps):
+            a0, a1 = (gain * (setpoint[i, 0] - v0), gain * (setpoint[i, 1] - v1)) if is_velocity \
+                else (setpoint[i, 0], setpoint[i, 1])
+            a0, a1 = _clamp(a0, a1, max_accel)
+            x0, x1 = x0 + dt * v0, x1 + dt * v1
+            v0, v1 = _clamp(v0 + dt * (a0 + noise[i, 0]), v1 + dt * (a1 + noise[i, 1]), max_speed)
+        p3[i, 0], p3[i, 1], vel[i, 0], vel[i, 1] = x0, x1, v0, v1
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _closest(p3):  # pragma: no cover - compiled
+    """runtime.metrics.closest_pair's distance, m."""
+    best = np.inf
+    for i in range(p3.shape[0]):
+        for j in range(i + 1, p3.shape[0]):
+            acc = 0.0
+            for ax in range(3):
+                df = p3[i, ax] - p3[j, ax]
+                acc += df * df
+            best = min(best, math.sqrt(acc))
+    return best
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _deliver(data, inbox, nbr, used, ok):  # pragma: no cover - compiled
+    """runtime.bus.Bus.exchange with a perfect bus: returns the new inbox and the counts (sent,
+    delivered, implausible, stale)."""
+    out = inbox.copy()
+    sent = delivered = bad = stale = 0
+    for b in range(nbr.shape[0]):
+        for d in range(nbr.shape[1]):
+            if not used[b, d]:
+                continue
+            sent += 1
+            j = nbr[b, d]
+            if not ok[j]:
+                bad += 1
+            elif data[j, STAMP] <= inbox[b, d, STAMP]:
+                stale += 1
+            else:
+                out[b, d, :] = data[j, :]
+                delivered += 1
+    return out, sent, delivered, bad, stale
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, prepare_c, n_total, update_c, rec):
+    # pragma: no cover - compiled
+    """Steps k0..k1-1 of run_headless's loop (SwarmAgents.step, then World.step). Returns the new
+    state, inbox and refusal counts, the bus counts, and the step that tripped the separation guard
+    (-1: none)."""
+    p3, vel, origin, odom_prev, visible = world
+    noise_all, bypass_all, accel_all, tp, tv, occluded_all = draws
+    nbr, used, footprint2, centers, radii, reach, is_velocity, dt, substeps, gain, max_speed, max_accel = sensing
+    (x, cov, u_prev, initialised, theta, pending, phase_theta, phase_stamp, seq, p_hat, gamma, d_prev,
+     rlse_stamp, hist, ind_var, prox_prev, x_bar, cov_bar, p_ij) = state
+    a3, q3, accel_gain, period, fallback, index, screen_c = prepare_c
+    (r_p, r_v, r_alt, r_p0, r_v0, r_x, r_phat, r_theta, r_acc, r_vel, r_utr, r_vis, r_alive) = rec
+    counts = np.zeros(4, dtype=np.int64)
+    stopped = -1
+    has_prox = reach > 0
+    for k in range(k0, k1):
+        s = k - k0
+        p0, v0 = tp[s], tv[s]
+        delta, ranges, target, valid, prox = _sense(p3, origin, odom_prev, noise_all[s], bypass_all[s], nbr, used,
+                                                    p0, footprint2, centers, radii, occluded_all[s], reach)
+        visible[:] = valid
+        # agent.screen
+        if screen:
+            delta, target, valid, refused, _ = kernel._screen(delta, target, valid, x, cov, initialised, refused,
+                                                              *screen_c)
+        # agent.prepare (and AgentState.prepared)
+        x_bar, cov_bar, theta, phase_theta, phase_stamp, data, pending = kernel._prepare(
+            x, cov, u_prev, a3, q3, accel_gain, period, initialised, valid, target, delta, theta, fallback,
+            pending, phase_theta, phase_stamp, index, float(k), seq)
+        initialised = initialised | valid
+        seq = seq + 1
+        theta_k = theta
+        # the bus
+        ok = kernel._plausible(data, n_total, PLAUSIBLE_LIMIT)
+        inbox, c0, c1, c2, c3 = _deliver(data, inbox, nbr, used, ok)
+        counts[0] += c0
+        counts[1] += c1
+        counts[2] += c2
+        counts[3] += c3
+        # agent.update (and AgentState.updated)
+        (p_hat, gamma, d_prev, x, cov, ind_var, theta, phase_theta, phase_stamp, accel, velocity, u_trac, p_ij,
+         rlse_stamp, hist) = kernel._update(
+            float(k), inbox, p_hat, gamma, d_prev, rlse_stamp, hist, x_bar, cov_bar, u_prev, target, valid, delta,
+            ranges, ind_var, phase_theta, phase_stamp, theta, prox, prox_prev, has_prox, has_prox, initialised,
+            *update_c)
+        u_prev = accel
+        prox_prev = prox
+        # metrics.Recorder.record
+        r_x[k], r_phat[k], r_theta[k], r_acc[k], r_vel[k], r_utr[k] = x, p_ij, theta_k, accel, velocity, u_trac
+        r_alive[k] = 1.0
+        r_p[k], r_v[k], r_alt[k], r_p0[k], r_v0[k] = p3[:, :2], vel, p3[:, 2], p0, v0
+        for i in range(visible.shape[0]):
+            r_vis[k, i] = 1.0 if visible[i] else 0.0
+        # sim._too_close
+        if limit > 0 and _closest(p3) < limit:
+            stopped = k
+            break
+        # World.step
+        _fly(p3, vel, velocity if is_velocity else accel, accel_all[s], is_velocity, dt, substeps, gain, max_speed,
+             max_accel)
+    state = (x, cov, u_prev, initialised, theta, pending, phase_theta, phase_stamp, seq, p_hat, gamma, d_prev,
+             rlse_stamp, hist, ind_var, prox_prev, x_bar, cov_bar, p_ij)
+    return state, inbox, refused, counts, stopped
+
+
+def run(agents: SwarmAgents, world: World, k0: int, k1: int, limit: float | None) -> int | None:
+    """Run steps k0..k1-1 of a headless mission in one compiled call, as ``agents.step`` and
+    ``world.step`` would have (the agents, their bus and recorder, and the world move on).
+
+    Call it for k0 >= 1 (step 0 takes the Python path: it has no previous proximity reading). Returns
+    the step at which two vehicles came closer than ``limit`` m (the run must stop there; the world was
+    not flown on), else None.
+    """
+    p, s, bus, rec = agents.params, agents.state, agents.bus, agents.rec
+    if rec.count != k0 or s.k != k0 or world.k != k0:
+        raise ValueError(f"rollout from step {k0}, but the run is at step {rec.count}")
+    steps = k1 - k0
+    dr = world.draws(steps)
+    occluded = np.zeros((steps, world.n), dtype=bool)
+    for i in range(steps):
+        o = world.faults.occluded((k0 + i) * world.period_s)
+        if o is not None:
+            occluded[i] = o
+    prof = world.profile
+    sub = world.mission.world.substeps
+    dt = world.period_s / sub
+    gain = (1.0 - math.exp(-dt / prof.velocity_time_constant)) / dt
+    reach = world.collision_reach or 0.0
+    visible = np.zeros(world.n, dtype=np.bool_)
+    w = (world.position3(), world.velocity, world.origin, world.odometry_previous(), visible)
+    sensing = (world.nbr, world.nbr_used, *world.camera_and_obstacles(), float(reach),
+               world.kind == "velocity", dt, sub, gain, float(prof.max_speed), float(prof.max_accel))
+    refused = np.zeros(p.batch, dtype=np.int64) if agents.refused is None else agents.refused
+    prox_prev = s.proximity if s.proximity is not None else np.empty((1, 1, 2))
+    state = (s.x, s.cov, s.u_prev, s.initialised, s.theta, s.phase_pending, s.phase_theta, s.phase_stamp, s.seq,
+             s.rlse.p_hat, s.rlse.gamma, s.rlse.d_prev, s.rlse_stamp, s.history.data, s.ind_var, prox_prev,
+             s.x_bar, s.cov_bar, s.p_ij)
+    screen_c = (core.ODOMETRY_GATE * p.max_speed * p.period_s, p.period_s, p.std_target, core.DETECTION_GATE,
+                core.DETECTION_MIN_M * core.DETECTION_MIN_M, core.DETECTION_REACQUIRE)
+    prepare_c = (p.transition, p.process_noise, p.accel_gain, p.period_s, s.theta_fallback, p.index, screen_c)
+    a = rec.arrays
+    rec_t = (a["p"], a["v"], a["alt"], a["p0"], a["v0"], a["x_hat"], a["p_hat"], a["theta"], a["accel"], a["vel_sp"],
+             a["u_trac"], a["visible"], a["alive"])
+    out, inbox, refused, counts, stopped = _run(
+        k0, k1, float(limit or 0.0), w, (dr.sense, dr.bypass, dr.accel, dr.target_p, dr.target_v, occluded),
+        sensing, state, bus.inbox.data, refused, bool(p.screen), prepare_c, p.n_total, kernel.update_constants(p),
+        rec_t)
+    done = (stopped + 1 if stopped >= 0 else k1) - k0
+    (x, cov, u_prev, initialised, theta, pending, pt, ps, seq, p_hat, gamma, d_prev, rlse_stamp, hist, ind_var,
+     prox, x_bar, cov_bar, p_ij) = out
+    agents.state = core.AgentState(
+        k=k0 + done, rlse=RlseState(p_hat=p_hat, gamma=gamma, d_prev=d_prev), x=x, cov=cov, x_bar=x_bar,
+        cov_bar=cov_bar, initialised=initialised, theta=theta, theta_fallback=s.theta_fallback, phase_theta=pt,
+        phase_stamp=ps, u_prev=u_prev, seq=seq, ind_var=ind_var, proximity=prox if reach > 0 else None,
+        phase_pending=pending, history=core.OwnHistory(hist), rlse_stamp=rlse_stamp, p_ij=p_ij)
+    agents.refused = refused
+    bus.inbox = type(bus.inbox)(inbox, p.n_total)
+    bus.sent += int(counts[0])
+    bus.delivered += int(counts[1])
+    bus.rejected_implausible += int(counts[2])
+    bus.rejected_stale += int(counts[3])
+    rec.count = k0 + done
+    world.visible = visible
+    world.k = k1 if stopped < 0 else stopped  # a stopped run's world did not fly its last step
+    return None if stopped < 0 else int(stopped)

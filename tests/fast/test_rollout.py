@@ -1,0 +1,61 @@
+"""The compiled headless loop runs the same run as the step-by-step Python loop, to the last bit."""
+
+import numpy as np
+import pytest
+
+from swarmctl.fast import rollout
+from swarmctl.runtime import sim
+from swarmctl.runtime.sim import run_headless
+from tests.conftest import mission
+
+CASES = {
+    "track": ("track", {}),
+    # velocity setpoints, the collision term, an obstacle and an occlusion window
+    "lab_occlusion": ("lab_occlusion", {}),
+    "track_occlusion": ("track_occlusion", {}),
+    # process noise in the world and the target, every slot of a circulant graph, bypass edges
+    "circulant": ("track_varying", {"topology": {"kind": "circulant", "offsets": [1, 2], "weight": 0.2,
+                                                  "target_weight": 0.2},
+                                    "vehicles": {"profile": "generic_quad", "altitude": 15, "count": 7,
+                                                 "initial_positions": [[1, -3], [-3, 1], [-1, 2],
+                                                                                   [-2, -1], [3, 3], [4, -2],
+                                                                                   [0, 5]]},
+                                    "world": {"process_noise": 0.002},
+                                    "formation": {"radius": 5, "phase_step": 0.04, "phase_weight": 0.2}}),
+    # the separation guard stops the run at the transient (docs/safety.md)
+    "stopped": ("track", {"safety": {"hard_separation": 0.5}}),
+}
+
+
+def _both(name, overrides, monkeypatch):
+    lm = mission(name, duration=60, **overrides)
+    assert rollout.eligible(lm, "compiled")
+    fast = run_headless(lm, engine="compiled")
+    with monkeypatch.context() as mp:
+        mp.setattr(sim, "rollout", None)
+        slow = run_headless(lm, engine="compiled")
+    return fast, slow
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_the_compiled_loop_is_the_python_loop(case, monkeypatch):
+    fast, slow = _both(*CASES[case], monkeypatch)
+    assert fast.arrays.keys() == slow.arrays.keys()
+    for key in fast.arrays:
+        if key == "wall":
+            continue
+        np.testing.assert_array_equal(fast.arrays[key], slow.arrays[key], err_msg=key)
+    for key in ("errors", "messages", "min_separation_m", "phase_spread_error_rad", "occluded_steps"):
+        assert fast.metrics[key] == slow.metrics[key], key
+    assert fast.events == slow.events
+    if case == "stopped":
+        assert fast.events[-1]["event"] == "emergency_stop"
+        assert len(fast.arrays["p"]) < 600
+
+
+def test_faults_that_draw_during_the_run_take_the_python_loop():
+    lossy = mission("track", comms={"drop": 0.1})
+    late = mission("track", comms={"latency_steps": 1})
+    outliers = mission("track", faults=[{"kind": "uwb_outliers", "probability": 0.05, "bias": 2.0}])
+    assert not any(rollout.eligible(lm, "compiled") for lm in (lossy, late, outliers))
+    assert not rollout.eligible(mission("track"), "numpy")
