@@ -123,7 +123,7 @@ def _fly(p3, vel, setpoint, noise, is_velocity, dt, substeps, gain, max_speed, m
 
 @njit(cache=_CACHE, error_model="numpy")
 def _closest(p3):  # pragma: no cover - compiled
-    """runtime.metrics.closest_pair's distance, m."""
+    """runtime.metrics.closest_pair's distance (m) for positions (n, 3); rows with NaN left out."""
     best = np.inf
     for i in range(p3.shape[0]):
         for j in range(i + 1, p3.shape[0]):
@@ -131,15 +131,26 @@ def _closest(p3):  # pragma: no cover - compiled
             for ax in range(3):
                 df = p3[i, ax] - p3[j, ax]
                 acc += df * df
-            best = min(best, math.sqrt(acc))
+            if acc < best * best:  # NaN compares False: a row with NaN never wins
+                best = math.sqrt(acc)
     return best
 
 
 @njit(cache=_CACHE, error_model="numpy")
+def separations(p3):  # pragma: no cover - compiled
+    """runtime.metrics.min_separation, compiled: the smallest distance between two vehicles per step
+    (steps,), m, for positions (steps, n, 3) (NaN rows left out; inf without a pair). At n = 256 the
+    numpy version builds every pair of every step: 6 s for 1500 steps."""
+    out = np.empty(p3.shape[0])
+    for s in range(p3.shape[0]):
+        out[s] = _closest(p3[s])
+    return out
+
+
+@njit(cache=_CACHE, error_model="numpy")
 def _deliver(data, inbox, nbr, used, ok):  # pragma: no cover - compiled
-    """runtime.bus.Bus.exchange with a perfect bus: returns the new inbox and the counts (sent,
-    delivered, implausible, stale)."""
-    out = inbox.copy()
+    """runtime.bus.Bus.exchange with a perfect bus, into ``inbox`` (in place: at n = 256 a copy of
+    it is 9 MB a step); returns the counts (sent, delivered, implausible, stale)."""
     sent = delivered = bad = stale = 0
     for b in range(nbr.shape[0]):
         for d in range(nbr.shape[1]):
@@ -152,9 +163,9 @@ def _deliver(data, inbox, nbr, used, ok):  # pragma: no cover - compiled
             elif data[j, STAMP] <= inbox[b, d, STAMP]:
                 stale += 1
             else:
-                out[b, d, :] = data[j, :]
+                inbox[b, d, :] = data[j, :]
                 delivered += 1
-    return out, sent, delivered, bad, stale
+    return sent, delivered, bad, stale
 
 
 @njit(cache=_CACHE, error_model="numpy")
@@ -192,7 +203,7 @@ def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, pr
         theta_k = theta
         # the bus
         ok = kernel._plausible(data, n_total, PLAUSIBLE_LIMIT)
-        inbox, c0, c1, c2, c3 = _deliver(data, inbox, nbr, used, ok)
+        c0, c1, c2, c3 = _deliver(data, inbox, nbr, used, ok)
         counts[0] += c0
         counts[1] += c1
         counts[2] += c2
@@ -263,8 +274,8 @@ def run(agents: SwarmAgents, world: World, k0: int, k1: int, limit: float | None
              a["u_trac"], a["visible"], a["alive"])
     out, inbox, refused, counts, stopped = _run(
         k0, k1, float(limit or 0.0), w, (dr.sense, dr.bypass, dr.accel, dr.target_p, dr.target_v, occluded),
-        sensing, state, bus.inbox.data, refused, bool(p.screen), prepare_c, p.n_total, kernel.update_constants(p),
-        rec_t)
+        sensing, state, bus.inbox.data.copy(), refused, bool(p.screen), prepare_c, p.n_total,
+        kernel.update_constants(p), rec_t)
     done = (stopped + 1 if stopped >= 0 else k1) - k0
     (x, cov, u_prev, initialised, theta, pending, pt, ps, seq, p_hat, gamma, d_prev, rlse_stamp, hist, ind_var,
      prox, x_bar, cov_bar, p_ij) = out

@@ -15,6 +15,11 @@ from numpy.typing import NDArray
 from ..core.pattern import spread_error
 from ..core.target_filter import V0, P
 
+try:
+    from ..fast.rollout import separations
+except ImportError:  # numba is optional
+    separations = None
+
 FloatArray = NDArray[np.float64]
 
 SERIES = ("tracking", "relative_localization", "target_position", "target_velocity", "formation")
@@ -151,6 +156,8 @@ def min_separation(p3: FloatArray, block: int = 256) -> FloatArray:
     steps, n = p3.shape[:2]
     if n < 2:
         return np.full(steps, np.inf)
+    if separations is not None:
+        return separations(np.ascontiguousarray(p3, dtype=float))
     i, j = np.triu_indices(n, 1)
     out = np.empty(steps)
     for s in range(0, steps, block):  # blocks bound the (steps, pairs, 3) temporary
