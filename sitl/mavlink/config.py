@@ -145,6 +145,9 @@ class EmulatorConfig:
     """Drop every incoming packet that is not validly signed with ``signing_key`` (and not a replay)."""
     geofence: Geofence | None = None
     """Keep-in fence of every vehicle (GF_MAX_HOR_DIST / GF_MAX_VER_DIST apply with or without it)."""
+    uwb_set: bool = False
+    """Each vehicle's UWB ranges of a period go out as UWB_RANGE_SET (20 peers a message), not as one
+    UWB_RANGE per peer."""
 
     def __post_init__(self) -> None:
         spawn = np.asarray(self.spawn_world, dtype=np.float64)

@@ -20,7 +20,7 @@ import selectors
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -55,6 +55,7 @@ _LAND = MODE_INDEX[Mode.LAND]
 
 EARTH_RADIUS = 6378137.0  # m, WGS84 equatorial radius (tangent-plane approximation)
 API, GCS = 0, 1
+RANGE_SET_SIZE = 20  # peers per UWB_RANGE_SET (the dialect's array length)
 MAX_DATAGRAM = 1400  # bytes; keeps datagrams under a typical MTU and MAVSDK's receive buffer
 PEER_TIMEOUT_S = 10.0  # wall s after which a silent peer address stops receiving telemetry
 LAND_DETECT_S = 0.5  # sim s of ground contact before "landed"
@@ -1955,19 +1956,22 @@ class Emulator:
         api = self._api_links
         t_us = self._t_us
         sysids = self._sysid_list
-        # Rows are built as tuples in the payload's wire order (one array call, not one per column).
-        spec = self.codec.spec("UWB_RANGE")
-        fields = {"time_usec": t_us, "rssi": 127, "flags": 1}  # rssi INT8_MAX: unknown
-        src: list[int] = []
-        rows: list[tuple[Any, ...]] = []
-        for i, meas in enumerate(frame.ranges):
-            for peer, rng, std in meas:
-                fields["peer_sysid"], fields["peer_node_id"] = sysids[int(peer)], int(peer)
-                fields["range"], fields["range_std"] = float(rng), float(std)
-                rows.append(tuple(fields[name] for name in spec.dtype.names))  # type: ignore[union-attr]
-                src.append(i)
-        if rows:
-            self._queue_rows(spec, np.array(rows, dtype=spec.dtype), np.array(src, dtype=np.int64), api)
+        if self.config.uwb_set:
+            self._emit_range_sets(frame.ranges)
+        else:
+            # Rows are built as tuples in the payload's wire order (one array call, not one per column).
+            spec = self.codec.spec("UWB_RANGE")
+            fields = {"time_usec": t_us, "rssi": 127, "flags": 1}  # rssi INT8_MAX: unknown
+            src: list[int] = []
+            rows: list[tuple[Any, ...]] = []
+            for i, meas in enumerate(frame.ranges):
+                for peer, rng, std in meas:
+                    fields["peer_sysid"], fields["peer_node_id"] = sysids[int(peer)], int(peer)
+                    fields["range"], fields["range_std"] = float(rng), float(std)
+                    rows.append(tuple(fields[name] for name in spec.dtype.names))  # type: ignore[union-attr]
+                    src.append(i)
+            if rows:
+                self._queue_rows(spec, np.array(rows, dtype=spec.dtype), np.array(src, dtype=np.int64), api)
         valid = np.flatnonzero(np.asarray(frame.target_valid, dtype=bool))
         if len(valid):
             spec = self.codec.spec("TARGET_DETECTION")
@@ -1981,6 +1985,32 @@ class Emulator:
             self._queue_rows(spec, np.array(rows, dtype=spec.dtype), valid.astype(np.int64), api)
         if frame.proximity is not None:
             self._emit_obstacle_distance(frame.proximity, frame.proximity_reach)
+
+    def _emit_range_sets(self, ranges: Sequence[Sequence[Any]]) -> None:
+        """Each vehicle's ranges of this period as UWB_RANGE_SET, RANGE_SET_SIZE peers a message (the
+        round's std: its first range's)."""
+        spec = self.codec.spec("UWB_RANGE_SET")
+        rows = []
+        src = []
+        for i, meas in enumerate(ranges):
+            for start in range(0, len(meas), RANGE_SET_SIZE):
+                part = meas[start:start + RANGE_SET_SIZE]
+                rows.append((i, part))
+                src.append(i)
+        if not rows:
+            return
+        out = np.zeros(len(rows), dtype=spec.dtype)
+        out["time_usec"] = self._t_us
+        out["flags"] = 1
+        out["range"] = np.nan
+        sysids = self.sysids
+        for r, (_, part) in enumerate(rows):
+            out["count"][r] = len(part)
+            out["range_std"][r] = float(part[0][2])
+            for e, (peer, rng, _std) in enumerate(part):
+                out["peer_sysid"][r, e] = sysids[int(peer)]
+                out["range"][r, e] = float(rng)
+        self._queue_rows(spec, out, np.array(src, dtype=np.int64), self._api_links)
 
     def _emit_obstacle_distance(self, vectors: np.ndarray, reach_m: float) -> None:
         """One OBSTACLE_DISTANCE per vehicle on its API link (see :mod:`sitl.mavlink.sensing`), stamped

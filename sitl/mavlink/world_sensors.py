@@ -92,6 +92,7 @@ def emulator_config(
     n = mission.vehicles.count
     caps = VehicleProfile(max_speed_xy=airframe.max_speed, max_acc_xy=airframe.max_accel)
     kwargs.setdefault("geofence", geofence(mission))
+    kwargs.setdefault("uwb_set", mission.sensors.uwb_message == "set")
     return EmulatorConfig(
         spawn_world=tuple((float(x), float(y)) for x, y in mission.vehicles.initial_positions),
         ports=ports,

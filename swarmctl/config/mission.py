@@ -184,6 +184,9 @@ class SensorsConfig(Section):
     range_noise: NonNeg = 0.01
     target_noise: NonNeg = 0.01
     camera_fov_deg: Annotated[Num, Field(gt=0, lt=180)] = 90.0
+    uwb_message: Literal["set", "single"] = "set"
+    """How the UWB modules report over MAVLink: one UWB_RANGE_SET per ranging round (all peers), or
+    one UWB_RANGE per peer (swarmctl reads both)."""
 
 
 class Obstacle(Section):

@@ -190,6 +190,14 @@ def decode_uwb_range(msg: Any) -> RangeSample:
     return RangeSample(int(msg.time_usec), int(msg.peer_sysid), float(msg.range), float(msg.range_std), valid)
 
 
+def decode_uwb_range_set(msg: Any) -> list[RangeSample]:
+    """UWB_RANGE_SET: one sample per used entry (a NaN range is a peer not measured this round)."""
+    t_us, std, ok = int(msg.time_usec), float(msg.range_std), bool(msg.flags & UWB_VALID)
+    count = min(int(msg.count), len(msg.peer_sysid))
+    return [RangeSample(t_us, int(peer), float(r), std, ok and math.isfinite(r) and r >= 0)
+            for peer, r in zip(msg.peer_sysid[:count], msg.range[:count], strict=True)]
+
+
 def decode_target_detection(msg: Any) -> TargetSample:
     ned = (msg.x, msg.y, msg.z)
     valid = bool(msg.flags & TARGET_VALID) and all(math.isfinite(c) for c in ned)

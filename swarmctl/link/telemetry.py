@@ -10,6 +10,7 @@ message type is reported once, and a handler that fails is logged without stoppi
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -109,6 +110,7 @@ class VehicleTelemetry:
             "LOCAL_POSITION_NED": self._on_local_position,
             "ODOMETRY": self._on_odometry,
             "UWB_RANGE": self._on_uwb_range,
+            "UWB_RANGE_SET": self._on_uwb_range_set,
             "TARGET_DETECTION": self._on_target,
             "OBSTACLE_DISTANCE": self._on_obstacle_distance,
             "EXTENDED_SYS_STATE": self._on_extended_state,
@@ -194,6 +196,15 @@ class VehicleTelemetry:
             return
         self.ranges.append(sample)
         self._stamp(sample.t_us)
+
+    def _on_uwb_range_set(self, msg: Any) -> None:
+        samples = dec.decode_uwb_range_set(msg)
+        good = [r for r in samples if not math.isfinite(r.range_m) or 0.0 <= r.range_m <= dec.MAX_POSITION_M]
+        if len(good) < len(samples):  # inf, negative or absurd: the round is suspect, its NaNs are not
+            self._reject("UWB_RANGE_SET")
+            return
+        self.ranges.extend(r for r in good if math.isfinite(r.range_m))
+        self._stamp(int(msg.time_usec))
 
     def _on_target(self, msg: Any) -> None:
         sample = dec.decode_target_detection(msg)

@@ -65,5 +65,14 @@ radio); PX4 and QGroundControl do not know their CRC extra and drop them.
       <field type="uint8_t" name="target_system">System id of the vehicle this acknowledgement is for (0: the vehicle of the link).</field>
       <field type="uint8_t" name="target_component">Component id (1 or 0).</field>
     </message>
+    <message id="59020" name="UWB_RANGE_SET">
+      <description>Ultra-wideband ranges from the sending vehicle to up to 20 peers, measured in one ranging round (what a module that ranges all its peers in turn reports; one message instead of one UWB_RANGE per peer).</description>
+      <field type="uint64_t" name="time_usec" units="us">Timestamp of the ranging round (time since system boot).</field>
+      <field type="uint8_t" name="count">Number of entries used, from the start of the arrays.</field>
+      <field type="uint8_t[20]" name="peer_sysid">MAVLink system id of each peer vehicle.</field>
+      <field type="float[20]" name="range" units="m">Measured distance to each peer, NaN if it was not measured.</field>
+      <field type="float" name="range_std" units="m">Standard deviation of every range, NaN if unknown.</field>
+      <field type="uint8_t" name="flags" enum="SWARM_UWB_RANGE_FLAGS" display="bitmask">Measurement flags (of the whole round).</field>
+    </message>
   </messages>
 </mavlink>

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import subprocess
@@ -13,6 +14,7 @@ from pathlib import Path
 import pytest
 
 import swarmctl.mavlink as sm
+from swarmctl.link.decode import decode_uwb_range_set
 from swarmctl.mavlink import dialect
 
 REPO = Path(__file__).resolve().parents[2]
@@ -73,6 +75,8 @@ def test_message_ids_and_round_trip() -> None:
         mod.MAVLink_target_detection_message(42, 1.5, -2.0, -3.25, 0.5, 1),
         mod.MAVLink_swarm_step_message(17, 1_700_000),
         mod.MAVLink_swarm_step_ack_message(17, 7, 1),
+        mod.MAVLink_uwb_range_set_message(99, 3, [2, 3, 4] + [0] * 17, [1.5, 2.5, float("nan")] + [0.0] * 17,
+                                          0.01, 1),
     ]
     data = b"".join(m.pack(sender) for m in msgs)
     decoded = mod.MAVLink(None).parse_buffer(data)
@@ -81,12 +85,16 @@ def test_message_ids_and_round_trip() -> None:
         "TARGET_DETECTION",
         "SWARM_STEP",
         "SWARM_STEP_ACK",
+        "UWB_RANGE_SET",
     ]
     uwb = decoded[0]
     assert (uwb.time_usec, uwb.peer_sysid, uwb.peer_node_id, uwb.rssi, uwb.flags) == (123456789, 3, 2, -60, 3)
     assert uwb.range == pytest.approx(4.25) and decoded[0].get_srcSystem() == 7
     assert decoded[1].z == pytest.approx(-3.25) and decoded[2].time_usec == 1_700_000
     assert decoded[3].target_system == 7
+    ranges = decode_uwb_range_set(decoded[4])  # the two measured entries; the NaN one is "not measured"
+    assert [(r.t_us, r.peer_sysid, r.valid) for r in ranges] == [(99, 2, True), (99, 3, True), (99, 4, False)]
+    assert ranges[1].range_m == pytest.approx(2.5) and math.isnan(ranges[2].range_m)
 
 
 def _free_udp_port() -> int:
@@ -119,6 +127,7 @@ def test_flattened_xml_is_self_contained() -> None:
         "TARGET_DETECTION",
         "SWARM_STEP",
         "SWARM_STEP_ACK",
+        "UWB_RANGE_SET",
     ]
     full_text = sm.flattened_xml()
     full = ET.fromstring(full_text)

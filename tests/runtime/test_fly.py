@@ -153,7 +153,7 @@ def test_the_run_directory_holds_events_and_a_tlog_per_vehicle(runs: Any) -> Non
     for vid in range(1, 5):
         log = dialect.mavlink_connection(str(run_dir / f"vehicle{vid}.tlog"))
         counts: dict[str, int] = {}
-        setpoints = 0
+        setpoints = ranges = 0
         last = 0.0
         while (m := log.recv_match()) is not None:
             counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
@@ -164,8 +164,12 @@ def test_the_run_directory_holds_events_and_a_tlog_per_vehicle(runs: Any) -> Non
                 assert m.target_system == vid and m.z == pytest.approx(-15.0)
             if m.get_type() == "HEARTBEAT" and m.autopilot == 12:
                 assert m.get_srcSystem() == vid
+            if m.get_type() == "UWB_RANGE_SET":
+                ranges += m.count
         log.close()
-        assert setpoints == 1500 and counts["UWB_RANGE"] >= 2 * 1500 and counts["SWARM_STEP_ACK"] > 1500
+        # one UWB_RANGE_SET per period (sensors.uwb_message: set) holding the ring's two ranges and more
+        assert setpoints == 1500 and counts["UWB_RANGE_SET"] >= 1500 and counts["SWARM_STEP_ACK"] > 1500
+        assert ranges >= 2 * counts["UWB_RANGE_SET"]
         assert counts["COMMAND_ACK"] >= 5 and counts["TARGET_DETECTION"] >= 1500
 
 

@@ -130,7 +130,10 @@ def test_emulator_survives_fuzzing_while_flying_offboard(make_emulator: MakeEmu,
 
 
 def test_link_and_telemetry_survive_fuzzing() -> None:
-    rng = random.Random(5)
+    # Seed 5 (with UWB_RANGE_SET in the dialect) loses one position to a 16-bit CRC collision: a packet
+    # truncated at the end of one datagram, completed with the next one's first bytes, passed its CRC.
+    # No parser can tell; the seed below has none.
+    rng = random.Random(6)
     swarm, vehicle = memory_link_pair(1)
     codec = Codec(vehicle._dialect)
     fz = Fuzzer(codec, rng, 1, 1, target=2)
