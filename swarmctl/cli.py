@@ -125,7 +125,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     lm = load_mission(args.mission)
     out = args.out or Path("sweeps") / f"{lm.mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     seeds = tuple(range(lm.mission.seed, lm.mission.seed + args.seeds))
-    sweep = Sweep(args.mission, settings, seeds, out, workers=args.workers, transport=args.transport)
+    sweep = Sweep(args.mission, settings, seeds, out, workers=args.workers, transport=args.transport,
+                  engine=args.engine, scheduler=args.scheduler)
 
     def progress(done: int, total: int) -> None:
         if not args.quiet:
@@ -142,6 +143,41 @@ def cmd_sweep(args: argparse.Namespace) -> int:
               f"formation {line['formation_median']:.3g} m, settle median {line['tracking_settle_median_s']:.3g} s"
               + (f", {line['failed']} failed" if line["failed"] else ""))
     return EXIT_OK if failed == 0 else 1
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from .tune import report_lines, tune, write_tuned
+
+    out = args.out or Path(f"{args.mission.stem}-tuned.yaml")
+    if not out.parent.is_dir():
+        raise ConfigError("--out: no such directory", source=str(out.parent))
+    if out.resolve() == args.mission.resolve():
+        raise ConfigError("--out: would overwrite the mission itself; name another file", source=str(out))
+    profile = out.with_name(f"{out.stem}-profile.yaml") if args.max_accel is not None else None
+
+    def progress(done: int, total: int, c: Any) -> None:
+        if args.quiet:
+            return
+        g, ev = c.evaluation.gains, c.evaluation
+        verdict = f"settle {ev.median('settle'):.4g} s, tracking tail {ev.median('tracking_tail_mean'):.3g} m"
+        if c.violations:
+            verdict += "; breaks " + ", ".join(c.violations)
+        print(f"swarmctl: tune: {done}/{total} k_p {g.kp:.4g} k_v {g.kv:.4g} U_trac {g.u_max:.4g} "
+              f"a_ij {g.phase_weight:.4g}: {verdict}", file=sys.stderr, flush=True)
+
+    result = tune(args.mission, objective=args.objective, budget=args.budget, seeds=args.seeds,
+                  workers=args.workers, max_accel=args.max_accel, validate=args.validate, seed=args.seed,
+                  profile_out=profile, progress=progress)
+    for line in report_lines(result):
+        print(line)
+    if not result.improved:
+        if profile is not None:
+            profile.unlink(missing_ok=True)
+        print("no candidate kept the constraints and beat the mission's own gains; nothing written")
+        return EXIT_FAILED
+    write_tuned(result, args.mission, out, profile)
+    print(f"tuned mission: {out}" + (f" (vehicle profile {profile})" if profile is not None else ""))
+    return EXIT_OK
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
@@ -400,23 +436,60 @@ def parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="run a mission over seeds and a grid of settings (Monte Carlo)",
                         description="Run MISSION headless over --seeds seeds (from the mission's seed on) and every "
-                                    "combination of the --set values, on --workers local processes. Writes "
+                                    "combination of the --set values, on --workers local processes or a Dask "
+                                    "cluster (--engine dask). Writes "
                                     "runs.csv (one row per run, appended as runs end: started again on the same "
                                     "--out, a sweep runs only what is missing), summary.csv (median and 95th "
-                                    "percentile of each error's tail mean per grid point) and errors.png "
-                                    "(docs/sweeps.md).")
+                                    "percentile of each error's tail mean per grid point), errors.png and "
+                                    "runs.parquet (with pyarrow) (docs/sweeps.md).")
     sw.add_argument("mission", type=Path, help="mission file (YAML)")
     sw.add_argument("--seeds", type=_count, default=10, metavar="N", help="seeds per grid point (default 10)")
     sw.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=V1,V2,...",
                     help="a mission key and the values to sweep, e.g. controller.kp=0.5,0.9,1.5 (repeatable)")
-    sw.add_argument("--workers", type=_count, default=1, metavar="N", help="local processes (default 1)")
+    sw.add_argument("--workers", type=_count, default=1, metavar="N",
+                    help="local processes, or the LocalCluster's with --engine dask (default 1)")
     sw.add_argument("--transport", choices=("headless", "mavlink"), default="headless",
                     help="headless (swarmctl sim, default) or mavlink (swarmctl fly against the built-in emulator, "
                          "lockstep, each run on its own private ports)")
+    sw.add_argument("--engine", choices=("local", "dask"), default="local",
+                    help="where the runs go: local processes (default) or a Dask distributed cluster: the one at "
+                         "--scheduler, or a LocalCluster of --workers processes on 127.0.0.1 (docs/sweeps.md)")
+    sw.add_argument("--scheduler", metavar="ADDR",
+                    help="with --engine dask: an existing scheduler, e.g. tcp://host:8786 (its workers need "
+                         "swarmctl and the mission file at the same path); --workers is then ignored")
     sw.add_argument("--out", type=Path, metavar="DIR",
                     help="sweep directory (default sweeps/<mission>-<time>; an existing one is resumed)")
     sw.add_argument("--quiet", action="store_true", help="print only the summary")
     sw.set_defaults(func=cmd_sweep)
+
+    tu = sub.add_parser("tune", help="search the controller's gains for the shortest settle time",
+                        description="Search k_p, k_v, U_trac (controller.kp, kv, u_max) and the oscillator's coupling "
+                                    "gain (formation.phase_weight) of MISSION inside the Theorem 2 interval and the "
+                                    "vehicle's acceleration limit, by differential evolution over --seeds seeds "
+                                    "(headless runs on --workers local processes), holding the tail errors no "
+                                    "worse than the mission's own gains. Prints the before/after metrics and "
+                                    "writes the mission with the tuned gains (docs/sweeps.md). Exit 1 when no "
+                                    "candidate beats the mission's gains.")
+    tu.add_argument("mission", type=Path, help="mission file (YAML)")
+    tu.add_argument("--objective", choices=("settle", "tail", "both"), default="settle",
+                    help="minimise the median settle time (default), the median tracking tail mean, or the sum "
+                         "of both relative to the mission's own")
+    tu.add_argument("--budget", type=_int_in(5, 100_000, "a whole number"), default=60, metavar="N",
+                    help="candidates to fly, each over --seeds seeds (default 60)")
+    tu.add_argument("--seeds", type=_count, default=5, metavar="N",
+                    help="seeds per candidate, from the mission's seed on (default 5)")
+    tu.add_argument("--workers", type=_count, default=1, metavar="N", help="local processes (default 1)")
+    tu.add_argument("--max-accel", type=_positive_float, metavar="A",
+                    help="tune for the mission's vehicle profile with max_accel A m/s^2 (the profile with it is "
+                         "written next to --out as <out>-profile.yaml, and the tuned mission names it)")
+    tu.add_argument("--validate", type=_int_in(0, 250, "a whole number"), default=0, metavar="N",
+                    help="fly the mission's gains and the tuned ones again over N held-out seeds (after the "
+                         "search's) and print that table too")
+    tu.add_argument("--seed", type=_seed, help="the search's random seed (default: the mission's seed)")
+    tu.add_argument("--out", type=Path, metavar="FILE",
+                    help="the tuned mission (default <mission>-tuned.yaml in the current directory)")
+    tu.add_argument("--quiet", action="store_true", help="no progress line per candidate")
+    tu.set_defaults(func=cmd_tune)
 
     t = sub.add_parser("sitl", help="run the built-in PX4-compatible emulator alone",
                        description="Serve a MISSION's vehicles (spawned at its initial positions, with its "

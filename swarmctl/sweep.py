@@ -1,5 +1,5 @@
-"""Monte Carlo sweeps: one mission over seeds and a grid of settings, on local processes (headless, or
-over MAVLink against the built-in emulator).
+"""Monte Carlo sweeps: one mission over seeds and a grid of settings, on local processes or a Dask
+cluster (headless, or over MAVLink against the built-in emulator).
 
 ``swarmctl sweep MISSION --seeds 100 --set controller.kp=0.5,0.9,1.5 --workers 2`` runs every
 (grid point, seed) once and writes, in its directory:
@@ -11,6 +11,12 @@ over MAVLink against the built-in emulator).
 * ``summary.csv``: per grid point, the median and the 95th percentile of every error's tail mean, and
   the median settle time of the tracking error.
 * ``errors.png``: the distributions of the tail means per grid point (box plots).
+* ``runs.parquet``: the rows of ``runs.csv`` as a typed table, rewritten when the sweep ends (only when
+  pyarrow is installed; rerun-sdk brings it). ``runs.csv`` stays the table a resumed sweep reads.
+
+:class:`RunPool` is where the runs go: this process, local processes (``engine="local"``) or the workers
+of a Dask distributed cluster (``engine="dask"``: an existing scheduler, or a LocalCluster on loopback),
+each row handed back as its run ends. ``swarmctl tune`` evaluates its candidates through it too.
 
 Each run is ``run_headless`` of the mission with the settings applied as if written in the file, so
 they go through the same validation (a bad key or value is an error naming it, before anything runs).
@@ -25,7 +31,7 @@ import json
 import math
 import os
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,10 +40,17 @@ import numpy as np
 import yaml
 
 from .config.loader import load_mission, read_yaml
-from .errors import ConfigError
+from .errors import ConfigError, SwarmctlError
 
 ERRORS = ("tracking", "formation", "relative_localization", "target_position", "target_velocity")
 """The error series whose tail means and settle times each run reports (``metrics.json: errors``)."""
+ENGINES = ("local", "dask")
+"""Where a sweep's runs go: local processes (``concurrent.futures``) or a Dask distributed cluster."""
+
+
+class EngineError(SwarmctlError):
+    """The cluster failed (unreachable scheduler, no workers, a lost worker): not the fault of a run, so
+    nothing is written for the runs it lost and a sweep started again runs them."""
 
 
 @dataclass(frozen=True)
@@ -121,6 +134,7 @@ def one_run(mission: str, overrides: dict[str, Any], transport: str = "headless"
         e = (m.get("errors") or {}).get(name) or {}
         row[f"{name}_tail_mean"] = e.get("tail_mean")
         row[f"{name}_settle_s"] = e.get("settle_s")
+    row["min_separation_m"] = m.get("min_separation_m")
     row["tail_min_separation_m"] = m.get("tail_min_separation_m")
     row["wall_s"] = m.get("wall_s")
     row["status"] = "ok"
@@ -130,7 +144,8 @@ def one_run(mission: str, overrides: dict[str, Any], transport: str = "headless"
 def columns(settings: Sequence[Setting]) -> list[str]:
     """The columns of ``runs.csv``."""
     errs = [f"{n}_{k}" for n in ERRORS for k in ("tail_mean", "settle_s")]
-    return ["key", *[s.key for s in settings], "seed", *errs, "tail_min_separation_m", "wall_s", "status"]
+    return ["key", *[s.key for s in settings], "seed", *errs, "min_separation_m", "tail_min_separation_m", "wall_s",
+            "status"]
 
 
 def read_runs(path: Path) -> list[dict[str, str]]:
@@ -141,6 +156,154 @@ def read_runs(path: Path) -> list[dict[str, str]]:
     if text and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]
     return list(csv.DictReader(text.splitlines()))
+
+
+def _can_load(mission: str) -> tuple[str, str]:
+    """(swarmctl version, problem or "") of loading ``mission`` here: what a Dask worker reports before it
+    is given runs (it needs swarmctl and the mission file, at the same path, as this process)."""
+    from . import __version__
+
+    try:
+        load_mission(mission)
+    except Exception as exc:  # any problem is reported by the client, naming the worker
+        return __version__, f"{type(exc).__name__}: {exc}"
+    return __version__, ""
+
+
+class RunPool:
+    """Where runs go, as a context manager: this process (``workers`` 1, engine ``local``), ``workers``
+    local processes, or a Dask distributed cluster (engine ``dask``): the scheduler at ``scheduler``
+    (``tcp://host:8786``), or without one a LocalCluster of ``workers`` processes bound to 127.0.0.1.
+
+    The processes or the cluster start at the first :meth:`runs` (a resumed sweep with nothing left to
+    run starts none) and stay up until :meth:`close`, so that ``swarmctl tune`` pays for them once.
+    """
+
+    def __init__(self, mission: str | os.PathLike[str], *, workers: int = 1, transport: str = "headless",
+                 engine: str = "local", scheduler: str | None = None) -> None:
+        if engine not in ENGINES:
+            raise ConfigError(f"--engine: must be one of {', '.join(ENGINES)}, got {engine!r}")
+        if scheduler is not None and engine != "dask":
+            raise ConfigError("--scheduler needs --engine dask")
+        self.mission, self.workers, self.transport = str(mission), workers, transport
+        self.engine, self.scheduler = engine, scheduler
+        self._local: ProcessPoolExecutor | None = None
+        self._client: Any = None
+        self._cluster: Any = None
+
+    def __enter__(self) -> RunPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the local processes, or leave the cluster (a LocalCluster of ours is shut down)."""
+        if self._local is not None:
+            self._local.shutdown(wait=True, cancel_futures=True)
+            self._local = None
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    def runs(self, overrides: Sequence[dict[str, Any]]) -> Iterator[tuple[int, dict[str, Any]]]:
+        """Run the mission once per override set; yields (index in ``overrides``, row of :func:`one_run`)
+        in the order the runs end. Raises :class:`EngineError` when the processes or the cluster fail."""
+        if not overrides:
+            return
+        if self.engine == "dask":
+            yield from self._dask(overrides)
+        elif self.workers <= 1:
+            for i, o in enumerate(overrides):
+                yield i, one_run(self.mission, o, self.transport)
+        else:
+            yield from self._processes(overrides)
+
+    def _processes(self, overrides: Sequence[dict[str, Any]]) -> Iterator[tuple[int, dict[str, Any]]]:
+        if self._local is None:
+            self._local = ProcessPoolExecutor(max_workers=self.workers)
+        pending: dict[Future[dict[str, Any]], int] = {
+            self._local.submit(one_run, self.mission, o, self.transport): i for i, o in enumerate(overrides)
+        }
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=pending.__getitem__):  # same-instant ends in plan order
+                    i = pending.pop(fut)
+                    try:
+                        row = fut.result()
+                    except Exception as exc:  # BrokenProcessPool: a worker died (killed, out of memory)
+                        raise EngineError(f"local engine: a worker process failed: {type(exc).__name__}: "
+                                          f"{exc}") from exc
+                    yield i, row
+        finally:
+            for fut in pending:  # stopped early (Ctrl-C, an error): drop what has not started
+                fut.cancel()
+
+    def _dask_client(self) -> Any:
+        """The Dask client, started on first use: connected to ``scheduler`` or to a LocalCluster of ours."""
+        if self._client is not None:
+            return self._client
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError as exc:
+            raise EngineError(f"--engine dask needs dask[distributed]: pip install 'swarmctl[cluster]' ({exc})"
+                              ) from None
+        try:
+            if self.scheduler is None:
+                # Every server binds loopback: the scheduler, the workers and the HTTP endpoint the
+                # scheduler always serves (a random port, so concurrent clusters never clash on 8787).
+                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                             host="127.0.0.1", dashboard_address="127.0.0.1:0")
+                self._client = Client(self._cluster)
+            else:
+                self._client = Client(self.scheduler, timeout="20s")
+                self._client.wait_for_workers(1, timeout=60)
+        except (OSError, TimeoutError, RuntimeError, ValueError) as exc:
+            self.close()
+            where = self.scheduler or "a LocalCluster on 127.0.0.1"
+            raise EngineError(f"dask engine: cannot use {where}: {type(exc).__name__}: {exc}".replace("\n", " ")
+                              ) from None
+        self._check_workers()
+        return self._client
+
+    def _check_workers(self) -> None:
+        """Every worker must load the mission (swarmctl installed, the file at the same path) and run the
+        same swarmctl as this process, or its rows would differ from a local sweep's."""
+        from . import __version__
+
+        answers = self._client.run(_can_load, self.mission)
+        for worker, (version, problem) in sorted(answers.items()):
+            why = problem or (f"runs swarmctl {version}, this process {__version__}" if version != __version__
+                              else "")
+            if why:
+                self.close()
+                raise EngineError(f"dask engine: worker {worker} cannot run {self.mission}: {why}".replace("\n", " "))
+
+    def _dask(self, overrides: Sequence[dict[str, Any]]) -> Iterator[tuple[int, dict[str, Any]]]:
+        from dask.distributed import as_completed
+
+        client = self._dask_client()
+        # pure=False: every submission is a run of its own, never merged with an equal one
+        futures = {client.submit(one_run, self.mission, o, self.transport, pure=False): i
+                   for i, o in enumerate(overrides)}
+        left = set(futures)
+        try:
+            for fut, row in as_completed(futures, with_results=True):
+                left.discard(fut)
+                yield futures[fut], row
+        except Exception as exc:  # KilledWorker, a lost scheduler: one_run itself never raises
+            raise EngineError(f"dask engine: {type(exc).__name__}: {exc}".replace("\n", " ")) from exc
+        finally:
+            if left:
+                client.cancel(list(left))
+
+
+Job = tuple[str, dict[str, Any], int, dict[str, Any]]
+"""A run of a sweep: (key, grid point, seed, overrides)."""
 
 
 @dataclass
@@ -154,8 +317,12 @@ class Sweep:
     workers: int = 1
     transport: str = "headless"
     """``headless`` (``swarmctl sim``) or ``mavlink`` (``swarmctl fly`` against the built-in emulator)."""
+    engine: str = "local"
+    """``local`` (``workers`` processes) or ``dask`` (a Dask distributed cluster; see :class:`RunPool`)."""
+    scheduler: str | None = None
+    """The Dask scheduler's address (engine ``dask``); None: a LocalCluster of ``workers`` on loopback."""
 
-    def plan(self) -> list[tuple[str, dict[str, Any], int, dict[str, Any]]]:
+    def plan(self) -> list[Job]:
         """(key, grid point, seed, overrides) of every run, validated (a bad setting raises ConfigError)."""
         raw = read_yaml(self.mission)
         runs = []
@@ -166,8 +333,17 @@ class Sweep:
             load_mission(self.mission, overrides_for(raw, point, self.seeds[0]))
         return runs
 
+    def pool(self) -> RunPool:
+        """The :class:`RunPool` of this sweep's engine (a cluster's workers need the mission at the same
+        path: it is handed to them absolute)."""
+        mission = self.mission.resolve() if self.engine == "dask" else self.mission
+        return RunPool(mission, workers=self.workers, transport=self.transport, engine=self.engine,
+                       scheduler=self.scheduler)
+
     def run(self, progress: Callable[[int, int], None] | None = None) -> list[dict[str, str]]:
-        """Run what ``runs.csv`` does not hold yet; returns every row. ``progress(done, total)``."""
+        """Run what ``runs.csv`` does not hold yet; returns every row, in the plan's order (the file
+        has them in the order the runs ended). ``progress(done, total)``."""
+        pool = self.pool()  # a bad --engine or --scheduler is refused before anything is written
         self.out.mkdir(parents=True, exist_ok=True)
         plan = self.plan()
         path = self.out / "runs.csv"
@@ -181,34 +357,60 @@ class Sweep:
                 path.write_text(text[: text.rfind("\n") + 1])
         done = {row["key"] for row in existing}
         todo = [p for p in plan if p[0] not in done]
-        with path.open("a" if existing else "w", newline="") as fh:
+        with pool, path.open("a" if existing else "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=cols, lineterminator="\n")
             if not existing:
                 writer.writeheader()
             count = len(plan) - len(todo)
-            for (key, point, seed, _), row in self._results(todo):
+            for i, row in pool.runs([job[3] for job in todo]):
+                key, point, seed, _ = todo[i]
                 writer.writerow({"key": key, **point, "seed": seed, **row})
                 fh.flush()
                 os.fsync(fh.fileno())  # an interrupted sweep loses at most the runs in flight
                 count += 1
                 if progress is not None:
                     progress(count, len(plan))
-        rows = read_runs(path)
+        order = {job[0]: i for i, job in enumerate(plan)}
+        rows = sorted(read_runs(path), key=lambda r: order.get(r["key"], len(order)))  # stable: others last
         write_summary(rows, self.settings, self.out)
+        write_parquet(rows, self.settings, self.out / "runs.parquet")
         return rows
 
-    def _results(self, todo: list[tuple[str, dict[str, Any], int, dict[str, Any]]]
-                 ) -> Iterator[tuple[tuple[str, dict[str, Any], int, dict[str, Any]], dict[str, Any]]]:
-        if self.workers <= 1:
-            for item in todo:
-                yield item, one_run(str(self.mission), item[3], self.transport)
-            return
-        with ProcessPoolExecutor(max_workers=self.workers) as pool:
-            futures: list[tuple[tuple[str, dict[str, Any], int, dict[str, Any]], Future[dict[str, Any]]]] = [
-                (item, pool.submit(one_run, str(self.mission), item[3], self.transport)) for item in todo
-            ]
-            for item, fut in futures:
-                yield item, fut.result()
+
+def write_parquet(rows: Sequence[dict[str, str]], settings: Sequence[Setting], path: Path) -> Path | None:
+    """``rows`` of ``runs.csv`` as a typed parquet table at ``path`` (numbers float64 or int64, empty
+    cells null; a setting whose values are all numbers is float64, else text); None, and nothing written,
+    without pyarrow. Written whole to a temporary file, then renamed: never a half table."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return None
+    cols = columns(settings)
+    text = {"key", "status"}
+    data: dict[str, Any] = {}
+    for col in cols:
+        cells = [r.get(col, "") for r in rows]
+        if col == "seed":
+            data[col] = pa.array([int(c) for c in cells], pa.int64())
+        elif col in text:
+            data[col] = pa.array(cells, pa.string())
+        else:
+            values = [_cell_number(c) for c in cells]
+            numeric = all(v is not None or c in ("", "None") for v, c in zip(values, cells, strict=True))
+            data[col] = pa.array(values, pa.float64()) if numeric else pa.array(cells, pa.string())
+    tmp = path.with_suffix(".parquet.tmp")
+    pq.write_table(pa.table(data), tmp)
+    tmp.replace(path)
+    return path
+
+
+def _cell_number(text: str | None) -> float | None:
+    """A CSV cell as a number; None for an empty cell or text."""
+    try:
+        return float(text) if text not in (None, "", "None") else None
+    except ValueError:
+        return None
 
 
 def _number(text: str | None) -> float:
@@ -283,4 +485,5 @@ def _figure(rows: Sequence[dict[str, str]], settings: Sequence[Setting], path: P
     fig.savefig(path, metadata={"Software": None})
 
 
-__all__ = ["ERRORS", "Setting", "Sweep", "grid", "overrides_for", "summarize", "write_summary"]
+__all__ = ["ENGINES", "ERRORS", "EngineError", "RunPool", "Setting", "Sweep", "grid", "one_run", "overrides_for",
+           "summarize", "write_parquet", "write_summary"]

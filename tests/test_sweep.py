@@ -88,3 +88,40 @@ def test_a_sweep_over_mavlink_flies_each_run_against_its_own_emulator(tmp_path: 
     row = rows[1]
     for name in sweep_module.ERRORS:
         assert float(row[f"{name}_tail_mean"]) == pytest.approx(direct[name]["tail_mean"], rel=1e-9), name
+
+
+def test_a_dask_sweep_has_the_rows_of_a_local_one_and_resumes(tmp_path: Path) -> None:
+    """--engine dask on a LocalCluster of two workers (on loopback): the same rows as the local engine for the
+    same plan; started again, it runs nothing (and starts no cluster: no progress line)."""
+    import pyarrow.parquet as pq  # rerun-sdk depends on pyarrow, so a sweep always writes runs.parquet
+
+    seed = read_yaml(LAB)["seed"]
+    settings = (Setting("controller.kp", (0.5, 0.9)), Setting("duration", (10,)))
+    local = Sweep(LAB, settings, (seed, seed + 1), tmp_path / "local").run()
+    cmd = [sys.executable, "-m", "swarmctl", "sweep", str(LAB), "--seeds", "2", "--set", "controller.kp=0.5,0.9",
+           "--set", "duration=10", "--engine", "dask", "--workers", "2", "--out", str(tmp_path / "dask")]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    path = tmp_path / "dask" / "runs.csv"
+    remote = {r["key"]: r for r in csv.DictReader(path.read_text().splitlines())}
+    assert sorted(remote) == sorted(r["key"] for r in local) and all(r["status"] == "ok" for r in local)
+    for row in local:
+        other = remote[row["key"]]
+        assert {k: v for k, v in row.items() if k != "wall_s"} == {k: v for k, v in other.items() if k != "wall_s"}
+    table = pq.read_table(tmp_path / "dask" / "runs.parquet")
+    assert table.num_rows == 4 and str(table.schema.field("tracking_tail_mean").type) == "double"
+    before = path.read_bytes()
+    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert path.read_bytes() == before and "sweep: " not in again.stderr  # nothing ran
+
+
+def test_the_local_path_never_imports_dask(tmp_path: Path) -> None:
+    code = ("import sys; from pathlib import Path; from swarmctl.cli import parser; from swarmctl.sweep import "
+            f"Setting, Sweep; parser(); Sweep(Path({str(LAB)!r}), (Setting('duration', (2,)),), (1, 2), "
+            f"Path({str(tmp_path)!r})).run(); assert not {{'dask', 'distributed'}} & set(sys.modules)")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    p = subprocess.run([sys.executable, "-m", "swarmctl", "sweep", str(LAB), "--scheduler", "tcp://127.0.0.1:8786",
+                        "--out", str(tmp_path / "x")], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.strip() == "swarmctl: error: --scheduler needs --engine dask"
