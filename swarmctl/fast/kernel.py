@@ -7,7 +7,7 @@ import math
 from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..core import agent as core
 from ..core.agent import AgentParams, AgentState, Command, Measurements, OwnHistory
@@ -306,21 +306,22 @@ def _update(
     velocity = np.empty((b_n, 2))
     u_tr = np.empty((b_n, 2))
     step = (complex(math.cos(dth), math.sin(dth)) - 1.0) / t
-    # Masks are float 0/1 here: a dtype argument inside a compiled function is unpickled on every call.
-    qv = np.zeros(d_n)
-    usable = np.zeros(d_n)
-    fresh = np.zeros(d_n)
-    dkf = np.zeros(d_n)
-    age = np.zeros(d_n)
-    qa = np.zeros((d_n, 2))
-    prec = np.zeros(d_n)
-    ta = np.zeros((d_n, 4))
-    vj = np.zeros((d_n, 2))
-    known = np.zeros(n)
-    others = np.zeros(n)
-    gains = np.zeros(n)
-    pw, s_prev, s_cur, c2, acc = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
-    for b in range(b_n):
+    for b in prange(b_n):
+        # Scratch per agent (the agents may run on several threads). Masks are float 0/1 here: a dtype
+        # argument inside a compiled function is unpickled on every call.
+        qv = np.zeros(d_n)
+        usable = np.zeros(d_n)
+        fresh = np.zeros(d_n)
+        dkf = np.zeros(d_n)
+        age = np.zeros(d_n)
+        qa = np.zeros((d_n, 2))
+        prec = np.zeros(d_n)
+        ta = np.zeros((d_n, 4))
+        vj = np.zeros((d_n, 2))
+        known = np.zeros(n)
+        others = np.zeros(n)
+        gains = np.zeros(n)
+        pw, s_prev, s_cur, c2, acc = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
         # agent.update: ages and usable slots
         for d in range(d_n):
             st = inbox[b, d, STAMP]
@@ -627,6 +628,18 @@ _EMPTY_B2 = np.zeros((1, 1), dtype=np.bool_)
 _EMPTY_B3 = np.zeros((1, 1, 1), dtype=np.bool_)
 
 
+_update_parallel = njit(cache=_CACHE, error_model="numpy", parallel=True)(_update.py_func)
+"""_update with its agents spread over the machine's cores: for large batches, where one step of the
+swarm takes milliseconds (the agents share nothing within a step, so the numbers are the same)."""
+PARALLEL_FROM = 48
+"""Batches of at least this many agents take :data:`_update_parallel`."""
+
+
+def update_kernel(batch: int) -> Any:
+    """The compiled update for a batch of ``batch`` agents."""
+    return _update_parallel if batch >= PARALLEL_FROM else _update
+
+
 def update_constants(p: AgentParams) -> tuple[Any, ...]:
     """The arguments of the compiled update that stay the same from step to step (its last 45)."""
     col = p.collision
@@ -683,7 +696,7 @@ def update(p: AgentParams, s: AgentState, m: Measurements, inbox: AgentMessage) 
     """:func:`swarmctl.core.agent.update`, compiled."""
     has_prox = m.proximity is not None
     has_prev = s.proximity is not None
-    out = _update(
+    out = update_kernel(p.batch)(
         float(s.k),
         inbox.data,
         s.rlse.p_hat,

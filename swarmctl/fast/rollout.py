@@ -169,7 +169,8 @@ def _deliver(data, inbox, nbr, used, ok):  # pragma: no cover - compiled
 
 
 @njit(cache=_CACHE, error_model="numpy")
-def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, prepare_c, n_total, update_c, rec):
+def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, prepare_c, n_total, parallel,
+         update_c, rec):
     # pragma: no cover - compiled
     """Steps k0..k1-1 of run_headless's loop (SwarmAgents.step, then World.step). Returns the new
     state, inbox and refusal counts, the bus counts, and the step that tripped the separation guard
@@ -209,11 +210,12 @@ def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, pr
         counts[2] += c2
         counts[3] += c3
         # agent.update (and AgentState.updated)
+        args = (float(k), inbox, p_hat, gamma, d_prev, rlse_stamp, hist, x_bar, cov_bar, u_prev, target, valid, delta,
+                ranges, ind_var, phase_theta, phase_stamp, theta, prox, prox_prev, has_prox, has_prox, initialised)
+        # kernel.update_kernel: one call site per kernel (a function argument would not be cached)
+        out = kernel._update_parallel(*args, *update_c) if parallel else kernel._update(*args, *update_c)
         (p_hat, gamma, d_prev, x, cov, ind_var, theta, phase_theta, phase_stamp, accel, velocity, u_trac, p_ij,
-         rlse_stamp, hist) = kernel._update(
-            float(k), inbox, p_hat, gamma, d_prev, rlse_stamp, hist, x_bar, cov_bar, u_prev, target, valid, delta,
-            ranges, ind_var, phase_theta, phase_stamp, theta, prox, prox_prev, has_prox, has_prox, initialised,
-            *update_c)
+         rlse_stamp, hist) = out
         u_prev = accel
         prox_prev = prox
         # metrics.Recorder.record
@@ -275,7 +277,7 @@ def run(agents: SwarmAgents, world: World, k0: int, k1: int, limit: float | None
     out, inbox, refused, counts, stopped = _run(
         k0, k1, float(limit or 0.0), w, (dr.sense, dr.bypass, dr.accel, dr.target_p, dr.target_v, occluded),
         sensing, state, bus.inbox.data.copy(), refused, bool(p.screen), prepare_c, p.n_total,
-        kernel.update_constants(p), rec_t)
+        p.batch >= kernel.PARALLEL_FROM, kernel.update_constants(p), rec_t)
     done = (stopped + 1 if stopped >= 0 else k1) - k0
     (x, cov, u_prev, initialised, theta, pending, pt, ps, seq, p_hat, gamma, d_prev, rlse_stamp, hist, ind_var,
      prox, x_bar, cov_bar, p_ij) = out

@@ -63,3 +63,29 @@ def test_engine_selection():
     assert engine("numpy") is agent
     assert engine("compiled") is kernel
     assert engine("auto") is kernel  # numba is part of the test install
+
+
+def test_the_parallel_kernel_is_the_serial_one():
+    """Large batches spread their agents over the cores (kernel.update_kernel): the same numbers."""
+    n = 64
+    ring = [[6.0 * float(np.cos(a)), 6.0 * float(np.sin(a))] for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]
+    lm, world, p, bus, seed = _swarm(
+        "track", duration=3,
+        vehicles={"profile": "generic_quad", "count": n, "initial_positions": ring, "altitude": 15},
+        topology={"kind": "circulant", "offsets": [1, 2], "weight": 0.2, "target_weight": 0.2},
+        formation={"radius": 30, "phase_step": 0.005, "phase_weight": 1 / 63})
+    assert kernel.update_kernel(p.batch) is kernel._update_parallel
+    s = agent.init(p, seed)
+    for _ in range(lm.mission.steps):
+        meas = world.sense()
+        s1, msg = kernel.prepare(p, s, meas)
+        inbox = bus.exchange(msg)
+        args = (float(s1.k), inbox.data, s1.rlse.p_hat, s1.rlse.gamma, s1.rlse.d_prev, s1.rlse_stamp,
+                s1.history.data, s1.x_bar, s1.cov_bar, s1.u_prev, meas.target, meas.target_valid, meas.delta,
+                meas.ranges, s1.ind_var, s1.phase_theta, s1.phase_stamp, s1.theta, kernel._EMPTY3, kernel._EMPTY3,
+                False, False, s1.initialised, *kernel.update_constants(p))
+        serial, parallel = kernel._update(*args), kernel._update_parallel(*args)
+        for a, b in zip(serial, parallel, strict=True):
+            np.testing.assert_array_equal(a, b)
+        s, cmd = kernel.update(p, s1, meas, inbox)
+        world.step(cmd.accel)
