@@ -45,8 +45,8 @@ def scaled_mission(n: int, tmp: Path, duration: float) -> Path:
     return scale(n, tmp, duration)
 
 
-def fly_once(path: Path, out: Path) -> dict[str, Any]:
-    r = run_fly(load_mission(path), out)
+def fly_once(path: Path, out: Path, shared_port: bool = False) -> dict[str, Any]:
+    r = run_fly(load_mission(path), out, shared_port=shared_port)
     m = r.metrics
     steps = m["flight"]["formation_steps"]
     cpu = m["cpu"]

@@ -204,7 +204,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
     try:
         with term.fly_progress(lm.mission.name) as progress:
             result = run_fly(lm, run_dir, overrides=overrides, realtime=args.realtime, stop=stop,
-                             progress=progress, engine=args.engine, dashboard=_dashboard_options(args, viewers))
+                             progress=progress, engine=args.engine, dashboard=_dashboard_options(args, viewers),
+                             shared_port=args.shared_port)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         term.summary(result.metrics, run_dir, fly=True)
@@ -291,7 +292,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
                       base_port=args.base_port, lockstep=args.lockstep, truth=args.truth,
                       exit_with_parent=args.exit_with_parent, signing_key_file=args.signing_key_file,
                       signing_key_env=args.signing_key_env, require_signing=args.require_signing,
-                      out=lambda line: print(line, flush=True))
+                      shared_port=args.shared_port, out=lambda line: print(line, flush=True))
 
 
 def _int_in(low: int, high: int, what: str) -> Callable[[str], int]:
@@ -405,6 +406,9 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--realtime", action="store_true",
                    help="run on the wall clock (required for real vehicles; the built-in emulator then runs "
                         "in real time too)")
+    f.add_argument("--shared-port", action="store_true",
+                   help="the built-in emulator's vehicles share one UDP port, told apart by system id, as on a "
+                        "swarm radio network (fewer datagrams: for large swarms; docs/sitl.md)")
     _run_args(f, "override the formation's duration, s")
     f.set_defaults(func=cmd_fly)
 
@@ -501,6 +505,9 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--vehicles", type=_count, metavar="N", help="N vehicles on a grid instead of a mission")
     t.add_argument("--base-port", type=_port, default=14540, metavar="P",
                    help="first client port (default 14540)")
+    t.add_argument("--shared-port", action="store_true",
+                   help="one port for every vehicle, told apart by system id, like a swarm radio network: "
+                        "clients listen on the base port, the vehicles bind base + max(40, n) (docs/sitl.md)")
     t.add_argument("--lockstep", action="store_true",
                    help="lockstep clock: time advances once every registered client acknowledged the step "
                         "(SWARM_STEP / SWARM_STEP_ACK); real time by default")

@@ -147,9 +147,9 @@ def circling_accel(lm: LoadedMission) -> float:
 
 
 def baseline_gains(lm: LoadedMission) -> Gains:
-    """The mission's own gains (its coupling gain: phase_weight, or topology.weight, the default)."""
+    """The mission's own gains (its coupling gain: formation.phase_weight or its default, Mission.phase_weight)."""
     c, m = lm.mission.controller, lm.mission
-    return Gains(c.kp, c.kv, c.u_max, m.formation.phase_weight or m.topology.weight)
+    return Gains(c.kp, c.kv, c.u_max, m.phase_weight())
 
 
 def search_box(lm: LoadedMission, max_accel: float, *, source: str | None = None) -> Box:

@@ -36,21 +36,28 @@ class PortLayout:
     gcs: bool = False
     gcs_bind_base: int = 18570
     gcs_remote_port: int = 14550
+    shared: bool = False
+    """One API port for the whole swarm, like a radio network carrying every vehicle's MAVLink: every
+    vehicle binds ``api_bind_base`` and sends to ``api_remote_base``; packets are told apart by system
+    id (what arrives goes to the vehicle its target_system names, or to all), and a flush packs every
+    vehicle's packets together into few datagrams."""
 
     def api_bind(self, i: int) -> int:
-        return self.api_bind_base + i
+        return self.api_bind_base + (0 if self.shared else i)
 
     def api_remote(self, i: int) -> int:
-        return self.api_remote_base + i
+        return self.api_remote_base + (0 if self.shared else i)
 
     def gcs_bind(self, i: int) -> int:
         return self.gcs_bind_base + i
 
     @staticmethod
-    def from_base(base_port: int, gcs: bool = False, vehicles: int = 1) -> PortLayout:
+    def from_base(base_port: int, gcs: bool = False, vehicles: int = 1, shared: bool = False) -> PortLayout:
         """Clients listen on ``base_port + i``, the emulator binds ``base_port + 40 + i`` (PX4's spacing),
-        or ``base_port + vehicles + i`` for more than 40 vehicles (so the two ranges never overlap)."""
-        return PortLayout(api_remote_base=base_port, api_bind_base=base_port + max(40, vehicles), gcs=gcs)
+        or ``base_port + vehicles + i`` for more than 40 vehicles (so the two ranges never overlap);
+        ``shared``: every vehicle on ``base_port`` and ``base_port + max(40, vehicles)``."""
+        return PortLayout(api_remote_base=base_port, api_bind_base=base_port + max(40, vehicles), gcs=gcs,
+                          shared=shared)
 
 
 @dataclass(frozen=True)

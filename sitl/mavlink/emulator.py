@@ -168,6 +168,8 @@ class _Link:
     last_heartbeat_wall: float = 0.0
     cut_in: bool = False  # link fault: nothing arriving here reaches the vehicle (but the lockstep clock)
     cut_out: bool = False  # link fault: nothing the vehicle sends here leaves (but the lockstep clock)
+    network: list[_Link] | None = None
+    """The links sharing this one's socket (PortLayout.shared), in vehicle order; None: its own socket."""
 
 
 @dataclass
@@ -606,6 +608,8 @@ class Emulator:
             return
         self._closed = True
         for link in self._links:
+            if link.network is not None and link is not link.network[0]:
+                continue  # a shared socket: closed with the network's first link
             try:
                 self._selector.unregister(link.sock)
             except (KeyError, ValueError):
@@ -625,23 +629,34 @@ class Emulator:
         ports = self.config.ports
         kinds = [API] + ([GCS] if ports.gcs else [])
         for kind in kinds:
+            network: list[_Link] | None = None
             for i in range(self.n):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                sock.setblocking(False)
-                try:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-                except OSError:  # pragma: no cover - the default buffer still works
-                    pass
                 if kind == API:
                     bind_port, remote = ports.api_bind(i), (ports.remote_host, ports.api_remote(i))
                 else:
                     bind_port, remote = ports.gcs_bind(i), (ports.remote_host, ports.gcs_remote_port)
+                if network:  # a shared port: every vehicle's link on the first one's socket and peers
+                    first = network[0]
+                    link = _Link(index=len(self._links), vehicle=i, kind=kind, sock=first.sock, remote=remote,
+                                 peers=first.peers, network=network)
+                    network.append(link)
+                    self._links.append(link)
+                    continue
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sock.setblocking(False)
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22 if ports.shared else 1 << 20)
+                except OSError:  # pragma: no cover - the default buffer still works
+                    pass
                 try:
                     sock.bind((ports.bind_host, bind_port))
                 except OSError as exc:
                     sock.close()
                     raise OSError(f"vehicle {i}: cannot bind {ports.bind_host}:{bind_port}: {exc}") from exc
                 link = _Link(index=len(self._links), vehicle=i, kind=kind, sock=sock, remote=remote)
+                if kind == API and ports.shared:
+                    network = [link]
+                    link.network = network
                 self._links.append(link)
                 self._selector.register(sock, selectors.EVENT_READ, link)
 
@@ -691,18 +706,29 @@ class Emulator:
             pass  # nobody listening (ECONNREFUSED) or unreachable: UDP semantics
 
     def _flush(self) -> None:
-        """Send each link's queued packets to its destinations, packed into few datagrams."""
+        """Send each link's queued packets to its destinations, packed into few datagrams (on a shared
+        port, every vehicle's packets together)."""
         for link in self._links:
-            if not link.outbox:
+            if link.network is not None:
+                if link is link.network[0]:
+                    self._flush_packets(link, [p for lk in link.network for p in self._take_outbox(lk)])
                 continue
-            packets = link.outbox
-            link.outbox = []
-            if link.cut_out:
-                packets = self._cut_packets(packets)
-                if not packets:
-                    continue
-            if self._signer is not None:
-                packets = self._sign(link, packets)
+            self._flush_packets(link, self._take_outbox(link))
+
+    def _take_outbox(self, link: _Link) -> list[bytes]:
+        """The link's queued packets as they leave: a cut downlink's filtered, signed with a key set."""
+        packets = link.outbox
+        if not packets:
+            return packets
+        link.outbox = []
+        if link.cut_out:
+            packets = self._cut_packets(packets)
+        if packets and self._signer is not None:
+            packets = self._sign(link, packets)
+        return packets
+
+    def _flush_packets(self, link: _Link, packets: list[bytes]) -> None:
+        if packets:
             self.stats.packets_out += len(packets)
             datagrams: list[bytes] = []
             chunk: list[bytes] = []
@@ -815,46 +841,48 @@ class Emulator:
     # ================================================================== incoming traffic
 
     def _on_datagram(self, link: _Link, addr: tuple[str, int], data: bytes) -> None:
-        allowed = self.config.allowed_client_sysids
-        known_peer = False
         checks = self._checks
-        cut = link.cut_in
+        network = link.network
         for msg in self.codec.parse(data, None if checks is None else checks[link.index]):
             self.stats.packets_in += 1
-            if cut and msg.msgid != _SWARM_STEP_ACK_ID:  # a cut uplink: only the lockstep clock passes
-                self.stats.cut_in += 1
+            if network is None:
+                self._on_message(link, addr, msg)
                 continue
-            if msg.sysid in self._foreign_sysids:
-                continue
-            if (
-                msg.msgid == 0
-                and msg.fields["autopilot"] != MAV_AUTOPILOT_INVALID
-                and msg.fields["type"] != MAV_TYPE_GCS
-            ):
-                # Another autopilot (e.g. a different simulator sending to our port, or one of our own
-                # vehicles looped back): never a client of ours.
-                self._foreign_sysids.add(msg.sysid)
-                continue
-            if msg.compid == 1 and msg.sysid in self._sysid_to_vehicle:
-                continue  # an autopilot of this emulator heard back; not a client
-            if allowed is not None and msg.sysid not in allowed:
-                continue
-            if not known_peer:
-                link.peers[addr] = time.monotonic()
-                known_peer = True
-            handler = self._handlers.get(msg.msgid)
-            if handler is not None:
-                try:
-                    handler(link, addr, msg)
-                except Exception:  # a malformed message must never stop the other vehicles
-                    self.stats.handler_errors += 1
-                    _log.exception(
-                        "vehicle %d: error handling %s from %d:%d",
-                        link.vehicle,
-                        msg.name,
-                        msg.sysid,
-                        msg.compid,
-                    )
+            # a shared port: to the vehicle the message names, or to every one
+            target = msg.fields.get("target_system", 0)
+            if not target:
+                for lk in network:
+                    self._on_message(lk, addr, msg)
+            elif (i := self._sysid_to_vehicle.get(int(target))) is not None:
+                self._on_message(network[i], addr, msg)
+
+    def _on_message(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        """One arriving message for vehicle ``link.vehicle``: a cut uplink passes only the lockstep clock;
+        other autopilots and senders outside ``allowed_client_sysids`` are ignored; then its handler."""
+        if link.cut_in and msg.msgid != _SWARM_STEP_ACK_ID:
+            self.stats.cut_in += 1
+            return
+        if msg.sysid in self._foreign_sysids:
+            return
+        if msg.msgid == 0 and msg.fields["autopilot"] != MAV_AUTOPILOT_INVALID and msg.fields["type"] != MAV_TYPE_GCS:
+            # Another autopilot (e.g. a different simulator sending to our port, or one of our own
+            # vehicles looped back): never a client of ours.
+            self._foreign_sysids.add(msg.sysid)
+            return
+        if msg.compid == 1 and msg.sysid in self._sysid_to_vehicle:
+            return  # an autopilot of this emulator heard back; not a client
+        allowed = self.config.allowed_client_sysids
+        if allowed is not None and msg.sysid not in allowed:
+            return
+        link.peers[addr] = time.monotonic()
+        handler = self._handlers.get(msg.msgid)
+        if handler is None:
+            return
+        try:
+            handler(link, addr, msg)
+        except Exception:  # a malformed message must never stop the other vehicles
+            self.stats.handler_errors += 1
+            _log.exception("vehicle %d: error handling %s from %d:%d", link.vehicle, msg.name, msg.sysid, msg.compid)
 
     def _targets_me(self, link: _Link, fields: dict[str, Any], component: bool = True) -> bool:
         """PX4's filter: target_system ∈ {own, 0} and target_component ∈ {1, 0}."""

@@ -186,9 +186,10 @@ def read_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-def _key(loc: tuple[int | str, ...], data: Any = None) -> str:
+def _key(loc: tuple[int | str, ...], data: Any = None, kind: str = "missing") -> str:
     """The key path of a pydantic error location in ``data``, without pydantic's labels of union members
-    (``vehicles.altitude``, not ``vehicles.altitude.constrained-float``) and motion kinds."""
+    (``vehicles.altitude``, not ``vehicles.altitude.constrained-float``) and motion kinds; ``kind`` is
+    the error's type (only a ``missing`` error ends on a key the data does not have)."""
     out = ""
     skip_tag = False
     node = data
@@ -202,7 +203,7 @@ def _key(loc: tuple[int | str, ...], data: Any = None) -> str:
             continue
         if node is not None and not isinstance(node, dict):
             continue  # a label of the union member that was tried on this value
-        if isinstance(node, dict) and part not in node and i < len(loc) - 1:
+        if isinstance(node, dict) and part not in node and (i < len(loc) - 1 or kind != "missing"):
             continue  # likewise, on a mapping (a missing key is always the last part)
         out += ("." if out else "") + _one_line(str(part))
         skip_tag = part == "motion"
@@ -263,7 +264,7 @@ def validate(model: type[M], data: dict[str, Any], source: str) -> M:
         errs = exc.errors()
         first = errs[0]
         more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
-        raise ConfigError(_message(first) + more, source=source, key=_key(first["loc"], data)) from None
+        raise ConfigError(_message(first) + more, source=source, key=_key(first["loc"], data, first["type"])) from None
 
 
 def load_profile(path: Path) -> VehicleProfile:

@@ -121,7 +121,8 @@ class RlseConfig(Section):
 
 
 class DkfConfig(Section):
-    consensus_gain: NonNeg = 0.1
+    consensus_gain: NonNeg | None = None
+    """epsilon of the consensus term (default: CONSENSUS_BUDGET / degree, 0.1 on a ring)."""
     p0: Pos = 1.0
     target_process_noise: NonNeg = 0.04
     vehicle_process_noise: NonNeg = 0.001
@@ -497,6 +498,26 @@ class Mission(Section):
     def settle_threshold(self) -> float:
         return self.metrics.settle_threshold or 0.1 * self.formation.radius
 
+    def consensus_gain(self) -> float:
+        """epsilon of the DKF's consensus: ``estimator.dkf.consensus_gain``, else CONSENSUS_BUDGET over
+        the sensing graph's largest degree (the paper's 0.1 on its ring; docs/large-swarms.md)."""
+        gain = self.estimator.dkf.consensus_gain
+        if gain is not None:
+            return gain
+        degree = int((self.adjacency() > 0).sum(axis=1).max()) if self.vehicles.count > 1 else 1
+        return CONSENSUS_BUDGET / max(degree, 1)
+
+    def phase_weight(self) -> float:
+        """a_ij of the oscillator's complete phase graph: ``formation.phase_weight``, else
+        ``topology.weight`` held to (n - 1) a T <= PHASE_STEP_BUDGET, the paper's own n = 4 setting, so
+        that the even spread stays stable as n grows (docs/large-swarms.md)."""
+        f, n = self.formation, self.vehicles.count
+        if f.phase_weight is not None:
+            return f.phase_weight
+        if n < 2:
+            return self.topology.weight
+        return min(self.topology.weight, PHASE_STEP_BUDGET / ((n - 1) * self.period))
+
     def safe_distance(self) -> float:
         if self.formation.safe_distance is not None:
             return self.formation.safe_distance
@@ -507,6 +528,12 @@ class Mission(Section):
 
 Problem = tuple[str, str]
 """(key path, what is wrong)."""
+
+CONSENSUS_BUDGET = 0.2
+"""epsilon times the degree of the default consensus gain: the paper's ring (0.1 x 2). Noise-free, 0.25
+already diverges."""
+PHASE_STEP_BUDGET = 0.1
+"""(n - 1) a T of the default phase weight: the paper's ring of four (a = 1/3, T = 0.1 s)."""
 
 
 def _link_problems(v: VehiclesConfig) -> list[Problem]:
@@ -665,6 +692,24 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
         warnings.append(("controller.kv", gain_msg))
     elif gain_msg:
         errors.append(("controller.kv", gain_msg + " (set controller.allow_unproven_gains: true to fly anyway)"))
+    degree = int((a > 0).sum(axis=1).max()) if n > 1 else 0
+    eps = m.estimator.dkf.consensus_gain
+    if eps is not None and eps * degree > CONSENSUS_BUDGET + 1e-9:
+        warnings.append(("estimator.dkf.consensus_gain", f"gain x degree = {eps * degree:.3g} > {CONSENSUS_BUDGET}: "
+                         f"the target estimates may diverge (leave it out for {CONSENSUS_BUDGET} / degree = "
+                         f"{CONSENSUS_BUDGET / max(degree, 1):.4g})"))
+    if m.formation.phase_graph == "complete" and n > 1:
+        # Linearised at the even spread every mode of the oscillator shrinks by 1 - 2 n a T per step;
+        # relay delays leave it stable only while 2 (n - 1) a T < 1 (docs/large-swarms.md).
+        a = m.phase_weight()
+        key = "formation.phase_weight" if m.formation.phase_weight is not None else "topology.weight"
+        if n * a * m.period >= 1.0:
+            errors.append((key, f"the oscillator's even spread is unstable: n a T = {n * a * m.period:.3g} "
+                           f"must be < 1 (a = {a:.4g}; {PHASE_STEP_BUDGET / ((n - 1) * m.period):.4g} keeps "
+                           f"(n - 1) a T = {PHASE_STEP_BUDGET})"))
+        elif 2 * (n - 1) * a * m.period >= 1.0:
+            warnings.append((key, f"2 (n - 1) a T = {2 * (n - 1) * a * m.period:.3g} >= 1: the even spread may "
+                             f"not survive relay delays (a = {a:.4g})"))
     if m.formation.phase_graph == "topology" and t.kind != "complete":
         warnings.append(
             (

@@ -20,7 +20,9 @@ q_i0 = -(north, east) of TARGET_DETECTION, used only if younger than one period.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import gc
 import math
 import os
 import random
@@ -28,7 +30,7 @@ import selectors
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +49,7 @@ from ..link import setpoints as sp
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
 from ..link.decode import local_offset_m
 from ..link.mavlink_link import open_link
+from ..link.network import NetworkTransport
 from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
 from .clock import Clock, MonotonicClock
@@ -63,7 +66,12 @@ HEARTBEAT_S = 1.0
 LOCKSTEP_STEP_TIMEOUT_S = 10.0
 """Wall seconds without a lockstep tick before the link counts as lost."""
 REALTIME_MARGIN_S = 0.025
-"""Real time: ticks run this long after the vehicles' sensor epoch, so the epoch's data has arrived."""
+"""Real time: ticks run this long after the vehicles' sensor epoch, so the epoch's data has arrived
+(and before the next position burst, half a period later at REALTIME_POSITION_HZ)."""
+REALTIME_POSITION_HZ = 20.0
+"""Real time: LOCAL_POSITION_NED rate asked of each vehicle. Two samples per control period are
+enough for the interpolated odometry at the epochs; more is the largest share of the ground's intake
+(at 50 Hz, 10,000 packets/s for 200 vehicles)."""
 SPIN_S = 0.002
 """Lockstep: once one link has the next step, poll this long (wall s) for the others before sleeping."""
 
@@ -146,12 +154,16 @@ class _Loop:
         self.clock = clock
         self.selector = selectors.DefaultSelector()
         self.polled = False
+        by_fd: dict[int, list[VehicleIO]] = {}  # links on one swarm network share their socket
         for v in vehicles:
             fd = v.link.fileno()
             if fd is None:
                 self.polled = True
             else:
-                self.selector.register(fd, selectors.EVENT_READ, v)
+                by_fd.setdefault(fd, []).append(v)
+        for fd, group in by_fd.items():
+            self.selector.register(fd, selectors.EVENT_READ, group)
+        self._batch = _batcher(vehicles)
         self.next_heartbeat = -math.inf
         self.next_heartbeat_flight = -math.inf
         self.ticks = 0
@@ -175,10 +187,10 @@ class _Loop:
         if events:
             now = self.clock.now()
             for key, _ in events:
-                v: VehicleIO = key.data
-                msgs = v.link.drain()
-                if msgs:
-                    v.tel.ingest(msgs, now)
+                for v in key.data:
+                    msgs = v.link.drain()
+                    if msgs:
+                        v.tel.ingest(msgs, now)
 
     def wait(self, timeout_s: float) -> None:
         self.poll(timeout_s)
@@ -195,20 +207,52 @@ class _Loop:
         if heartbeat:
             self.next_heartbeat = now + HEARTBEAT_S
             self.next_heartbeat_flight = flight + HEARTBEAT_S
-        for v in self.vehicles:
-            specs = v.outbox
-            v.outbox = []
-            if v.muted:  # its controller is stopped: only the lockstep clock's bookkeeping goes out
-                specs = []
-            elif heartbeat:
-                specs.append(cmds.gcs_heartbeat())
-            if extra is not None:
-                specs.extend(extra(v))
-            if specs:
-                v.link.send(specs)
+        with self._batch():
+            for v in self.vehicles:
+                specs = v.outbox
+                v.outbox = []
+                if v.muted:  # its controller is stopped: only the lockstep clock's bookkeeping goes out
+                    specs = []
+                elif heartbeat:
+                    specs.append(cmds.gcs_heartbeat())
+                if extra is not None:
+                    specs.extend(extra(v))
+                if specs:
+                    v.link.send(specs)
 
     def close(self) -> None:
         self.selector.close()
+
+
+GC_THRESHOLDS = (200_000, 50, 1000)
+"""The collector's thresholds during a flight (Python's defaults: 700, 10, 10)."""
+
+
+@contextlib.contextmanager
+def quiet_collector() -> Iterator[None]:
+    """The flight loop with the cyclic garbage collector mostly out of the way: what exists before the
+    flight (links, histories, compiled code) is frozen out of its scans, and young collections are
+    rare. Every sample and message of a flight dies by reference counting; the default thresholds
+    made the collector scan the telemetry histories over and over (at 200 vehicles in real time a
+    tick took 37 ms on average, 11 ms with this; late ticks went from p99 25-42 ms to 19 ms)."""
+    before = gc.get_threshold()
+    gc.freeze()
+    gc.set_threshold(*GC_THRESHOLDS)
+    try:
+        yield
+    finally:
+        gc.set_threshold(*before)
+        gc.unfreeze()
+
+
+def _batcher(vehicles: Sequence[VehicleIO]) -> Callable[[], contextlib.AbstractContextManager[None]]:
+    """What a tick's sends run inside: the swarm network's batch (every vehicle's packets packed into
+    few datagrams) when the links share one, else nothing."""
+    hubs = {id(t.hub): t.hub for v in vehicles if isinstance(t := getattr(v.link, "transport", None),
+                                                               NetworkTransport)}
+    if len(hubs) == 1:
+        return next(iter(hubs.values())).batch
+    return contextlib.nullcontext
 
 
 def _ack_address(v: VehicleIO) -> VehicleAddress:
@@ -369,11 +413,10 @@ class RealtimeLoop(_Loop):
                 remaining = t_next - self.clock.now()
                 if remaining <= 0:
                     break
-                self.wait(remaining)
-                self.ingest()
+                self.wait(remaining)  # drains the links that have data (all of them when polled)
             start = self.clock.now()
             self.lateness.append(start - t_next)
-            self.ingest()
+            self.poll(0.0)
             try:
                 next(flight)
             except StopIteration:
@@ -715,12 +758,16 @@ def run_fly(
     config: FlightConfig | None = None,
     port_rng: random.Random | None = None,
     dashboard: DashboardOptions | None = None,
+    shared_port: bool = False,
 ) -> FlyResult:
     """Fly ``loaded`` over MAVLink (see the module docstring) and write the run directory.
 
     ``stop`` (set it on Ctrl-C) lands every vehicle and ends the run early; ``clock`` is injected for
     tests; ``config`` overrides the sequence's timeouts (its ``streams_hz`` empty: the default plan);
     ``dashboard`` says where the rerun dashboard goes (default: ``dashboard.rrd`` in ``run_dir``).
+    ``shared_port``: the built-in emulator's vehicles share one UDP port, as on a swarm radio network
+    (:mod:`swarmctl.link.network`; a ground HEARTBEAT then reaches every vehicle), else each has its
+    own as in PX4 SITL.
     Returns the metrics and how the flight ended; raises ConfigError for settings fly cannot use and
     LinkError when the links cannot be opened. A KeyboardInterrupt (second Ctrl-C) kills the
     emulator child and propagates at once.
@@ -771,7 +818,7 @@ def run_fly(
         if external:
             links = _links_of(loaded, run_dir, clock)
         else:
-            child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng)
+            child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng, shared_port=shared_port)
             links = child.start(open_child_link(run_dir, clock.wall))
     except BaseException:
         out.close()
@@ -788,7 +835,7 @@ def run_fly(
         ]
         cfg = config or flight_config(loaded)
         if not cfg.streams_hz:
-            cfg = dataclasses.replace(cfg, streams_hz=stream_plan(50.0 if realtime else 10.0))
+            cfg = dataclasses.replace(cfg, streams_hz=stream_plan(REALTIME_POSITION_HZ if realtime else 10.0))
         loop: LockstepLoop | RealtimeLoop
         if realtime:
             loop = RealtimeLoop(vehicles, clock, m.period)
@@ -827,10 +874,11 @@ def run_fly(
         loop_error: SwarmctlError | None = None
         gen = flight.run()
         try:
-            if isinstance(loop, LockstepLoop):
-                loop.run(gen, on_tick)
-            else:
-                loop.run(gen, on_tick, lambda: flight.phase)
+            with quiet_collector():
+                if isinstance(loop, LockstepLoop):
+                    loop.run(gen, on_tick)
+                else:
+                    loop.run(gen, on_tick, lambda: flight.phase)
         except SwarmctlError as exc:  # the loop itself failed: no more ticks, nothing more can be flown
             loop_error = exc
             flight.event("error", kind="error", message=str(exc))

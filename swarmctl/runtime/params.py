@@ -23,7 +23,7 @@ def agent_params(mission: Mission, profile: VehicleProfile) -> AgentParams:
     alt = mission.altitudes(profile.altitude)
     f, est, c, s = mission.formation, mission.estimator, mission.controller, mission.sensors
     if f.phase_graph == "complete":
-        phase_w = graph.complete(n, f.phase_weight or mission.topology.weight)
+        phase_w = graph.complete(n, mission.phase_weight())
     else:
         phase_w = adj.copy()
     floor = est.dkf.min_measurement_std
@@ -53,7 +53,7 @@ def agent_params(mission: Mission, profile: VehicleProfile) -> AgentParams:
         forgetting=est.rlse.forgetting,
         gamma0=est.rlse.gamma0,
         gamma_max=est.rlse.gamma_max,
-        consensus_gain=est.dkf.consensus_gain,
+        consensus_gain=mission.consensus_gain(),
         consensus_gate=est.dkf.consensus_gate,
         p0=est.dkf.p0,
         transition=target_filter.transition(t),

@@ -3,7 +3,9 @@
 A separate process keeps the two sides honest (they share nothing but MAVLink on loopback UDP) and
 lets the emulator use the second core. Ports: a block chosen at random in a private range
 (20000-32000, below the ephemeral ports, away from PX4's 14xxx/18xxx), where swarmctl binds the
-client ports ``base + i`` itself, without SO_REUSEADDR, before the child binds ``base + max(40, n) + i``;
+client ports ``base + i`` itself, without SO_REUSEADDR, before the child binds ``base + max(40, n) + i``
+(with ``shared_port``, one port each, ``base`` and ``base + max(40, n)``, for the whole swarm: the child
+runs with ``--shared-port`` and the links share a :class:`~swarmctl.link.network.NetworkHub`);
 a port held by anyone else (another run, another simulator) fails a bind on one side or the other and
 the next block is tried, so parallel runs never share a port.
 
@@ -32,7 +34,9 @@ import yaml
 from ..config.loader import LoadedMission
 from ..errors import LinkError
 from ..link.mavlink_link import MavlinkLink, open_link
+from ..link.network import NetworkHub
 from ..link.signing import KEY_ENV, SigningConfig, mission_signing
+from ..link.transport import Transport
 
 PORT_RANGE = (20000, 32000)
 READY_TIMEOUT_S = 60.0
@@ -74,11 +78,15 @@ class EmulatorProcess:
     """
 
     def __init__(
-        self, loaded: LoadedMission, work_dir: Path, *, lockstep: bool, rng: random.Random | None = None
+        self, loaded: LoadedMission, work_dir: Path, *, lockstep: bool, rng: random.Random | None = None,
+        shared_port: bool = False,
     ) -> None:
         self.loaded = loaded
         self.work_dir = work_dir
         self.lockstep = lockstep
+        self.shared_port = shared_port
+        """One port for the whole swarm (``swarmctl sitl --shared-port``, :mod:`swarmctl.link.network`),
+        else a port per vehicle as PX4 SITL."""
         self.n = loaded.mission.vehicles.count
         self.rng = rng or random.Random()
         self.proc: subprocess.Popen[bytes] | None = None
@@ -100,21 +108,25 @@ class EmulatorProcess:
         return path
 
     def start(
-        self, make_link: Callable[[int, str, int], MavlinkLink], attempts: int = 8
+        self, make_link: Callable[[int, str | Transport, int], MavlinkLink], attempts: int = 8
     ) -> list[MavlinkLink]:
-        """Open the client links (``make_link(index, url, sysid)``) and start the child; returns the links."""
+        """Open the client links (``make_link(index, url or transport, sysid)``) and start the child;
+        returns the links."""
         self.work_dir.mkdir(parents=True, exist_ok=True)
         mission = self._mission_copy()
         spacing = max(40, self.n)
+        ports = 1 if self.shared_port else self.n
         last_error = "no free port block"
         for _ in range(attempts):
             base = self.rng.randrange(PORT_RANGE[0], PORT_RANGE[1] - spacing - self.n)
-            if not all(_free(base + spacing + i) for i in range(self.n)):
+            if not all(_free(base + spacing + i) for i in range(ports)):
                 continue
             links: list[MavlinkLink] = []
             try:
+                hub = NetworkHub("127.0.0.1", base) if self.shared_port else None
                 for i in range(self.n):
-                    links.append(make_link(i, f"udpin:127.0.0.1:{base + i}", i + 1))
+                    where = f"udpin:127.0.0.1:{base + i}" if hub is None else hub.transport(i + 1)
+                    links.append(make_link(i, where, i + 1))
                     if self.signing is not None:
                         links[-1].set_signing(self.signing)
             except LinkError as exc:
@@ -150,6 +162,8 @@ class EmulatorProcess:
         ]
         if self.lockstep:
             cmd.append("--lockstep")
+        if self.shared_port:
+            cmd.append("--shared-port")
         env = dict(os.environ)
         env.pop(KEY_ENV, None)
         if self.signing is not None:
@@ -257,8 +271,10 @@ def open_child_link(
 ) -> Callable[[int, str, int], MavlinkLink]:
     """The ``make_link`` of :meth:`EmulatorProcess.start`: a link with a tlog per vehicle in ``run_dir``."""
 
-    def make(index: int, url: str, sysid: int) -> MavlinkLink:
+    def make(index: int, where: str | Transport, sysid: int) -> MavlinkLink:
         tlog = None if run_dir is None else run_dir / f"vehicle{index + 1}.tlog"
-        return open_link(url, sysid=sysid, tlog=tlog, wall_clock=wall_clock)
+        if isinstance(where, str):
+            return open_link(where, sysid=sysid, tlog=tlog, wall_clock=wall_clock)
+        return MavlinkLink(where, sysid=sysid, tlog=tlog, wall_clock=wall_clock, name=f"network sysid {sysid}")
 
     return make

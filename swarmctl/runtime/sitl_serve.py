@@ -54,6 +54,7 @@ def serve_sitl(
     signing_key_file: Path | None = None,
     signing_key_env: str | None = None,
     require_signing: bool = False,
+    shared_port: bool = False,
     out: Callable[[str], None] = print,
 ) -> int:
     """Run the emulator until Ctrl-C (or ``duration_s`` wall seconds, or EOF on stdin with
@@ -71,12 +72,14 @@ def serve_sitl(
         signing = mission_signing(lm.mission.security, lm.path)
         n = lm.mission.vehicles.count
         config = emulator_config(
-            lm.mission, lm.profile, ports=PortLayout.from_base(base_port, vehicles=n), clock=clock
+            lm.mission, lm.profile, ports=PortLayout.from_base(base_port, vehicles=n, shared=shared_port),
+            clock=clock,
         )
         world = WorldSensors(lm.mission, lm.profile)
     else:
         n = int(vehicles or 1)
-        config = EmulatorConfig.grid(n, ports=PortLayout.from_base(base_port, vehicles=n), clock=clock)
+        config = EmulatorConfig.grid(n, ports=PortLayout.from_base(base_port, vehicles=n, shared=shared_port),
+                                     clock=clock)
     try:
         if signing_key_file is not None:
             signing = SigningConfig(read_key_file(signing_key_file))
