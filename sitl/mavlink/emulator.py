@@ -41,6 +41,7 @@ from sitl.mavlink.sensing import (
     obstacle_distances,
 )
 from swarmctl.link import signing
+from swarmctl.link.transport import datagrams
 from swarmctl.mavlink import dialect as swarm_dialect
 
 _log = logging.getLogger(__name__)
@@ -730,19 +731,9 @@ class Emulator:
     def _flush_packets(self, link: _Link, packets: list[bytes]) -> None:
         if packets:
             self.stats.packets_out += len(packets)
-            datagrams: list[bytes] = []
-            chunk: list[bytes] = []
-            size = 0
-            for pkt in packets:
-                if size + len(pkt) > MAX_DATAGRAM and chunk:
-                    datagrams.append(b"".join(chunk))
-                    chunk, size = [], 0
-                chunk.append(pkt)
-                size += len(pkt)
-            if chunk:
-                datagrams.append(b"".join(chunk))
+            packed = datagrams(packets, MAX_DATAGRAM)
             for addr in self._destinations(link):
-                for dg in datagrams:
+                for dg in packed:
                     self._sendto(link, dg, addr)
 
     def _cut_packets(self, packets: list[bytes]) -> list[bytes]:

@@ -25,7 +25,7 @@ from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, Mess
 from .frames import FrameCodec
 from .signing import Signer, SigningConfig, Verifier, now_timestamp
 from .tlog import TlogWriter
-from .transport import MAX_DATAGRAM, MemoryTransport, StreamTransport, Transport, open_transport
+from .transport import MemoryTransport, StreamTransport, Transport, datagrams, open_transport
 from .url import LinkUrl, parse_url
 
 MAV_AUTOPILOT_INVALID = 8
@@ -117,17 +117,9 @@ class MavlinkLink:
         if self._tlog is not None:
             self._tlog.write_many(packets)
         self.stats.packets_out += len(packets)
-        chunk: list[bytes] = []
-        size = 0
-        for packet in packets:
-            self.stats.bytes_out += len(packet)
-            if chunk and size + len(packet) > MAX_DATAGRAM:
-                self.transport.write(b"".join(chunk))
-                chunk, size = [], 0
-            chunk.append(packet)
-            size += len(packet)
-        if chunk:
-            self.transport.write(b"".join(chunk))
+        self.stats.bytes_out += sum(len(p) for p in packets)
+        for data in datagrams(packets):
+            self.transport.write(data)
 
     # ------------------------------------------------------------------ receiving
 

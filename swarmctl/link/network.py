@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from ..errors import LinkError
-from .transport import MAX_DATAGRAM, UDP_BUFFER
+from .transport import UDP_BUFFER, datagrams, send_datagram
 
 MAGIC_V2, MAGIC_V1 = 0xFD, 0xFE
 SIGNED = 0x01
@@ -145,27 +145,12 @@ class NetworkHub:
             yield
         finally:
             pending, self._pending = self._pending, None
-            chunk: list[bytes] = []
-            size = 0
-            for data in pending:
-                if chunk and size + len(data) > MAX_DATAGRAM:
-                    self._send(b"".join(chunk))
-                    chunk, size = [], 0
-                chunk.append(data)
-                size += len(data)
-            if chunk:
-                self._send(b"".join(chunk))
+            for data in datagrams(pending):
+                self._send(data)
 
     def _send(self, data: bytes) -> None:
-        if self.remote is None:
-            return  # nobody has spoken yet: nobody to send to (as udpin)
-        try:
-            self.sock.sendto(data, self.remote)
-        except (BlockingIOError, InterruptedError):
-            pass  # socket buffer full: a lossy radio drops too
-        except OSError as exc:
-            if exc.errno not in (errno.ECONNREFUSED, errno.EHOSTUNREACH, errno.ENETUNREACH):
-                raise
+        if self.remote is not None:  # else nobody has spoken yet: nobody to send to (as udpin)
+            send_datagram(self.sock, data, self.remote)
 
     def fileno(self) -> int:
         return self.sock.fileno()

@@ -38,6 +38,34 @@ class Transport(Protocol):
     def close(self) -> None: ...
 
 
+def datagrams(packets: list[bytes], limit: int = MAX_DATAGRAM) -> list[bytes]:
+    """``packets`` joined into as few datagrams of at most ``limit`` bytes as their order allows (a
+    longer packet goes alone)."""
+    out: list[bytes] = []
+    chunk: list[bytes] = []
+    size = 0
+    for pkt in packets:
+        if chunk and size + len(pkt) > limit:
+            out.append(b"".join(chunk))
+            chunk, size = [], 0
+        chunk.append(pkt)
+        size += len(pkt)
+    if chunk:
+        out.append(b"".join(chunk))
+    return out
+
+
+def send_datagram(sock: socket.socket, data: bytes, addr: tuple[str, int]) -> None:
+    """UDP send with a radio's semantics: a full buffer or nobody listening drops the datagram."""
+    try:
+        sock.sendto(data, addr)
+    except (BlockingIOError, InterruptedError):
+        pass  # socket buffer full: a lossy radio drops too
+    except OSError as exc:
+        if exc.errno not in (errno.ECONNREFUSED, errno.EHOSTUNREACH, errno.ENETUNREACH):
+            raise
+
+
 def _loopback(host: str) -> bool:
     return host in ("localhost", "::1") or host.startswith("127.")
 
@@ -87,13 +115,7 @@ class UdpTransport:
     def write(self, data: bytes) -> None:
         if self.remote is None:
             return  # udpin before the vehicle spoke: nobody to send to yet (as mavutil)
-        try:
-            self.sock.sendto(data, self.remote)
-        except (BlockingIOError, InterruptedError):
-            pass  # socket buffer full: a lossy radio drops too
-        except OSError as exc:
-            if exc.errno not in (errno.ECONNREFUSED, errno.EHOSTUNREACH, errno.ENETUNREACH):
-                raise
+        send_datagram(self.sock, data, self.remote)
 
     def fileno(self) -> int | None:
         return self.sock.fileno()
