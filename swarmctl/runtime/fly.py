@@ -234,7 +234,7 @@ def quiet_collector() -> Iterator[None]:
     flight (links, histories, compiled code) is frozen out of its scans, and young collections are
     rare. Every sample and message of a flight dies by reference counting; the default thresholds
     made the collector scan the telemetry histories over and over (at 200 vehicles in real time a
-    tick took 37 ms on average, 11 ms with this; late ticks went from p99 25-42 ms to 19 ms)."""
+    tick took 37 ms on average, 10-12 ms with this; the p99 lateness went from 25-42 ms to 11-19 ms)."""
     before = gc.get_threshold()
     gc.freeze()
     gc.set_threshold(*GC_THRESHOLDS)
