@@ -26,14 +26,46 @@ BUILTIN_VEHICLES = Path(__file__).resolve().parents[2] / "vehicles"
 
 
 @dataclass(frozen=True, slots=True)
+class VehicleSettings:
+    """One vehicle's effective settings: its ``vehicles.fleet`` entry over the mission over its profile."""
+
+    id: int
+    """From 1."""
+    profile: VehicleProfile
+    profile_path: Path
+    altitude_m: float
+    url: str | None
+    """None: the built-in SITL (or ``vehicles.base_port``)."""
+    sysid: int | None
+    link: str
+    """``pymavlink`` or ``mavsdk``."""
+    mesh: tuple[str, int]
+    """(host, port) where this vehicle's agent takes its neighbours' messages."""
+
+    def summary(self) -> dict[str, object]:
+        """The settings as plain values, for ``swarmctl check``."""
+        return {
+            "id": self.id, "profile": self.profile.name, "autopilot": self.profile.autopilot, "link": self.link,
+            "url": self.url or "built-in SITL", "sysid": self.sysid if self.sysid is not None else "auto",
+            "altitude_m": self.altitude_m, "setpoint": self.profile.setpoint, "max_speed": self.profile.max_speed,
+            "max_accel": self.profile.max_accel, "mesh": f"{self.mesh[0]}:{self.mesh[1]}",
+        }
+
+
+@dataclass(frozen=True, slots=True)
 class LoadedMission:
-    """A validated mission, its vehicle profile, and the warnings found while checking it."""
+    """A validated mission, its vehicle profile, and the warnings found while checking it.
+
+    ``profile`` is the mission's (``vehicles.profile``): the controller's limits and setpoint kind come from it.
+    ``fleet`` holds every vehicle's effective settings, in id order.
+    """
 
     mission: Mission
     profile: VehicleProfile
     path: Path
     profile_path: Path
     warnings: tuple[Problem, ...]
+    fleet: tuple[VehicleSettings, ...]
 
 
 MAX_DEPTH = 32
@@ -272,7 +304,7 @@ def load_profile(path: Path) -> VehicleProfile:
     return validate(VehicleProfile, read_yaml(path), str(path))
 
 
-def resolve_profile(name: str, mission_path: Path) -> Path:
+def resolve_profile(name: str, mission_path: Path, key: str = "vehicles.profile") -> Path:
     """Where the profile ``name`` lives: a path relative to the mission (if it contains ``/`` or ends in
     ``.yaml``), else the first ``<name>.yaml`` in ``$SWARMCTL_VEHICLES``, ``<mission dir>/vehicles`` (a run
     directory keeps its profile there), ``<mission dir>/../vehicles``, or the shipped profiles."""
@@ -288,7 +320,7 @@ def resolve_profile(name: str, mission_path: Path) -> Path:
     raise ConfigError(
         f"unknown vehicle profile {name!r} (shipped: {', '.join(known)})",
         source=str(mission_path),
-        key="vehicles.profile",
+        key=key,
     )
 
 
@@ -308,6 +340,60 @@ def load_mission(path: str | os.PathLike[str], overrides: dict[str, Any] | None 
     if errors:
         key, msg = errors[0]
         raise ConfigError(msg, source=str(p), key=key)
+    fleet, fleet_warnings = _fleet(mission, p, profile, profile_path)
+    if fleet_warnings:
+        warnings = [*warnings, *fleet_warnings]
+    if any(e.altitude is not None for e in mission.vehicles.fleet or ()) or len({v.profile_path for v in fleet}) > 1:
+        # Every consumer reads altitudes through Mission.altitudes: bake the effective ones into the mission
+        # once, here, so that the world, the agents, the emulator and the run directory agree.
+        vehicles = mission.vehicles.model_copy(update={"altitude": tuple(v.altitude_m for v in fleet)})
+        mission = mission.model_copy(update={"vehicles": vehicles})
     return LoadedMission(
-        mission=mission, profile=profile, path=p, profile_path=profile_path, warnings=tuple(warnings)
+        mission=mission, profile=profile, path=p, profile_path=profile_path, warnings=tuple(warnings), fleet=fleet
     )
+
+
+def _fleet(
+    mission: Mission, path: Path, default: VehicleProfile, default_path: Path
+) -> tuple[tuple[VehicleSettings, ...], list[Problem]]:
+    """Every vehicle's effective settings, and warnings for profiles weaker than the controller's."""
+    v = mission.vehicles
+    loaded: dict[Path, VehicleProfile] = {default_path: default}
+    out: list[VehicleSettings] = []
+    warnings: list[Problem] = []
+    alts = v.altitude
+    mesh = mission.comms.mesh
+    index = {e.id: k for k, e in enumerate(v.fleet or ())}
+    for i in range(v.count):
+        vid = i + 1
+        e = v.entry(vid)
+        key = f"vehicles.fleet[{index.get(vid)}]"
+        prof_path = default_path
+        if e is not None and e.profile is not None:
+            prof_path = resolve_profile(e.profile, path, f"{key}.profile")
+        if prof_path not in loaded:
+            loaded[prof_path] = load_profile(prof_path)
+        prof = loaded[prof_path]
+        if prof is not default and (prof.max_speed < default.max_speed or prof.max_accel < default.max_accel):
+            warnings.append((f"{key}.profile", f"{prof.name} allows {prof.max_speed:g} m/s, {prof.max_accel:g} m/s^2, "
+                             f"less than the controller's {default.name} ({default.max_speed:g} m/s, "
+                             f"{default.max_accel:g} m/s^2): the controller can ask vehicle {vid} for more "
+                             "than it does"))
+        if e is not None and e.altitude is not None:
+            alt = float(e.altitude)
+        elif alts is not None:
+            alt = float(alts[i] if isinstance(alts, tuple) else alts)
+        else:
+            alt = float(prof.altitude)
+        url, sysid = (e.url, e.sysid) if e is not None else (None, None)
+        if v.base_port is not None:
+            url, sysid = f"udpin:127.0.0.1:{v.base_port + i}", vid
+        link = (e.link if e is not None else None) or v.link or getattr(prof, "link", None) or "pymavlink"
+        if e is not None and e.mesh is not None:
+            host, _, port = e.mesh.rpartition(":")
+            where = (host, int(port))
+        else:
+            where = (mesh.host, mesh.base_port + i)
+        out.append(VehicleSettings(id=vid, profile=prof, profile_path=prof_path, altitude_m=alt, url=url,
+                                   sysid=sysid, link=link, mesh=where))
+    return tuple(out), warnings

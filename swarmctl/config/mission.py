@@ -9,21 +9,35 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BeforeValidator, Field, field_serializer, model_validator
+from pydantic import AliasChoices, BeforeValidator, Field, field_serializer, model_validator
 
 from ..core import graph
 from .types import Bool, Int, NonNeg, NonNegInt, Num, Pos, PosInt, Section, Str, Vec2
 
+LinkBackend = Literal["pymavlink", "mavsdk"]
+"""How swarmctl drives a MAVLink vehicle's commands (docs/flying.md): its own pymavlink sequence or MAVSDK's."""
 
-class VehicleLink(Section):
-    """How ``swarmctl fly`` reaches one vehicle over MAVLink (docs/flying.md)."""
+
+class VehicleEntry(Section):
+    """One vehicle's own settings (``vehicles.fleet``). They win over the mission's ``vehicles`` keys,
+    which win over the vehicle's profile, which wins over the defaults (docs/missions.md)."""
 
     id: PosInt
     """Vehicle id, from 1 (the order of ``initial_positions``)."""
-    url: Str
-    """``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or ``serial:DEVICE[:BAUD]``."""
+    url: Str | None = None
+    """``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``serial:DEVICE[:BAUD]`` (``swarmctl fly`` and
+    ``swarmctl agent`` reach the vehicle there); None: the built-in SITL."""
     sysid: Annotated[Int, Field(ge=1, le=254)] | None = None
     """MAVLink system id of the autopilot; None: the first autopilot heard on the link."""
+    profile: Str | None = None
+    """This vehicle's profile (name or path); None: ``vehicles.profile``."""
+    altitude: Pos | None = None
+    """Flight altitude, m; None: ``vehicles.altitude``, else the profile's."""
+    link: LinkBackend | None = None
+    """None: ``vehicles.link``, else the profile's."""
+    mesh: Str | None = None
+    """``HOST:PORT`` where this vehicle's agent (``swarmctl agent``) takes its neighbours' messages; None: the
+    mesh layout of ``comms.mesh`` (docs/deploy.md)."""
 
 
 class VehiclesConfig(Section):
@@ -34,10 +48,25 @@ class VehiclesConfig(Section):
     """World-frame start positions, m (simulation only; never given to an agent)."""
     altitude: Pos | tuple[Pos, ...] | None = None
     """Flight altitude, m: one for all, one per vehicle, or the profile's default."""
-    links: tuple[VehicleLink, ...] | None = None
-    """MAVLink connection of each vehicle (``swarmctl fly``); None and no ``base_port``: the built-in SITL."""
+    link: LinkBackend | None = None
+    """None: each vehicle's profile decides (pymavlink unless it says otherwise)."""
+    fleet: tuple[VehicleEntry, ...] | None = Field(None, validation_alias=AliasChoices("fleet", "links"))
+    """Per-vehicle settings (``links`` is the older name of this list). With ``url`` on every vehicle,
+    ``swarmctl fly`` flies those vehicles; without any, the built-in SITL."""
     base_port: Annotated[Int, Field(ge=1024, le=65535)] | None = None
     """Vehicle i (from 0) listens on ``udpin:127.0.0.1:base_port + i``, sysid i + 1 (PX4 SITL: 14540)."""
+
+    def entry(self, vid: int) -> VehicleEntry | None:
+        """The ``fleet`` entry of vehicle ``vid`` (from 1), if it has one."""
+        for e in self.fleet or ():
+            if e.id == vid:
+                return e
+        return None
+
+    @property
+    def external(self) -> bool:
+        """True when the mission names its vehicles' links (real vehicles, or an emulator started apart)."""
+        return self.base_port is not None or any(e.url is not None for e in self.fleet or ())
 
 
 class TopologyConfig(Section):
@@ -212,9 +241,25 @@ class WorldConfig(Section):
     """m: each vehicle's odometry origin is uniform in +-spread (agents never learn it)."""
 
 
+class MeshConfig(Section):
+    """The swarm network between companion-side agents (``swarmctl agent``, docs/deploy.md)."""
+
+    host: Str = "127.0.0.1"
+    """Where agent i listens when its ``vehicles.fleet`` entry gives no ``mesh`` address (loopback: every agent on
+    one machine, as in the tests)."""
+    base_port: Annotated[Int, Field(ge=1024, le=65535)] = 47600
+    """Agent i (from 0) listens on ``host:base_port + i`` (a private range, away from MAVLink's 14540-14600)."""
+    barrier_timeout: Annotated[Pos, Field(le=3600)] = 60.0
+    """s (wall): the start barrier gives up when a neighbour is still unheard after this long."""
+    step_wait: Annotated[Pos, Field(le=60)] = 2.0
+    """s (wall), lockstep only: how long an agent waits for a neighbour's message of the current step before
+    it goes on without it (a killed neighbour must not stop the swarm)."""
+
+
 class CommsConfig(Section):
     drop: Annotated[Num, Field(ge=0, lt=1)] = 0.0
     latency_steps: NonNegInt = 0
+    mesh: MeshConfig = MeshConfig()
 
 
 class _TimedFault(Section):
@@ -537,34 +582,45 @@ PHASE_STEP_BUDGET = 0.1
 
 
 def _link_problems(v: VehiclesConfig) -> list[Problem]:
-    """Connection settings: one link per vehicle id, parseable URLs, distinct system ids."""
+    """Per-vehicle settings: ids within 1..count and not repeated, a URL for every vehicle or for none,
+    parseable URLs and mesh addresses, distinct system ids."""
     from ..link.url import parse_url  # the URL grammar lives with the links
 
     n = v.count
-    if v.links is not None and v.base_port is not None:
-        return [("vehicles.base_port", "give either vehicles.links or vehicles.base_port, not both")]
+    with_url = [e for e in v.fleet or () if e.url is not None]
+    if with_url and v.base_port is not None:
+        return [("vehicles.base_port", "give either vehicle URLs (vehicles.fleet) or vehicles.base_port, not both")]
     if v.base_port is not None and v.base_port + n - 1 > 65535:
         return [("vehicles.base_port", f"base_port + count - 1 must be <= 65535, got {v.base_port + n - 1}")]
-    if v.links is None:
-        return []
     problems: list[Problem] = []
-    ids = [link.id for link in v.links]
-    if sorted(ids) != list(range(1, n + 1)):
-        missing = sorted(set(range(1, n + 1)) - set(ids))
-        extra = sorted({i for i in ids if ids.count(i) > 1 or not 1 <= i <= n})
-        why = f"missing id {missing[0]}" if missing else f"id {extra[0]} is repeated or out of range"
-        problems.append(("vehicles.links", f"needs one link per vehicle id 1..{n}: {why}"))
-    for k, link in enumerate(v.links):
-        try:
-            parse_url(link.url)
-        except ValueError as exc:
-            problems.append((f"vehicles.links[{k}].url", str(exc)))
-    sysids = [link.sysid for link in v.links if link.sysid is not None]
+    seen: set[int] = set()
+    for k, e in enumerate(v.fleet or ()):
+        if not 1 <= e.id <= n or e.id in seen:
+            why = "is repeated" if e.id in seen else f"is out of range (vehicle ids run from 1 to {n})"
+            problems.append((f"vehicles.fleet[{k}].id", f"id {e.id} {why}"))
+        seen.add(e.id)
+        if e.url is not None:
+            try:
+                parse_url(e.url)
+            except ValueError as exc:
+                problems.append((f"vehicles.fleet[{k}].url", str(exc)))
+        if e.mesh is not None and not _host_port(e.mesh):
+            problems.append((f"vehicles.fleet[{k}].mesh", f"must be HOST:PORT with a port in 1..65535, got {e.mesh!r}"))
+    if with_url and len(with_url) != n:
+        have = {e.id for e in with_url}
+        missing = min(set(range(1, n + 1)) - have)
+        problems.append(("vehicles.fleet", f"give a url for every vehicle or for none: vehicle {missing} has none"))
+    sysids = [e.sysid for e in v.fleet or () if e.sysid is not None]
     for s in sorted(set(sysids)):
         if sysids.count(s) > 1:
-            problems.append(("vehicles.links", f"sysid {s} is given to more than one vehicle"))
+            problems.append(("vehicles.fleet", f"sysid {s} is given to more than one vehicle"))
             break
     return problems
+
+
+def _host_port(text: str) -> bool:
+    host, sep, port = text.rpartition(":")
+    return bool(sep and host and port.isdigit() and 1 <= int(port) <= 65535)
 
 
 def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
@@ -589,6 +645,9 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     if isinstance(alt, tuple) and len(alt) != n:
         errors.append(("vehicles.altitude", f"has {len(alt)} values but vehicles.count is {n}"))
     errors.extend(_link_problems(m.vehicles))
+    if m.comms.mesh.base_port + n - 1 > 65535:
+        top = m.comms.mesh.base_port + n - 1
+        errors.append(("comms.mesh.base_port", f"base_port + count - 1 must be <= 65535, got {top}"))
     t = m.topology
     if t.kind == "circulant" and not t.offsets:
         errors.append(("topology.offsets", "required for kind: circulant"))

@@ -101,6 +101,7 @@ def check_lines(lm: LoadedMission) -> list[str]:
             top = "inf" if g.max_altitude is None else f"{g.max_altitude:g}"
             parts.append(f"altitude {g.min_altitude or 0:g}..{top} m")
         lines.append("geofence (enforced by the built-in emulator): " + ", ".join(parts))
+    lines.extend(fleet_lines(lm))
     if m.faults:
         lines.append("faults: " + ", ".join(f.kind for f in m.faults) + " (docs/safety.md)")
     if m.security.has_key:
@@ -112,6 +113,19 @@ def check_lines(lm: LoadedMission) -> list[str]:
             f"{prof.max_speed:g} m/s (the paper assumes v_max_i > v_max0 + v_c)"
         )
     return lines + warnings
+
+
+def fleet_lines(lm: LoadedMission) -> list[str]:
+    """Every vehicle's effective settings (its ``vehicles.fleet`` entry over the mission over its profile)."""
+    out = ["vehicles (fleet entry > mission > profile):"]
+    for v in lm.fleet:
+        s = v.summary()
+        out.append(
+            f"  {s['id']:>3}: {s['profile']} ({s['autopilot']}, {s['setpoint']} setpoints, {s['max_speed']:g} m/s, "
+            f"{s['max_accel']:g} m/s^2), link {s['link']}, {s['url']}, sysid {s['sysid']}, "
+            f"altitude {s['altitude_m']:g} m, mesh {s['mesh']}"
+        )
+    return out
 
 
 def metrics_lines(metrics: dict[str, Any]) -> list[str]:

@@ -35,8 +35,15 @@ def resolved_mission(loaded: LoadedMission, overrides: dict[str, Any]) -> dict[s
     """The mission with every default filled in (a valid mission file), its profile and its origin."""
     doc = loaded.mission.model_dump(mode="json")
     doc["vehicles"]["profile"] = loaded.profile.name
+    # The fleet's own profiles travel with the run too, by name, so that the copy finds them in vehicles/.
+    for entry in doc["vehicles"].get("fleet") or ():
+        if entry.get("profile") is not None:
+            entry["profile"] = loaded.fleet[entry["id"] - 1].profile.name
+    others = {v.profile.name: v.profile.model_dump(mode="json", exclude_none=True)
+              for v in loaded.fleet if v.profile is not loaded.profile}
     return {"mission": doc, "profile": loaded.profile.model_dump(mode="json", exclude_none=True),
-            "source": str(loaded.path), "profile_source": str(loaded.profile_path), "overrides": overrides}
+            "fleet_profiles": others, "source": str(loaded.path), "profile_source": str(loaded.profile_path),
+            "overrides": overrides}
 
 
 def write_mission(run_dir: Path, doc: dict[str, Any]) -> None:
@@ -46,7 +53,8 @@ def write_mission(run_dir: Path, doc: dict[str, Any]) -> None:
               f"{doc['profile']['name']} from {doc['profile_source']}, copied to vehicles/.\n")
     vehicles = run_dir / "vehicles"
     vehicles.mkdir(exist_ok=True)
-    _atomic_write(vehicles / f"{doc['profile']['name']}.yaml", yaml.safe_dump(doc["profile"], sort_keys=False))
+    for profile in [doc["profile"], *doc.get("fleet_profiles", {}).values()]:
+        _atomic_write(vehicles / f"{profile['name']}.yaml", yaml.safe_dump(profile, sort_keys=False))
     _atomic_write(run_dir / "mission.yaml", header + yaml.safe_dump(doc["mission"], sort_keys=False))
 
 

@@ -652,19 +652,12 @@ def _fill_truth(
 
 
 def _links_of(loaded: LoadedMission, run_dir: Path | None, clock: Clock) -> list[Link]:
-    v = loaded.mission.vehicles
-    n = v.count
-    urls: list[tuple[str, int | None]]
-    if v.base_port is not None:
-        urls = [(f"udpin:127.0.0.1:{v.base_port + i}", i + 1) for i in range(n)]
-    else:
-        assert v.links is not None
-        by_id = {link.id: link for link in v.links}
-        urls = [(by_id[i + 1].url, by_id[i + 1].sysid) for i in range(n)]
+    urls = [(v.url, v.sysid) for v in loaded.fleet]
     signing = mission_signing(loaded.mission.security, loaded.path)  # MAVLink 2 signing (docs/safety.md)
     links: list[Link] = []
     try:
         for i, (url, sysid) in enumerate(urls):
+            assert url is not None  # an external mission has a URL for every vehicle (checked on load)
             tlog = None if run_dir is None else run_dir / f"vehicle{i + 1}.tlog"
             links.append(open_link(url, sysid=sysid, tlog=tlog, wall_clock=clock.wall, signing=signing))
     except LinkError as exc:
@@ -776,7 +769,7 @@ def run_fly(
     n = m.vehicles.count
     clock = clock or MonotonicClock()
     stop = stop or threading.Event()
-    external = m.vehicles.links is not None or m.vehicles.base_port is not None
+    external = m.vehicles.external
     if external and loaded.profile.autopilot != "px4":
         # The built-in emulator flies any profile as a PX4 vehicle with that airframe's limits;
         # real vehicles must speak PX4's offboard protocol.

@@ -102,6 +102,9 @@ class EmulatorProcess:
     def _mission_copy(self) -> Path:
         doc = self.loaded.mission.model_dump(mode="json")
         doc["vehicles"]["profile"] = str(self.loaded.profile_path.resolve())
+        for entry in doc["vehicles"].get("fleet") or ():
+            if entry.get("profile") is not None:
+                entry["profile"] = str(self.loaded.fleet[entry["id"] - 1].profile_path.resolve())
         doc.pop("security", None)  # the key goes through the environment (see _launch)
         path = self.work_dir / "mission.yaml"
         path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")

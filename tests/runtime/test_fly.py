@@ -368,16 +368,16 @@ def test_fly_and_sitl_help_and_bad_input(tmp_path: Path, capsys: pytest.CaptureF
         assert exc.value.code == 0 and "usage: swarmctl" in capsys.readouterr().out
     assert main(["sitl"]) == 2 and "give a MISSION or --vehicles N" in capsys.readouterr().err
     doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())
-    doc["vehicles"]["links"] = [
+    doc["vehicles"]["fleet"] = [
         {"id": i, "url": "udpin:127.0.0.1:14540" if i > 1 else "http://x"} for i in range(1, 5)
     ]
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump(doc))
     assert main(["fly", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "vehicles.links[0].url: unknown link URL 'http://x'" in err
+    assert err.count("\n") == 0 and "vehicles.fleet[0].url: unknown link URL 'http://x'" in err
     doc["vehicles"]["profile"] = "crazyflie"
-    doc["vehicles"]["links"] = None
+    doc["vehicles"]["fleet"] = None
     doc["vehicles"]["base_port"] = 14540  # real vehicles: they must be PX4 (the built-in SITL flies any)
     bad.write_text(yaml.safe_dump(doc))
     assert main(["fly", str(bad), "--out", str(tmp_path / "r")]) == 2
