@@ -1,4 +1,4 @@
-"""PX4-compatible multi-vehicle MAVLink 2 emulator (see docs/sitl.md).
+"""PX4-compatible multi-vehicle MAVLink 2 emulator, with an ArduCopter personality (see docs/sitl.md).
 
 Typical use::
 
@@ -9,6 +9,7 @@ Typical use::
         emu.advance(1.0)          # lockstep: time moves only here
 """
 
+from sitl.mavlink.ardupilot import CopterMode
 from sitl.mavlink.config import ClockMode, EmulatorConfig, PortLayout, VehicleProfile
 from sitl.mavlink.emulator import STREAMS, Emulator, Stats, VehicleState
 from sitl.mavlink.params import PARAM_DEFS
@@ -20,6 +21,7 @@ __all__ = [
     "PARAM_DEFS",
     "STREAMS",
     "ClockMode",
+    "CopterMode",
     "Emulator",
     "EmulatorConfig",
     "ExactSensors",

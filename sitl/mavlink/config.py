@@ -9,6 +9,9 @@ from enum import Enum
 
 import numpy as np
 
+AUTOPILOTS = ("px4", "ardupilot")
+"""The emulator's personalities."""
+
 
 class ClockMode(Enum):
     """How simulated time advances."""
@@ -155,6 +158,14 @@ class EmulatorConfig:
     uwb_set: bool = False
     """Each vehicle's UWB ranges of a period go out as UWB_RANGE_SET (20 peers a message), not as one
     UWB_RANGE per peer."""
+    autopilots: tuple[str, ...] = ()
+    """Each vehicle's personality, ``px4`` or ``ardupilot`` (ArduCopter, :mod:`sitl.mavlink.ardupilot`);
+    empty: every vehicle is PX4."""
+    ardupilot_arming_delay_s: float = 42.0
+    """ArduPilot personality: sim s after boot before the EKF has a position and arming is allowed
+    (ArduCopter SITL: 41.6 s); GPS and the EKF origin come at the same fractions of it as in SITL."""
+    ardupilot_params: tuple[Mapping[str, float] | None, ...] = ()
+    """ArduPilot parameters (by their ArduPilot names) per vehicle, zero or one entry per vehicle."""
 
     def __post_init__(self) -> None:
         spawn = np.asarray(self.spawn_world, dtype=np.float64)
@@ -180,9 +191,15 @@ class EmulatorConfig:
             raise ValueError("signing_key must have 32 bytes")
         if self.require_signing and self.signing_key is None:
             raise ValueError("require_signing needs a signing_key")
-        for name, seq in (("vehicle_params", self.vehicle_params), ("profiles", self.profiles)):
+        for name, seq in (("vehicle_params", self.vehicle_params), ("profiles", self.profiles),
+                          ("autopilots", self.autopilots), ("ardupilot_params", self.ardupilot_params)):
             if len(seq) not in (0, n):
                 raise ValueError(f"{name} needs zero or one entry per vehicle")
+        bad = sorted(set(self.autopilots) - set(AUTOPILOTS))
+        if bad:
+            raise ValueError(f"autopilots must be one of {', '.join(AUTOPILOTS)}, got {bad[0]!r}")
+        if not (self.ardupilot_arming_delay_s >= 0.0 and math.isfinite(self.ardupilot_arming_delay_s)):
+            raise ValueError("ardupilot_arming_delay_s must be a finite time >= 0")
 
     @property
     def n_vehicles(self) -> int:
@@ -197,6 +214,10 @@ class EmulatorConfig:
 
     def sysids(self) -> list[int]:
         return [self.sysid_start + i for i in range(self.n_vehicles)]
+
+    def autopilot(self, i: int) -> str:
+        """Vehicle i's personality (``px4`` unless ``autopilots`` says otherwise)."""
+        return self.autopilots[i] if self.autopilots else "px4"
 
 
 def spawn_array(config: EmulatorConfig) -> np.ndarray:

@@ -6,6 +6,10 @@ machine. Physics and mode logic are vectorised over the vehicle axis; telemetry 
 is encoded for all due vehicles at once and the packets of one link are sent together in few
 datagrams, as PX4 does.
 
+Each vehicle has a personality (``EmulatorConfig.autopilots``): PX4, or ArduCopter
+(:mod:`sitl.mavlink.ardupilot`: its modes, parameters, streams, arming delay and GUIDED rules on the wire,
+the same internal state machine and physics underneath).
+
 Frames: each vehicle's local NED frame has its origin at its own home (spawn point); the common
 world frame (x north, y east, z down, m) is only seen by the owner (``positions_world``) and the
 sensor hook. Times: one simulated clock in integer microseconds since start; every timestamp on
@@ -26,7 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from sitl.mavlink import ardupilot as ap
 from sitl.mavlink import px4
+from sitl.mavlink.ardupilot import CopterMode, GuidedSub
 from sitl.mavlink.codec import Codec, Inbound, MessageSpec
 from sitl.mavlink.config import ClockMode, EmulatorConfig, profile_limits, spawn_array
 from sitl.mavlink.params import PARAM_DEFS, ParamTable
@@ -137,6 +143,15 @@ _PLAIN_STREAMS = frozenset(_STREAM_INDEX[name] for name in (
     "LOCAL_POSITION_NED", "SYS_STATUS", "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "BATTERY_STATUS",
     "POSITION_TARGET_LOCAL_NED", "SYSTEM_TIME"))
 _STATUS_STREAMS = frozenset(_STREAM_INDEX[name] for name in ("HEARTBEAT", "EXTENDED_SYS_STATE"))
+# ArduPilot personality: what needs the EKF origin, the commands it answers its own way, where it refuses to arm.
+_AP_AFTER_ORIGIN = frozenset(_STREAM_INDEX[name] for name in (
+    "LOCAL_POSITION_NED", "ODOMETRY", "HOME_POSITION", "GPS_GLOBAL_ORIGIN"))
+_AP_COMMANDS = frozenset({CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, CMD_NAV_TAKEOFF, CMD_NAV_LAND,
+                          CMD_NAV_RETURN_TO_LAUNCH})
+_AP_PREVENT_TABLE = np.array([m in {int(x) for x in ap.PREVENT_ARMING} for m in range(32)], dtype=bool)
+_AP_BOOT_TEXTS = ("GPS 1: detected", "EKF3 IMU0 origin set", "EKF3 IMU0 is using GPS")
+_NO_TIMEOUT = 1 << 60
+"""A setpoint time far in the future: a guided hold or position target never times out."""
 
 
 @dataclass(frozen=True)
@@ -155,6 +170,10 @@ class VehicleState:
     position_world: tuple[float, float, float]  # m, common world frame
     yaw_deg: float
     battery_remaining: float = 1.0  # fraction of capacity
+    autopilot: str = "px4"
+    copter_mode: int | None = None
+    """ArduCopter mode number on the wire (ArduPilot personality; None for PX4). ``mode`` is the internal
+    behaviour it selects."""
 
 
 @dataclass
@@ -214,6 +233,8 @@ class Stats:
     """Setpoints with a finite but impossible value (|pos| > 1e5 m, |vel| > 100 m/s, ...)."""
     rejected_setpoint: int = 0
     """Other refused setpoints: unsupported frame, force, everything ignored."""
+    ignored_setpoint: int = 0
+    """Setpoints an ArduPilot-personality vehicle ignored because it was not in GUIDED."""
     cut_in: int = 0
     """Incoming packets dropped because the vehicle's uplink is cut (:meth:`Emulator.cut_link`)."""
     cut_out: int = 0
@@ -325,6 +346,7 @@ class Emulator:
         self._fence_version = -1
         self._fence_on = False
         self._init_fence()
+        self._init_ardupilot()
 
         # Links and stream scheduler.
         self._links: list[_Link] = []
@@ -362,6 +384,13 @@ class Emulator:
             for kind, hz in ((API, api_hz), (GCS, gcs_hz)):
                 if hz > 0.0:
                     self._default_interval[s, self._link_kind == kind] = int(round(1e6 / hz))
+        if self._any_ap:
+            # ArduPilot streams nothing but its HEARTBEAT until a client asks (SET_MESSAGE_INTERVAL).
+            ap_links = self.ap[self._link_vehicle]
+            hb = _STREAM_INDEX["HEARTBEAT"]
+            heartbeat = self._default_interval[hb, ap_links].copy()
+            self._default_interval[:, ap_links] = -1
+            self._default_interval[hb, ap_links] = heartbeat
         self._interval = self._default_interval.copy()
         # Stagger first messages over one interval so N vehicles do not burst in the same tick.
         phase = (np.arange(n_links) * 0.6180339887) % 1.0
@@ -466,6 +495,8 @@ class Emulator:
                 position_world=(float(w[0]), float(w[1]), float(w[2])),
                 yaw_deg=math.degrees(float(self.phys.yaw[i])),
                 battery_remaining=float(self.battery[i]),
+                autopilot="ardupilot" if self.ap[i] else "px4",
+                copter_mode=int(self.ap_mode[i]) if self.ap[i] else None,
             )
 
     def registered_clients(self) -> list[tuple[int, int, int]]:
@@ -474,14 +505,35 @@ class Emulator:
             return sorted(self._clients)
 
     def set_param(self, i: int, name: str, value: float) -> float:
-        """Set a parameter of vehicle i locally (as PARAM_SET would); returns the stored value."""
+        """Set a parameter of vehicle i locally (as PARAM_SET would); returns the stored value.
+
+        An ArduPilot-personality vehicle takes its ArduPilot names (and units); PX4 names then set the
+        internal parameter directly."""
         with self._lock:
+            if self.ap[i] and name in ap.AP_PARAM_INDEX:
+                stored = self._ap_param_set(i, name, value)
+                if stored is None:
+                    raise ValueError(f"{name} must be finite")
+                return stored
             return self.params.set(i, name, value)
 
-    def flight_status(self) -> tuple[np.ndarray, np.ndarray]:
-        """(mode, armed) of every vehicle, (n,) copies; mode indexes :data:`sitl.mavlink.px4.MODES`."""
+    def get_param(self, i: int, name: str) -> float:
+        """A parameter of vehicle i (ArduPilot names for an ArduPilot-personality vehicle, else PX4's)."""
         with self._lock:
-            return self.mode.copy(), self.armed.copy()
+            if self.ap[i] and name in ap.AP_PARAM_INDEX:
+                return self.ap_params.get(i, name)
+            return self.params.get(i, name)
+
+    def flight_status(self) -> tuple[np.ndarray, np.ndarray]:
+        """(mode, armed) of every vehicle, (n,) copies; mode indexes :data:`sitl.mavlink.px4.MODES`.
+
+        An ArduPilot vehicle in GUIDED counts as OFFBOARD (the swarm controls it) once a client took over
+        in the air (:meth:`_ap_engage`); before that its GUIDED hold counts as HOLD."""
+        with self._lock:
+            mode = self.mode.copy()
+            if self._any_ap:
+                mode[self.ap & (mode == _OFFBOARD) & ~self.ap_engaged] = MODE_INDEX[Mode.HOLD]
+            return mode, self.armed.copy()
 
     # ------------------------------------------------------------------ injected faults
 
@@ -888,6 +940,8 @@ class Emulator:
         if msg.fields["type"] != MAV_TYPE_GCS:
             return
         i = link.vehicle
+        if self.ap[i] and msg.sysid != int(self.ap_params.get(i, "MAV_GCS_SYSID")):
+            return  # ArduPilot's GCS failsafe watches only the ground station MAV_GCS_SYSID names
         if self._gcs_heard_us[i] < 0 or self._dll_latched[i]:
             self._dll_dirty = True  # a vehicle starts being watched: its deadline may be the earliest
         self._gcs_heard_us[i] = self._t_us
@@ -927,7 +981,24 @@ class Emulator:
 
     # ------------------------------------------------------------------ parameters
 
+    def _param_count(self, i: int) -> int:
+        return self.ap_params.count if self.ap[i] else self.params.count
+
+    def _param_index(self, i: int, name: str) -> int:
+        """Index of a parameter name in vehicle i's table (KeyError if it has none of that name)."""
+        return self.ap_params.index(name) if self.ap[i] else self.params.index(name)
+
     def _param_value(self, link: _Link, index: int) -> dict[str, Any]:
+        if self.ap[link.vehicle]:
+            # ArduPilot sends every parameter C-cast: the value itself in the float field.
+            q = ap.AP_PARAM_DEFS[index]
+            return {
+                "param_id": q.name.encode(),
+                "param_value": float(self.ap_params.values[link.vehicle, index]),
+                "param_type": q.type,
+                "param_count": self.ap_params.count,
+                "param_index": index,
+            }
         p = PARAM_DEFS[index]
         return {
             "param_id": p.name.encode(),
@@ -944,10 +1015,10 @@ class Emulator:
         index = int(f["param_index"])
         if index < 0:
             try:
-                index = self.params.index(f["param_id"])
+                index = self._param_index(link.vehicle, f["param_id"])
             except KeyError:
-                return  # PX4 stays silent for unknown names; the client times out
-        if 0 <= index < self.params.count:
+                return  # PX4 (and ArduPilot) stay silent for unknown names; the client times out
+        if 0 <= index < self._param_count(link.vehicle):
             self._reply(link, addr, "PARAM_VALUE", **self._param_value(link, index))
 
     def _on_param_request_list(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
@@ -962,12 +1033,13 @@ class Emulator:
         self._last_param_burst = now
         for job in list(self._param_jobs):
             link = self._links[job.link]
+            count = self._param_count(link.vehicle)
             for _ in range(PARAM_BURST):
-                if job.next_index >= self.params.count:
+                if job.next_index >= count:
                     break
                 self._reply(link, job.addr, "PARAM_VALUE", **self._param_value(link, job.next_index))
                 job.next_index += 1
-            if job.next_index >= self.params.count:
+            if job.next_index >= count:
                 self._param_jobs.remove(job)
 
     def _on_param_set(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
@@ -976,10 +1048,12 @@ class Emulator:
             return
         name = f["param_id"]
         try:
-            index = self.params.index(name)
+            index = self._param_index(link.vehicle, name)
         except KeyError:
-            return  # unknown name: no answer, as PX4
-        if name != "MAV_SYS_ID":  # the system id changes only after a reboot in PX4: keep it
+            return  # unknown name: no answer, as PX4 and ArduPilot
+        if self.ap[link.vehicle]:
+            self._ap_param_set(link.vehicle, name, float(f["param_value"]))  # C-cast, whatever the type
+        elif name != "MAV_SYS_ID":  # the system id changes only after a reboot in PX4: keep it
             self.params.set_from_wire(link.vehicle, name, float(f["param_value"]))
         # The echo is the acknowledgement; every listener of the link (the sender included) sees it.
         self._queue(link, "PARAM_VALUE", **self._param_value(link, index))
@@ -1091,6 +1165,8 @@ class Emulator:
         self, link: _Link, addr: tuple[str, int], cmd: int, p: list[float], frame: int | None
     ) -> int:
         i = link.vehicle
+        if self.ap[i] and cmd in _AP_COMMANDS:
+            return self._ap_execute(i, cmd, p)
         if cmd == CMD_COMPONENT_ARM_DISARM:
             if not math.isfinite(p[0]):
                 return RESULT_DENIED
@@ -1182,6 +1258,21 @@ class Emulator:
         return self.codec.known(msgid) and self.codec.spec(msgid).name in _STREAM_INDEX
 
     def _send_once(self, link: _Link, msgid: int) -> None:
+        if msgid == 148 and self.ap[link.vehicle]:
+            i = link.vehicle
+            self._queue(
+                link,
+                "AUTOPILOT_VERSION",
+                capabilities=ap.CAPABILITIES,
+                uid=0x5357_524D_0000_0000 | int(self.sysids[i]),
+                flight_sw_version=ap.FLIGHT_SW_VERSION,
+                middleware_sw_version=0,
+                os_sw_version=0,
+                board_version=0,
+                vendor_id=0,
+                product_id=0,
+            )
+            return
         if msgid == 148:
             i = link.vehicle
             self._queue(
@@ -1251,6 +1342,14 @@ class Emulator:
         self.armed[i] = False
         self.failsafe[i] = False
         mode = self._mode_of(i)
+        if self.ap[i]:
+            # ArduCopter keeps its mode when it disarms (after LAND it shows LAND); a disarmed guided
+            # takeoff is back to GUIDED's hold.
+            self.ap_engaged[i] = False
+            if mode == Mode.TAKEOFF:
+                self._enter_mode(i, Mode.OFFBOARD)
+            self._statustext(i, reason)
+            return
         if mode in px4.PREVENT_ARMING_MODES or mode == Mode.TAKEOFF:
             # PX4 returns to the last user-selected mode that allows arming (normally Hold).
             self._enter_mode(i, px4.MODES[int(self.user_mode[i])])
@@ -1290,10 +1389,19 @@ class Emulator:
         mode: Mode,
         takeoff: tuple[float, float, float] | None = None,
         land_xy: tuple[float, float] | None = None,
+        shown: CopterMode | None = None,
     ) -> None:
+        """Switch vehicle i's internal mode; ``shown``: the ArduCopter mode an ArduPilot vehicle then
+        reports (default: the one that behaves like ``mode``, :data:`sitl.mavlink.ardupilot.SHOWN`)."""
         p = self.phys.p[i]
         v = self.phys.v[i]
         self.mode[i] = MODE_INDEX[mode]
+        if self.ap[i]:
+            self.ap_mode[i] = int(shown if shown is not None else ap.SHOWN.get(mode, CopterMode(self.ap_mode[i])))
+            self.ap_engaged[i] = False
+            if mode == Mode.OFFBOARD:
+                self._ap_guided_hold(i)
+                return
         if mode == Mode.HOLD:
             # Hold at the braking point, as PX4 does, rather than snapping back.
             acc = max(float(min(self.params.get(i, "MPC_ACC_HOR_MAX"), self._profile_acc[i])), 0.5)
@@ -1351,6 +1459,13 @@ class Emulator:
         f = msg.fields
         if f["target_system"] not in (0, int(self.sysids[link.vehicle])):
             return
+        if self.ap[link.vehicle]:
+            # ArduPilot answers the legacy message too, with a COMMAND_ACK whose command is SET_MODE's id.
+            ok = bool(int(f["base_mode"]) & px4.MODE_FLAG_CUSTOM_MODE_ENABLED) and self._ap_set_mode(
+                link.vehicle, int(f["custom_mode"]))
+            self._reply(link, addr, "COMMAND_ACK", command=11, result=RESULT_ACCEPTED if ok else RESULT_FAILED,
+                        progress=0, result_param2=0, target_system=msg.sysid, target_component=msg.compid)
+            return
         if not int(f["base_mode"]) & px4.MODE_FLAG_CUSTOM_MODE_ENABLED:
             return
         cm = int(f["custom_mode"])
@@ -1365,6 +1480,9 @@ class Emulator:
         if not self._targets_me(link, f):
             return
         i = link.vehicle
+        if self.ap[i]:
+            self._ap_setpoint(i, f)
+            return
         frame = int(f["coordinate_frame"])
         if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
             self._reject_setpoint(i, "rejected_setpoint", "Offboard: coordinate frame unsupported")
@@ -1463,6 +1581,272 @@ class Emulator:
             ]
         )
 
+    # ================================================================== ArduPilot personality
+
+    def _init_ardupilot(self) -> None:
+        """Per-vehicle personality and the ArduCopter state (mode shown, guided target, boot stage)."""
+        cfg = self.config
+        n = self.n
+        self.ap = np.array([cfg.autopilot(i) == "ardupilot" for i in range(n)], dtype=bool)
+        self._any_ap = bool(self.ap.any())
+        overrides: list[Any] = list(cfg.ardupilot_params) if cfg.ardupilot_params else [None] * n
+        if cfg.geofence is not None:  # a fence given to the emulator is an uploaded one: enabled
+            overrides = [{"FENCE_ENABLE": 1.0, **(o or {})} for o in overrides]
+        self.ap_params = ap.ApParamTable(n, cfg.sysids(), overrides)
+        self.ap_mode = np.full(n, int(CopterMode.STABILIZE), dtype=np.int64)  # ArduCopter boots in STABILIZE
+        self.ap_engaged = np.zeros(n, dtype=bool)
+        """GUIDED taken over by a client in the air (the swarm's control; :meth:`flight_status`)."""
+        self.g_sub = np.zeros(n, dtype=np.int64)  # GuidedSub
+        self.g_v0 = np.zeros((n, 3))  # velocity target at g_t0, m/s NED
+        self.g_a = np.zeros((n, 3))  # its rate of change, m/s^2 NED
+        self.g_t0 = np.zeros(n, dtype=np.int64)  # sim µs
+        delay_us = int(round(cfg.ardupilot_arming_delay_s * 1e6))
+        self._ap_stage_us = (int(delay_us * ap.GPS_FRACTION), int(delay_us * ap.ORIGIN_FRACTION), delay_us)
+        self._ap_stage = 0 if self._any_ap else 3
+        """0 booting, 1 GPS detected, 2 EKF origin set (local frame, home), 3 position estimate (armable)."""
+        for i in np.flatnonzero(self.ap).tolist():
+            self._ap_sync(i)
+
+    def _ap_sync(self, i: int) -> None:
+        """Write vehicle i's ArduPilot parameters through to the internal ones the physics reads."""
+        for name, value in ap.internal_params(self.ap_params.row(i)).items():
+            self.params.set(i, name, value)
+        self._dll_dirty = True
+
+    def _ap_param_set(self, i: int, name: str, value: float) -> float | None:
+        if name == "MAV_SYSID":
+            return self.ap_params.get(i, name)  # the system id changes only after a reboot here
+        stored = self.ap_params.set(i, name, value)
+        if stored is not None:
+            self._ap_sync(i)
+        return stored
+
+    def _ap_boot(self, now: int) -> None:
+        """The EKF's start-up, announced as ArduCopter does; the origin brings the home and the local frame."""
+        while self._ap_stage < 3 and now >= self._ap_stage_us[self._ap_stage]:
+            stage = self._ap_stage
+            self._ap_stage += 1
+            self._status_dirty = True
+            for i in np.flatnonzero(self.ap).tolist():
+                self._statustext(i, _AP_BOOT_TEXTS[stage], 6, event=True)
+            if stage == 1:
+                links = np.array([lk.index for lk in self._links if self.ap[lk.vehicle]], dtype=np.int64)
+                for name in ("HOME_POSITION", "GPS_GLOBAL_ORIGIN"):
+                    self._emit_stream(_STREAM_INDEX[name], links, force=True)
+
+    def _ap_execute(self, i: int, cmd: int, p: list[float]) -> int:
+        """The commands ArduCopter answers differently from PX4 (every refusal is FAILED)."""
+        if cmd == CMD_COMPONENT_ARM_DISARM:
+            if not math.isfinite(p[0]):
+                return RESULT_DENIED
+            magic = int(round(p[1])) if math.isfinite(p[1]) else 0
+            if int(round(p[0])) == 1:
+                return RESULT_ACCEPTED if self._ap_arm(i, magic == ap.FORCE_ARM_MAGIC) else RESULT_FAILED
+            return RESULT_ACCEPTED if self._disarm_command(i, magic == ap.FORCE_DISARM_MAGIC) else RESULT_FAILED
+        if cmd == CMD_DO_SET_MODE:
+            if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+                return RESULT_DENIED
+            ok = bool(int(p[0]) & px4.MODE_FLAG_CUSTOM_MODE_ENABLED) and self._ap_set_mode(i, int(round(p[1])))
+            return RESULT_ACCEPTED if ok else RESULT_FAILED
+        if cmd == CMD_NAV_TAKEOFF:
+            if not math.isfinite(p[6]):
+                return RESULT_DENIED
+            return RESULT_ACCEPTED if self._ap_takeoff(i, p[6]) else RESULT_FAILED
+        mode = CopterMode.LAND if cmd == CMD_NAV_LAND else CopterMode.RTL
+        return RESULT_ACCEPTED if self._ap_set_mode(i, int(mode)) else RESULT_FAILED
+
+    def _ap_arm(self, i: int, force: bool) -> bool:
+        if self.armed[i]:
+            return True  # idempotent under retries
+        if not force:
+            texts: tuple[str, ...] = ()
+            if self._ap_stage < 3:
+                texts = ap.boot_texts(self._t_us / 1e6, self.config.ardupilot_arming_delay_s)
+            elif self.terminated[i]:
+                texts = ("Arm: flight termination active",)
+            elif not self.landed[i]:
+                texts = ("Arm: vehicle not landed",)
+            elif _AP_PREVENT_TABLE[self.ap_mode[i]]:
+                texts = ("Arm: Mode not armable",)
+            elif self.battery[i] < self.params.get(i, "BAT_CRIT_THR"):
+                texts = ("PreArm: Battery 1 below critical",)
+            if texts:
+                for text in texts:
+                    self._statustext(i, text, 2)  # ArduPilot reports arming failures as CRITICAL
+                return False
+        self.armed[i] = True
+        self.failsafe[i] = False
+        self.arm_time_us[i] = self._t_us
+        self._bat_acted[i] = max(int(self._bat_acted[i]), int(self._bat_warned[i]))
+        self.airborne_since_arm[i] = not self.landed[i]
+        if self.mode[i] == _OFFBOARD:
+            self._ap_guided_hold(i)
+        elif self.mode[i] == MODE_INDEX[Mode.HOLD]:
+            self.hold_pt[i] = self.phys.p[i]
+        return True
+
+    def _ap_set_mode(self, i: int, number: int) -> bool:
+        """A client's mode change to ArduCopter mode ``number``; False (with STATUSTEXT) when refused."""
+        mode = ap.copter_mode(number)
+        internal = None if mode is None else ap.INTERNAL.get(mode)
+        if mode is None or internal is None:
+            what = f"mode {number}" if mode is None else f"{mode.name} (not emulated)"
+            self._statustext(i, f"Flight mode change failed: {what}", 4)
+            return False
+        if self.terminated[i]:
+            self._statustext(i, "Flight mode change failed: flight termination active", 4)
+            return False
+        if mode == CopterMode.AUTO and self.armed[i]:
+            self._statustext(i, "Flight mode change failed: AUTO has no mission", 4)
+            return False
+        if number != int(self.ap_mode[i]):
+            self.failsafe[i] = False
+            self._enter_mode(i, internal, shown=mode)
+        if mode == CopterMode.GUIDED:
+            self._ap_engage(i)  # GUIDED (re)selected in the air: the client flies it from now on
+        return True
+
+    def _ap_engage(self, i: int) -> None:
+        if self.armed[i] and not self.landed[i] and self.mode[i] == _OFFBOARD:
+            self.ap_engaged[i] = True
+
+    def _ap_takeoff(self, i: int, altitude_m: float) -> bool:
+        """NAV_TAKEOFF to ``altitude_m`` above home: only armed, on the ground, in GUIDED."""
+        if self.ap_mode[i] != CopterMode.GUIDED or not self.armed[i] or not self.landed[i] or altitude_m <= 0.0:
+            return False
+        p = self.phys.p[i]
+        self._enter_mode(i, Mode.TAKEOFF, takeoff=(float(p[0]), float(p[1]), -float(altitude_m)),
+                         shown=CopterMode.GUIDED)
+        return True
+
+    def _ap_guided_hold(self, i: int, point: tuple[float, float, float] | None = None) -> None:
+        """GUIDED stops at its braking point (or ``point``, local NED m) and holds; no timeout applies."""
+        p, v = self.phys.p[i], self.phys.v[i]
+        if point is None:
+            acc = max(float(min(self.params.get(i, "MPC_ACC_HOR_MAX"), self._profile_acc[i])), 0.5)
+            brake = math.hypot(v[0], v[1]) / (2.0 * acc)
+            point = (float(p[0] + v[0] * brake), float(p[1] + v[1] * brake), min(float(p[2]), 0.0))
+        self.sp_pos[i] = point
+        self.sp_vel[i] = 0.0
+        self.sp_acc[i] = math.nan
+        self.sp_yaw[i] = math.nan
+        self.sp_yaw_rate[i] = math.nan
+        self.g_sub[i] = GuidedSub.HOLD
+        self.g_a[i] = 0.0
+        self.sp_time_us[i] = _NO_TIMEOUT
+
+    def _ap_setpoint(self, i: int, f: dict[str, Any]) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED as ArduCopter takes it: only in GUIDED, never acknowledged; an
+        unknown frame or combination stops the vehicle; velocity and acceleration targets time out."""
+        if self.ap_mode[i] != CopterMode.GUIDED:
+            self.stats.ignored_setpoint += 1
+            return
+        frame = int(f["coordinate_frame"])
+        mask = int(f["type_mask"])
+        kind = ap.guided_kind(mask) if frame in ap.GUIDED_FRAMES else None
+        if kind is None:
+            self.stats.rejected_setpoint += 1
+            self.mode[i] = _OFFBOARD  # also ends a guided takeoff
+            self._ap_guided_hold(i)
+            return
+        nan = math.nan
+        pos = [float(f["x"]), float(f["y"]), float(f["z"])] if kind == GuidedSub.POSITION else None
+        vel = None if mask & ap.TM_VEL else [float(f["vx"]), float(f["vy"]), float(f["vz"])]
+        acc = None if mask & ap.TM_ACC else [float(f["afx"]), float(f["afy"]), float(f["afz"])]
+        yaw = nan if mask & TM_YAW else float(f["yaw"])
+        yaw_rate = nan if mask & TM_YAW_RATE else float(f["yaw_rate"])
+        used = [*(pos or ()), *(vel or ()), *(acc or ())]
+        used += [x for x, bit in ((yaw, TM_YAW), (yaw_rate, TM_YAW_RATE)) if not mask & bit]
+        if not all(math.isfinite(x) for x in used):
+            self.stats.rejected_nonfinite += 1
+            return
+        for vec, limit in ((pos, SP_MAX_POS), (vel, SP_MAX_VEL), (acc, SP_MAX_ACC)):
+            if vec is not None and any(abs(x) > limit for x in vec):
+                self.stats.rejected_absurd += 1
+                return
+        if yaw_rate == yaw_rate and abs(yaw_rate) > SP_MAX_YAW_RATE:
+            self.stats.rejected_absurd += 1
+            return
+        if frame in ap.BODY_FRAMES:  # vectors turn with the heading; the yaw is relative to it
+            heading = float(self.phys.yaw[i])
+            c, s = math.cos(heading), math.sin(heading)
+            for vec in (pos, vel, acc):
+                if vec is not None:
+                    vec[0], vec[1] = c * vec[0] - s * vec[1], s * vec[0] + c * vec[1]
+            if yaw == yaw:
+                yaw = float(wrap_pi(np.array(heading + yaw)))
+        if pos is not None and frame in ap.OFFSET_FRAMES:
+            pos = [pos[k] + float(self.phys.p[i, k]) for k in range(3)]
+        now = self._t_us
+        self.mode[i] = _OFFBOARD  # a setpoint ends a guided takeoff
+        if kind == GuidedSub.POSITION:
+            assert pos is not None
+            self.sp_pos[i] = pos
+            self.sp_vel[i] = vel if vel is not None else (nan, nan, nan)
+            self.sp_time_us[i] = _NO_TIMEOUT
+        else:
+            if kind == GuidedSub.VELOCITY:
+                assert vel is not None
+                start = np.array(vel)
+            elif self.g_sub[i] >= GuidedSub.VELOCITY:
+                start = self._ap_velocity_targets(np.array([i]), now)[0]  # integrated on from where it is
+            else:
+                start = self.phys.v[i].copy()
+            self.g_v0[i] = start
+            self.g_a[i] = acc if acc is not None else 0.0
+            self.g_t0[i] = now
+            self.sp_pos[i] = nan
+            self.sp_vel[i] = start
+            self.sp_time_us[i] = now
+        self.sp_acc[i] = nan  # the acceleration is integrated into the velocity target, not fed forward
+        self.sp_yaw[i] = yaw
+        self.sp_yaw_rate[i] = yaw_rate
+        self.g_sub[i] = kind
+        if kind >= GuidedSub.VELOCITY:
+            self._ap_engage(i)
+
+    def _ap_velocity_targets(self, idx: np.ndarray, t_us: int) -> np.ndarray:
+        """Velocity targets (len(idx), 3) m/s of guided vehicles ``idx`` at sim time ``t_us``: integrated
+        from their last message and held within the speed limits (no wind-up beyond them)."""
+        dt = np.maximum(t_us - self.g_t0[idx], 0) * 1e-6
+        v = self.g_v0[idx] + self.g_a[idx] * dt[:, None]
+        limits = self._limits()
+        norm = np.hypot(v[:, 0], v[:, 1])
+        cap = limits.vel_xy[idx]
+        scale = np.where(norm > cap, cap / np.maximum(norm, 1e-12), 1.0)
+        v[:, 0] *= scale
+        v[:, 1] *= scale
+        v[:, 2] = np.clip(v[:, 2], -limits.vel_up[idx], limits.vel_down[idx])
+        return v
+
+    def _ap_guided_targets(self, t_us: int) -> None:
+        """Advance the integrated velocity targets of the guided vehicles to sim time ``t_us``."""
+        m = self.ap & (self.mode == _OFFBOARD) & (self.g_sub >= GuidedSub.VELOCITY)
+        if not m.any():
+            return
+        m &= (self.g_a != 0.0).any(axis=1)
+        if m.any():
+            idx = np.flatnonzero(m)
+            self.sp_vel[idx] = self._ap_velocity_targets(idx, t_us)
+
+    def _ap_echo(self, r: np.ndarray, v: np.ndarray) -> None:
+        """POSITION_TARGET_LOCAL_NED rows of ArduPilot vehicles in GUIDED: the target as ArduCopter echoes it."""
+        for row in np.flatnonzero(self.ap[v] & (self.mode[v] == _OFFBOARD)).tolist():
+            i = int(v[row])
+            sub = int(self.g_sub[i])
+            pos = self.sp_pos[i] if sub <= GuidedSub.POSITION else np.zeros(3)
+            vel = self.sp_vel[i] if sub == GuidedSub.VELOCITY else np.zeros(3)
+            acc = self.g_a[i] if sub >= GuidedSub.VELOCITY else np.zeros(3)
+            mask = {GuidedSub.VELOCITY: ap.ECHO_VELOCITY, GuidedSub.ACCELERATION: ap.ECHO_ACCELERATION}.get(
+                GuidedSub(sub), ap.ECHO_POSITION)
+            r["type_mask"][row] = mask
+            for k, name in enumerate(("x", "y", "z")):
+                r[name][row] = pos[k] if pos[k] == pos[k] else 0.0
+            for k, name in enumerate(("vx", "vy", "vz")):
+                r[name][row] = vel[k] if vel[k] == vel[k] else 0.0
+            for k, name in enumerate(("afx", "afy", "afz")):
+                r[name][row] = acc[k]
+
     # ================================================================== simulation tick
 
     def _tick_time_us(self, tick: int) -> int:
@@ -1525,6 +1909,13 @@ class Emulator:
             land = (mode == MODE_INDEX[Mode.LAND]) | ((mode == MODE_INDEX[Mode.RTL]) & (self.rtl_phase == 2))
             pos[land, :2] = self.land_xy[land]
             vel[land, 2] = prm.column("MPC_LAND_SPEED")[land]
+            if self._any_ap:
+                # ArduCopter's LAND descends fast down to LAND_ALT_LOW, then at LAND_SPEED.
+                col = self.ap_params.values
+                high = col[:, ap.AP_PARAM_INDEX["LAND_SPEED_HIGH"]]
+                high = np.where(high > 0, high, col[:, ap.AP_PARAM_INDEX["WPNAV_SPEED_DN"]]) * 0.01
+                up_high = land & self.ap & (-self.phys.p[:, 2] > col[:, ap.AP_PARAM_INDEX["LAND_ALT_LOW"]] * 0.01)
+                vel[up_high, 2] = high[up_high]
 
         if rtl_count:
             rtl = mode == MODE_INDEX[Mode.RTL]
@@ -1563,6 +1954,10 @@ class Emulator:
         return ticks, self._after_tick(now)
 
     def _do_ticks_batch(self, max_ticks: int) -> tuple[int, int, bool]:
+        if self._any_ap:
+            # A batch holds the setpoints: evaluate integrated guided targets halfway to the step's end.
+            left = self.substeps - self._tick % self.substeps
+            self._ap_guided_targets(self._t_us + (left * self.period_us) // (2 * self.substeps))
         limits, (pos, vel, acc, yaw, yaw_rate) = self._mode_setpoints(self._limits())
         controlled = self.armed & ~self.terminated
         frozen = ~controlled | self.landed
@@ -1598,6 +1993,8 @@ class Emulator:
         dt = (now - t_prev) / 1e6
         self.stats.ticks += 1
 
+        if self._any_ap:
+            self._ap_guided_targets((t_prev + now) // 2)
         limits, (pos, vel, acc, yaw, yaw_rate) = self._mode_setpoints(self._limits())
         controlled = self.armed & ~self.terminated
         frozen = ~controlled | self.landed
@@ -1619,6 +2016,8 @@ class Emulator:
         boundary = self._tick % self.substeps == 0
         if boundary:
             self._step += 1
+            if self._ap_stage < 3:
+                self._ap_boot(now)
             if self._any_gcs or self._bat_watch or self._fence_version != self.params.version or self._fence_on:
                 self._step_checks(now)
             if self.sensors is not None:
@@ -1668,6 +2067,10 @@ class Emulator:
             done = (self.mode == MODE_INDEX[Mode.TAKEOFF]) & self.armed & ~self.landed
             done &= np.abs(p[:, 2] - self.takeoff_target[:, 2]) < TAKEOFF_DONE_M
             for i in np.nonzero(done)[0]:
+                if self.ap[i]:  # a guided takeoff ends in GUIDED, holding the takeoff point
+                    self.mode[i] = _OFFBOARD
+                    self._ap_guided_hold(int(i), tuple(self.takeoff_target[i]))
+                    continue
                 self._enter_mode(int(i), Mode.HOLD)
                 self.hold_pt[i, 2] = self.takeoff_target[i, 2]
 
@@ -1682,6 +2085,9 @@ class Emulator:
             loss_t = prm.column("COM_OF_LOSS_T") * 1e6
             lost = (self.mode == MODE_INDEX[Mode.OFFBOARD]) & self.armed & (now - self.sp_time_us > loss_t)
             for i in np.nonzero(lost)[0]:
+                if self.ap[i]:
+                    self._ap_guided_hold(int(i))  # GUID_TIMEOUT: ArduCopter stops and holds, still in GUIDED
+                    continue
                 self._offboard_lost(int(i))
 
         if not (self.armed & self.landed).any():
@@ -1938,6 +2344,11 @@ class Emulator:
         vehicles = self._link_vehicle[links]
         if STREAM_NAMES[s] in _ARMED_ONLY_STREAMS and not force:
             keep = self.armed[vehicles]
+            if self._any_ap:  # ArduPilot echoes its target in GUIDED only, armed or not
+                keep = np.where(self.ap[vehicles], self.ap_mode[vehicles] == CopterMode.GUIDED, keep)
+            links, vehicles = links[keep], vehicles[keep]
+        if self._any_ap and s in _AP_AFTER_ORIGIN and self._ap_stage < 2:
+            keep = ~self.ap[vehicles]  # no local frame, home or origin before the EKF has its origin
             links, vehicles = links[keep], vehicles[keep]
         if len(links) == 0:
             return
@@ -2086,6 +2497,13 @@ class Emulator:
         r["base_mode"] = px4.BASE_MODE_TABLE[mode, self.armed[v].astype(np.int64)]
         r["system_status"] = self._status[v]
         r["mavlink_version"] = 3
+        if self._any_ap:
+            a = self.ap[v]
+            if a.any():
+                shown = self.ap_mode[v][a]
+                r["autopilot"][a] = ap.MAV_AUTOPILOT_ARDUPILOTMEGA
+                r["custom_mode"][a] = shown
+                r["base_mode"][a] = ap.BASE_MODE_TABLE[shown, self.armed[v][a].astype(np.int64)]
         return r
 
     def _enc_sys_status(self, v: np.ndarray) -> np.ndarray:
@@ -2105,7 +2523,11 @@ class Emulator:
         return r
 
     def _armable(self, v: np.ndarray) -> np.ndarray:
-        return ~px4.PREVENT_ARMING_TABLE[self.mode[v]] & ~self.terminated[v]
+        ok = ~px4.PREVENT_ARMING_TABLE[self.mode[v]] & ~self.terminated[v]
+        if self._any_ap:
+            ap_ok = ~_AP_PREVENT_TABLE[self.ap_mode[v]] & ~self.terminated[v] & (self._ap_stage >= 3)
+            ok = np.where(self.ap[v], ap_ok, ok)
+        return ok
 
     def _battery_critical(self, v: np.ndarray) -> np.ndarray:
         """Batteries below BAT_CRIT_THR: unhealthy, and PX4 refuses to arm on them."""
@@ -2282,6 +2704,8 @@ class Emulator:
         mask |= np.where(np.isfinite(yaw_rate), 0, TM_YAW_RATE)
         r["type_mask"] = mask
         r["coordinate_frame"] = MAV_FRAME_LOCAL_NED
+        if self._any_ap:
+            self._ap_echo(r, v)
         return r
 
     def _enc_system_time(self, v: np.ndarray) -> np.ndarray:

@@ -78,7 +78,7 @@ def _run_lockstep(
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m sitl.mavlink", description="PX4-compatible multi-vehicle MAVLink emulator"
+        prog="python -m sitl.mavlink", description="PX4- and ArduCopter-compatible multi-vehicle MAVLink emulator"
     )
     parser.add_argument("--vehicles", "-n", type=int, default=1, help="number of vehicles")
     parser.add_argument(
@@ -109,6 +109,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="fixed target, world NED m",
     )
     parser.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
+    parser.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        default="px4",
+        help="personality of every vehicle: PX4 or ArduCopter (docs/sitl.md)",
+    )
+    parser.add_argument(
+        "--arming-delay",
+        type=float,
+        default=42.0,
+        help="ArduCopter: sim s after boot before the EKF allows arming (default 42, as SITL)",
+    )
     return parser
 
 
@@ -130,6 +142,8 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
         step_period_s=args.period,
         ack_timeout_s=args.ack_timeout,
         physics_rate_hz=args.rate,
+        autopilots=(args.autopilot,) * args.vehicles,
+        ardupilot_arming_delay_s=args.arming_delay,
     )
 
 
