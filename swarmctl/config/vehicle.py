@@ -54,5 +54,10 @@ class VehicleProfile(Section):
     setpoint: Literal["acceleration", "velocity"]
     altitude: Pos
     description: Str | None = None
+    link: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    """How ``swarmctl fly`` drives arming, takeoff, Offboard and landing: swarmctl's own COMMAND_LONGs, or
+    MAVSDK's Action and Offboard plugins (``swarmctl.link.mavsdk_backend``, docs/flying.md); telemetry, the
+    swarm messages and the setpoints stay on swarmctl's pymavlink link either way. The mission's
+    ``vehicles.link`` and a ``vehicles.fleet`` entry's ``link`` win over this."""
     failsafe: FailsafeConfig | None = FailsafeConfig()
     """None: swarmctl leaves the autopilot's failsafe parameters as they are."""

@@ -23,7 +23,7 @@ from typing import Any
 from .. import mavlink as swarm_mavlink
 from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, MessageSpec
 from .frames import FrameCodec
-from .signing import Signer, SigningConfig, Verifier, now_timestamp
+from .signing import Signer, SigningConfig, Verifier, crc_extras, now_timestamp
 from .tlog import TlogWriter
 from .transport import MemoryTransport, StreamTransport, Transport, datagrams, open_transport
 from .url import LinkUrl, parse_url
@@ -88,6 +88,8 @@ class MavlinkLink:
         self._tails: dict[Any, bytes] = {}
         """Per sender: the end of its last datagram that may be a packet continued in the next one."""
         self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
+        self._crc_extras: dict[int, int] | None = None
+        """{msgid: CRC extra}, made when a packet encoded elsewhere must be signed."""
 
     def set_signing(self, signing: SigningConfig) -> None:
         """Sign from now on, and verify (``signing.require``: require) signatures of what arrives."""
@@ -111,9 +113,23 @@ class MavlinkLink:
         return self._frames.encode(*spec)
 
     def send(self, specs: Sequence[MessageSpec]) -> None:
-        packets = [self.encode(spec) for spec in specs]
+        self.send_packets([self.encode(spec) for spec in specs])
+
+    def send_packets(self, packets: Sequence[bytes]) -> None:
+        """Send packets as they are, in order, with this link's tlog and counters: :meth:`send`'s own, or
+        those of another component of this process (MAVSDK's, :mod:`.mavsdk_backend`), which are signed
+        here when the link signs."""
         if not packets:
             return
+        signer = self._frames.signer
+        if signer is not None:
+            if self._crc_extras is None:
+                self._crc_extras = crc_extras(self._dialect)
+            extras = self._crc_extras
+            packets = [
+                p if p[0] != 0xFD or p[2] & 1 else signer.sign(p, extras.get(p[7] | p[8] << 8 | p[9] << 16, 0))
+                for p in packets
+            ]
         if self._tlog is not None:
             self._tlog.write_many(packets)
         self.stats.packets_out += len(packets)
