@@ -47,7 +47,7 @@ from collections import deque
 from collections.abc import Callable, Coroutine, Generator, Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
-from ..errors import CommandRejected, LinkError, LinkTimeout, SwarmctlError
+from ..errors import CommandRejected, ConfigError, LinkError, LinkTimeout, SwarmctlError
 from . import commands as cmds
 from .base import GROUND_SYSID, LinkStats, MessageSpec
 from .mavlink_link import MavlinkLink
@@ -69,6 +69,9 @@ timeout)."""
 FEED_PERIOD_S = 0.2
 """Wall s: longest a vehicle's messages wait before they are handed to MAVSDK while no call waits (MAVSDK
 declares a vehicle lost after 3 s without a HEARTBEAT)."""
+CONNECT_TIMEOUT_S = 30.0
+"""Wall s for every MAVSDK instance to find its autopilot before the flight (the sequence's own connect
+timeout)."""
 CONNECT_QUIET_S = 0.3
 """Wall s without a new MAVSDK command before the connection counts as settled."""
 
@@ -311,6 +314,7 @@ class MavsdkLink:
         msgs = self._take(self.inner.drain())
         if self._inbox:
             msgs, self._inbox = self._inbox + msgs, []
+        self._pass()
         self._flush_mavsdk()
         return msgs
 
@@ -321,14 +325,18 @@ class MavsdkLink:
         self.inner.flush()
 
     def close(self) -> None:
-        """Destroy the MAVSDK instance (close the :class:`MavsdkService` first) and the inner link."""
+        """Destroy the MAVSDK instance (close the :class:`MavsdkService` first) and close the inner link."""
+        self.close_mavsdk()
+        self.inner.close()
+
+    def close_mavsdk(self) -> None:
+        """Destroy the MAVSDK instance only (close the :class:`MavsdkService` first)."""
         if self._closed:
             return
         self._closed = True
         for call in self._calls:
             call.cancel()
         self._mavsdk.destroy()
-        self.inner.close()
 
     # ------------------------------------------------------------------ MAVSDK traffic
 
@@ -500,20 +508,44 @@ def connect_all(links: Sequence[MavsdkLink], timeout_s: float, vehicle_ids: Sequ
             link.pump(0.01 / len(links))
 
 
-def wrap_links(
-    links: Sequence[Any], mavsdk: Sequence[bool], *, lockstep: bool, service: MavsdkService | None = None
-) -> tuple[list[Any], MavsdkService | None]:
-    """``links`` with a :class:`MavsdkLink` around those with ``mavsdk[i]`` (they must be MavlinkLinks), and
-    the service their MAVSDK calls run on (None: no vehicle uses MAVSDK). Raises LinkError if mavsdk is not
-    installed."""
-    if not any(mavsdk):
-        return list(links), service
+def attach(
+    loaded: LoadedMission, links: Sequence[Any], *, lockstep: bool, timeout_s: float = CONNECT_TIMEOUT_S
+) -> tuple[list[Any], Callable[[], None]]:
+    """``swarmctl fly``'s links with MAVSDK riding on those of the vehicles with ``link: mavsdk``
+    (:func:`link_backend`), connected (:func:`connect_all`), and what closes MAVSDK again (the service, then
+    the instances; the pymavlink links stay open for their own closers).
+
+    Raises ConfigError for a vehicle MAVSDK cannot drive here (an ArduPilot profile, a link that is not
+    MAVLink), LinkError when mavsdk is not installed and LinkTimeout when a MAVSDK instance finds no
+    autopilot within ``timeout_s`` (wall)."""
+    use = [link_backend(loaded, i) == "mavsdk" for i in range(len(links))]
+    if not any(use):
+        return list(links), lambda: None
+    for i, (link, on) in enumerate(zip(links, use, strict=True)):
+        autopilot = loaded.fleet[i].profile.autopilot
+        if on and (autopilot == "ardupilot" or not isinstance(link, MavlinkLink)):
+            raise ConfigError(
+                f"vehicle {i + 1}: link: mavsdk drives PX4 vehicles over MAVLink; its profile "
+                f"{loaded.fleet[i].profile.name} is {autopilot} (use link: pymavlink)",
+                source=str(loaded.path),
+                key="vehicles.link",
+            )
     try:
         import mavsdk as _  # noqa: F401
     except ImportError:
         raise LinkError("link: mavsdk needs MAVSDK-Python 4.x: pip install 'swarmctl[mavsdk]'") from None
-    service = service or MavsdkService(workers=max(4, min(32, sum(mavsdk) + 2)))
-    out: list[Any] = []
-    for link, use in zip(links, mavsdk, strict=True):
-        out.append(MavsdkLink(link, service, lockstep=lockstep) if use else link)
-    return out, service
+    service = MavsdkService(workers=max(4, min(32, sum(use) + 2)))
+    out = [MavsdkLink(link, service, lockstep=lockstep) if on else link for link, on in zip(links, use, strict=True)]
+    ours = [link for link in out if isinstance(link, MavsdkLink)]
+
+    def close() -> None:
+        service.close()
+        for link in ours:
+            link.close_mavsdk()
+
+    try:
+        connect_all(ours, timeout_s, [i + 1 for i, on in enumerate(use) if on])
+    except BaseException:
+        close()
+        raise
+    return out, close
