@@ -91,6 +91,8 @@ def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Callable[...
             thread = threading.Thread(target=lambda: None)
         tlog = tmp_path / f"vehicle{len(made)}.tlog"
         inner = open_link(f"udpin:127.0.0.1:{base}", sysid=1, tlog=tlog)
+        if kw.get("signing_key") is not None:
+            inner.set_signing(SigningConfig(kw["signing_key"], require=bool(kw.get("require_signing"))))
         service = mb.MavsdkService()
         link = mb.MavsdkLink(inner, service, lockstep=lockstep)
         made.append((stop, thread, emu, link, service))
@@ -201,6 +203,17 @@ def test_in_real_time_calls_are_polled_while_the_link_is_drained(rig: Callable[.
     while not call.done():
         r.pump()
     assert call.error(1) is None and not r.emu.vehicle(0).armed
+
+
+def test_mavsdk_flies_a_vehicle_that_requires_signing(rig: Callable[..., Rig]) -> None:
+    r = rig(lockstep=False, signing_key=bytes(range(32)), require_signing=True)
+    call = r.link.arm()
+    deadline = time.monotonic() + 3.0
+    while not call.done():
+        assert time.monotonic() < deadline
+        r.pump()
+    assert call.error(1) is None and r.emu.vehicle(0).armed  # MAVSDK's packets went out signed by the link
+    assert r.emu.stats.rejected_unsigned == r.emu.stats.rejected_bad_signature == 0
 
 
 def test_connect_times_out_when_no_autopilot_is_heard() -> None:
