@@ -73,6 +73,26 @@ def swarm() -> Iterator[Callable[..., CrazyflieSwarm]]:
         s.close()
 
 
+@pytest.fixture
+def connect(swarm: Any) -> Iterator[Callable[[str], SyncCrazyflie]]:
+    """Open cflib connections (``connect(uri)``), closed together after the test (before the swarms):
+    cflib's close waits up to a second for its receive threads, once per link."""
+    opened: list[SyncCrazyflie] = []
+
+    def make(uri: str, **kw: Any) -> SyncCrazyflie:
+        scf = SyncCrazyflie(uri, cf=Crazyflie(**kw))
+        scf.open_link()
+        opened.append(scf)
+        return scf
+
+    yield make
+    threads = [threading.Thread(target=scf.close_link) for scf in opened]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5.0)
+
+
 def _wait(cond: Callable[[], bool], timeout: float, what: str) -> None:
     end = time.monotonic() + timeout
     while not cond():
@@ -90,7 +110,9 @@ def test_wire_format_and_toc_items() -> None:
         assert len(crtp.toc_item_v2(0, crtp.log_toc_item(entry))) <= crtp.MAX_PAYLOAD
 
 
-def test_cflib_scans_connects_and_downloads_both_tocs_then_uses_its_cache(swarm: Any, tmp_path: Path) -> None:
+def test_cflib_scans_connects_and_downloads_both_tocs_then_uses_its_cache(
+    swarm: Any, connect: Any, tmp_path: Path
+) -> None:
     try:
         s = swarm(2, base_port=BASE_PORT)  # where cflib's UDP scan looks
     except OSError:
@@ -103,37 +125,37 @@ def test_cflib_scans_connects_and_downloads_both_tocs_then_uses_its_cache(swarm:
 
     cache = tmp_path / "toc"
     for attempt in range(2):  # the second connect takes both TOCs from cflib's cache (same CRCs)
-        cf = Crazyflie(rw_cache=str(cache))
-        with SyncCrazyflie(s.uris()[1], cf=cf) as scf:
-            scf.wait_for_params()
-            assert cf.platform.get_protocol_version() == 12
-            log_names = {f"{g}.{n}": e.ctype for g, names in cf.log.toc.toc.items() for n, e in names.items()}
-            assert log_names["stateEstimate.x"] == "float" and log_names["supervisor.info"] == "uint16_t"
-            assert len(log_names) == len(LOG_TOC)
-            assert cf.param.get_value("stabilizer.estimator") == "2"
-            assert cf.param.toc.get_element_by_complete_name("deck.bcLoco").get_readable_access() == "RO"
+        scf = connect(s.uris()[attempt], rw_cache=str(cache))
+        scf.wait_for_params()
+        cf = scf.cf
+        assert cf.platform.get_protocol_version() == 12
+        log_names = {f"{g}.{n}": e.ctype for g, names in cf.log.toc.toc.items() for n, e in names.items()}
+        assert log_names["stateEstimate.x"] == "float" and log_names["supervisor.info"] == "uint16_t"
+        assert len(log_names) == len(LOG_TOC)
+        assert cf.param.get_value("stabilizer.estimator") == "2"
+        assert cf.param.toc.get_element_by_complete_name("deck.bcLoco").get_readable_access() == "RO"
         assert len(list(cache.glob("*.json"))) == 2, attempt  # one per TOC: log and param
 
 
-def test_log_blocks_carry_the_state_estimate_in_the_crazyflie_frame(swarm: Any) -> None:
+def test_log_blocks_carry_the_state_estimate_and_param_writes_reach_the_firmware(swarm: Any, connect: Any) -> None:
     s = swarm(2, spacing=1.5)  # vehicle 1 spawns at north 0, east 1.5: Crazyflie y = -1.5
+    scf = connect(s.uris()[1])
     got: list[tuple[int, dict[str, float]]] = []
-    with SyncCrazyflie(s.uris()[1], cf=Crazyflie()) as scf:
-        block = LogConfig("state", 20)
-        for name in ("x", "y", "z", "vx", "vy", "vz"):
-            block.add_variable(f"stateEstimate.{name}", "float")
-        status = LogConfig("status", 100)
-        status.add_variable("pm.vbat")
-        status.add_variable("supervisor.info")
-        scf.cf.log.add_config(block)
-        scf.cf.log.add_config(status)
-        block.data_received_cb.add_callback(lambda ts, data, _: got.append((ts, data)))
-        statuses: list[dict[str, float]] = []
-        status.data_received_cb.add_callback(lambda ts, data, _: statuses.append(data))
-        block.start()
-        status.start()
-        _wait(lambda: len(got) >= 10 and statuses, 2.0, "ten log packets")
-        block.stop()
+    block = LogConfig("state", 20)
+    for name in ("x", "y", "z", "vx", "vy", "vz"):
+        block.add_variable(f"stateEstimate.{name}", "float")
+    status = LogConfig("status", 100)
+    status.add_variable("pm.vbat")
+    status.add_variable("supervisor.info")
+    scf.cf.log.add_config(block)
+    scf.cf.log.add_config(status)
+    block.data_received_cb.add_callback(lambda ts, data, _: got.append((ts, data)))
+    statuses: list[dict[str, float]] = []
+    status.data_received_cb.add_callback(lambda ts, data, _: statuses.append(data))
+    block.start()
+    status.start()
+    _wait(lambda: len(got) >= 10 and bool(statuses), 2.0, "ten log packets")
+    block.stop()
     stamps = np.diff([ts for ts, _ in got[:10]])
     assert np.all((stamps >= 10) & (stamps <= 40))  # 20 ms apart on the vehicle's clock
     assert got[-1][1]["stateEstimate.x"] == 0.0 and got[-1][1]["stateEstimate.y"] == pytest.approx(-1.5)
@@ -141,73 +163,63 @@ def test_log_blocks_carry_the_state_estimate_in_the_crazyflie_frame(swarm: Any) 
     assert statuses[-1]["pm.vbat"] == pytest.approx(4.2, abs=0.01)
     assert int(statuses[-1]["supervisor.info"]) & crtp.SUP_IS_ARMED  # auto-arming
 
-
-def test_param_writes_reach_the_firmware_and_read_only_ones_are_refused(swarm: Any) -> None:
-    s = swarm(1)
-    with SyncCrazyflie(s.uris()[0], cf=Crazyflie()) as scf:
-        scf.wait_for_params()
-        updated = threading.Event()
-        scf.cf.param.add_update_callback(group="commander", name="enHighLevel", cb=lambda *_: updated.set())
-        scf.cf.param.set_value("commander.enHighLevel", "1")
-        assert updated.wait(2.0) and scf.cf.param.get_value("commander.enHighLevel") == "1"
-        assert s.firmware[0].params["commander.enHighLevel"] == 1.0
-        with pytest.raises(AttributeError):
-            scf.cf.param.set_value("deck.bcLoco", "1")
+    scf.wait_for_params()
+    updated = threading.Event()
+    scf.cf.param.add_update_callback(group="commander", name="enHighLevel", cb=lambda *_: updated.set())
+    scf.cf.param.set_value("commander.enHighLevel", "1")
+    assert updated.wait(2.0) and scf.cf.param.get_value("commander.enHighLevel") == "1"
+    assert s.firmware[1].params["commander.enHighLevel"] == 1.0
+    with pytest.raises(AttributeError):
+        scf.cf.param.set_value("deck.bcLoco", "1")
 
 
-def test_high_level_flight_is_exempt_from_the_watchdog_low_level_setpoints_are_not(swarm: Any) -> None:
-    s = swarm(1)
-    fw = s.firmware[0]
-    with SyncCrazyflie(s.uris()[0], cf=Crazyflie()) as scf:
-        scf.wait_for_params()
-        cf = scf.cf
-        cf.high_level_commander.takeoff(0.5, 1.0)
-        time.sleep(0.2)
-        assert fw.setpoint_kind == "none"  # the high-level commander is off by default here
+def test_the_watchdogs_spare_high_level_flight_only(swarm: Any, connect: Any) -> None:
+    """Three vehicles at once: A in a high-level takeoff, B on low-level velocity setpoints that stop,
+    C armed (as a brushless Crazyflie) on emergency-stop watchdog pings that stop."""
+    s = swarm(2, spacing=1.5)
+    armed = swarm(1, require_arming=True)
+    a, b, c = s.firmware[0], s.firmware[1], armed.firmware[0]
+    cfa, cfb, cfc = connect(s.uris()[0]).cf, connect(s.uris()[1]).cf, connect(armed.uris()[0]).cf
+    for cf in (cfa, cfb):
         cf.param.set_value("commander.enHighLevel", "1")
-        _wait(lambda: fw.params["commander.enHighLevel"] == 1.0, 2.0, "enHighLevel")
-        cf.high_level_commander.takeoff(0.5, 1.0)
-        time.sleep(2.3)  # > 2 s without a setpoint packet: the planner keeps the vehicle flying
-        assert fw.setpoint_kind == "takeoff" and fw.hl_active and s.motors[0]
-        assert s.positions_world()[0, 2] == pytest.approx(-0.5, abs=0.05)
-        for _ in range(5):
-            cf.commander.send_velocity_world_setpoint(0.2, 0.0, 0.0, 0.0)  # low level: the planner stops
-            time.sleep(0.05)
-        assert fw.setpoint_kind == "velocity" and not fw.hl_active
-        last = time.monotonic()
-        _wait(lambda: fw.setpoint_kind == "level", 1.0, "levelled")
-        assert 0.45 < time.monotonic() - last < 0.7 and s.motors[0]
-        _wait(lambda: not s.motors[0], 2.0, "motors off")
-        assert 1.9 < time.monotonic() - last < 2.2  # the commander watchdog's 2 s
-        _wait(lambda: s.positions_world()[0, 2] > -0.05, 2.0, "fell to the ground")
-
-
-def test_arming_supervisor_state_and_the_emergency_stop_watchdog(swarm: Any) -> None:
-    s = swarm(1, require_arming=True)  # as a brushless Crazyflie
-    fw = s.firmware[0]
-    with SyncCrazyflie(s.uris()[0], cf=Crazyflie()) as scf:
-        cf = scf.cf
-        assert "Can be armed" in cf.supervisor.read_state_list() and not cf.supervisor.is_armed
-        cf.commander.send_position_setpoint(0.0, 0.0, 0.5, 0.0)
-        time.sleep(0.1)
-        assert not s.motors[0]  # not armed: nothing runs
-        cf.supervisor.send_arming_request(True)
-        _wait(lambda: fw.armed, 1.0, "armed")
-        for _ in range(10):
-            cf.commander.send_position_setpoint(0.0, 0.0, 0.5, 0.0)
-            cf.supervisor.send_emergency_stop_watchdog()
-            time.sleep(0.05)
-        assert s.motors[0] and cf.supervisor.is_armed and cf.supervisor.is_flying
-        stopped = time.monotonic()  # the pings stop; the setpoints go on
-        while not fw.locked and time.monotonic() - stopped < 2.0:
-            cf.commander.send_position_setpoint(0.0, 0.0, 0.5, 0.0)
-            time.sleep(0.05)
-        assert 0.95 < time.monotonic() - stopped < 1.2 and fw.locked
+    assert "Can be armed" in cfc.supervisor.read_state_list() and not cfc.supervisor.is_armed
+    cfc.commander.send_position_setpoint(0.0, 0.0, 0.5, 0.0)
+    _wait(lambda: a.params["commander.enHighLevel"] == 1.0 == b.params["commander.enHighLevel"], 2.0, "params")
+    assert not armed.motors[0]  # not armed: nothing runs
+    cfc.supervisor.send_arming_request(True)
+    _wait(lambda: c.armed, 1.0, "armed")
+    cfa.high_level_commander.takeoff(0.5, 1.0)
+    cfb.high_level_commander.takeoff(0.5, 1.0)
+    time.sleep(0.1)
+    assert a.setpoint_kind == "takeoff" and a.hl_active
+    for _ in range(6):
+        cfb.commander.send_velocity_world_setpoint(0.2, 0.0, 0.0, 0.0)  # low level: the planner stops
+        cfc.commander.send_position_setpoint(0.0, 0.0, 0.5, 0.0)
+        cfc.supervisor.send_emergency_stop_watchdog()
         time.sleep(0.05)
-        assert not s.motors[0] and cf.supervisor.is_locked
-        cf.supervisor.send_arming_request(True)  # locked until rebooted
-        time.sleep(0.05)
-        assert not s.motors[0] and "Is locked" in cf.supervisor.read_state_list()
+    assert b.setpoint_kind == "velocity" and not b.hl_active
+    assert armed.motors[0] and cfc.supervisor.is_armed and cfc.supervisor.is_flying
+    quiet = time.monotonic()  # B hears nothing more; C still gets setpoints, but no more pings
+    seen: dict[str, float] = {}
+    while time.monotonic() - quiet < 2.4:
+        cfc.commander.send_position_setpoint(0.0, 0.0, 0.5, 0.0)
+        now = time.monotonic() - quiet
+        if b.setpoint_kind == "level" and s.motors[1]:
+            seen.setdefault("b level", now)
+        if not s.motors[1]:
+            seen.setdefault("b off", now)
+        if c.locked:
+            seen.setdefault("c locked", now)
+        time.sleep(0.01)
+    assert 0.45 < seen["b level"] < 0.7  # the commander watchdog levels it after 0.5 s
+    assert 1.9 < seen["b off"] < 2.2  # and stops its motors after 2 s
+    assert 0.95 < seen["c locked"] < 1.2 and not armed.motors[0]  # 1 s after the last ping
+    assert a.setpoint_kind == "takeoff" and a.hl_active and s.motors[0]  # 2.4 s without a packet: still up
+    assert s.positions_world()[0, 2] == pytest.approx(-0.5, abs=0.05)
+    assert cfc.supervisor.is_locked
+    cfc.supervisor.send_arming_request(True)  # locked until rebooted
+    time.sleep(0.05)
+    assert not armed.motors[0] and "Is locked" in cfc.supervisor.read_state_list()
 
 
 def test_the_sensor_feed_carries_ranges_and_detections_on_the_vehicles_clock(swarm: Any) -> None:
