@@ -163,10 +163,12 @@ PARAM_TYPE_INT32 = 6
 PARAM_TYPE_REAL32 = 9
 
 
-def param_set(target: VehicleAddress, name: str, value: int | float) -> MessageSpec:
+def param_set(target: VehicleAddress, name: str, value: int | float, *, bytewise: bool = True) -> MessageSpec:
     """PARAM_SET of ``name`` (≤ 16 characters): an int is sent as INT32, bytewise in the float field (PX4's
-    encoding), a float as REAL32."""
-    if isinstance(value, int):
+    encoding; ``bytewise`` False: the value itself, C-cast, as ArduPilot takes it), a float as REAL32."""
+    if isinstance(value, int) and not bytewise:
+        wire, kind = float(value), PARAM_TYPE_INT32
+    elif isinstance(value, int):
         wire, kind = struct.unpack("<f", struct.pack("<i", value))[0], PARAM_TYPE_INT32
     else:
         wire, kind = float(value), PARAM_TYPE_REAL32

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -32,7 +33,7 @@ LANDED_STATES = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "
 
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
-    """HEARTBEAT of an autopilot: identity, PX4 mode name, armed flag, MAV_STATE."""
+    """HEARTBEAT of an autopilot: identity, mode name (PX4's, or its own autopilot's), armed flag, MAV_STATE."""
 
     autopilot: int
     vehicle_type: int
@@ -147,11 +148,12 @@ def plausible_home(home: HomePosition) -> bool:
     return -90.0 <= home.lat_deg <= 90.0 and -180.0 <= home.lon_deg <= 180.0 and -1e3 <= home.alt_amsl_m <= 1e5
 
 
-def decode_heartbeat(msg: Any) -> Heartbeat:
+def decode_heartbeat(msg: Any, mode_name: Callable[[int], str] = px4_mode_name) -> Heartbeat:
+    """HEARTBEAT, its custom_mode named by ``mode_name`` (the vehicle's autopilot, :mod:`.autopilot`)."""
     return Heartbeat(
         autopilot=int(msg.autopilot),
         vehicle_type=int(msg.type),
-        mode=px4_mode_name(msg.custom_mode),
+        mode=mode_name(msg.custom_mode),
         armed=bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED),
         system_status=int(msg.system_status),
     )

@@ -3,7 +3,9 @@
 Frames: the mission's 2-D world frame maps onto each vehicle's local NED frame as x -> north,
 y -> east (the agents only use differences, so the vehicles' different local origins do not
 matter). Altitude is held by the z component: a position setpoint z = -altitude (m, NED down, from
-the vehicle's home) on the autopilot's own position loop, whatever the horizontal setpoint kind.
+the vehicle's home) on the autopilot's own position loop, whatever the horizontal setpoint kind. The
+``*_only`` setpoints carry no position, for autopilots that take none with a velocity or an acceleration
+(ArduCopter, :mod:`.autopilot`).
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ VELOCITY_XY_HOLD_Z = IGNORE_XY | IGNORE_ACCEL | KEEP_HEADING
 """3523: north/east velocity, z position with vz = 0 as feed-forward (MAVSDK's 3527 plus the z position)."""
 POSITION_HOLD = IGNORE_VELOCITY | IGNORE_ACCEL | KEEP_HEADING
 """3576: a full position setpoint (streamed before Offboard and while waiting)."""
+VELOCITY_ONLY = IGNORE_X | IGNORE_Y | IGNORE_Z | IGNORE_ACCEL | KEEP_HEADING
+"""3527: a velocity, nothing else (ArduCopter's GUIDED velocity target; MAVSDK's set_velocity_ned)."""
+ACCEL_ONLY = IGNORE_X | IGNORE_Y | IGNORE_Z | IGNORE_VELOCITY | KEEP_HEADING
+"""3135: an acceleration, nothing else (ArduCopter integrates it into its velocity target)."""
 
 
 def _spec(
@@ -99,3 +105,19 @@ def position_setpoint(
     """Hold the local NED position (3,), m."""
     n, e, d = _finite(tuple(ned_m), "position")
     return _spec(target, time_boot_ms, POSITION_HOLD, (n, e, d), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+def velocity_only_setpoint(
+    velocity_ned: tuple[float, float, float], time_boot_ms: int, target: VehicleAddress
+) -> MessageSpec:
+    """A NED velocity (3,) m/s alone (:data:`VELOCITY_ONLY`); the altitude is the caller's to hold."""
+    v = _finite(velocity_ned, "velocity")
+    return _spec(target, time_boot_ms, VELOCITY_ONLY, (0.0, 0.0, 0.0), (v[0], v[1], v[2]), (0.0, 0.0, 0.0))
+
+
+def acceleration_only_setpoint(
+    accel_ned: tuple[float, float, float], time_boot_ms: int, target: VehicleAddress
+) -> MessageSpec:
+    """A NED acceleration (3,) m/s^2 alone (:data:`ACCEL_ONLY`); the altitude is the caller's to hold."""
+    a = _finite(accel_ned, "acceleration")
+    return _spec(target, time_boot_ms, ACCEL_ONLY, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (a[0], a[1], a[2]))

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import decode as dec
-from .commands import param_from_wire
+from .autopilot import PX4, Autopilot
 
 _log = logging.getLogger(__name__)
 
@@ -70,11 +70,14 @@ class VehicleTelemetry:
         For log messages (e.g. ``vehicle 2``).
     own_ids
         (sysid, compid) of this process: COMMAND_ACKs addressed elsewhere are not ours.
+    autopilot
+        The vehicle's autopilot (:mod:`.autopilot`): how its modes are named and its parameters encoded.
     """
 
-    def __init__(self, name: str, own_ids: tuple[int, int]) -> None:
+    def __init__(self, name: str, own_ids: tuple[int, int], autopilot: Autopilot = PX4) -> None:
         self.name = name
         self.own_ids = own_ids
+        self.autopilot = autopilot
         self.heartbeat: dec.Heartbeat | None = None
         self.heartbeat_wall = -1.0
         self.last_wall = -1.0
@@ -152,7 +155,7 @@ class VehicleTelemetry:
             self.clock_offset_us = offset
 
     def _on_heartbeat(self, msg: Any) -> None:
-        self.heartbeat = dec.decode_heartbeat(msg)
+        self.heartbeat = dec.decode_heartbeat(msg, self.autopilot.mode_name)
         self.heartbeat_wall = self._wall
 
     def _add_position(self, sample: dec.PositionSample) -> None:
@@ -254,7 +257,7 @@ class VehicleTelemetry:
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
         name = name.rstrip("\x00")
         if len(self.params) < 4096 or name in self.params:  # a vehicle has a few hundred; a flood stays bounded
-            self.params[name] = param_from_wire(float(msg.param_value), int(msg.param_type))
+            self.params[name] = self.autopilot.param_from_wire(float(msg.param_value), int(msg.param_type))
 
     def _on_swarm_step(self, msg: Any) -> None:
         step = dec.decode_swarm_step(msg)

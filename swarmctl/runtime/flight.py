@@ -23,6 +23,7 @@ from typing import Any, Protocol
 from ..errors import CommandRejected, EmergencyStop, FlightAborted, LinkTimeout, PreflightError, SwarmctlError
 from ..link import commands as cmds
 from ..link import setpoints as sp
+from ..link.autopilot import PX4, Autopilot
 from ..link.base import Link, MessageSpec, VehicleAddress
 from ..link.telemetry import VehicleTelemetry
 from .clock import Clock
@@ -81,6 +82,13 @@ class FlightConfig:
     """Two vehicles closer than this (3-D, m) stop the flight: all hold, then land."""
     estop_hold_s: float = 1.0
     """Flight clock: how long everyone holds before the landing of an emergency stop."""
+    armable_timeout_s: float = 120.0
+    """Flight clock: an autopilot that refuses to arm until its estimator is ready (ArduCopter: about 42 s
+    after boot in SITL) is asked again every ``arm_retry_s`` for this long."""
+    arm_retry_s: float = 1.0
+    estimate_timeout_s: float = 90.0
+    """Flight clock: an autopilot whose telemetry comes only on request (ArduPilot) has this long after the
+    configuration to report a local position and a home (its EKF origin: about 20 s after boot in SITL)."""
 
 
 def stream_plan(position_hz: float) -> tuple[tuple[int, float], ...]:
@@ -145,20 +153,31 @@ class VehicleIO:
     """One vehicle for the sequence: its link, telemetry, outbox and flight plan.
 
     ``index`` is 0-based, ``vid`` = index + 1 the mission's vehicle id; ``altitude_m`` the flight
-    altitude above home.
+    altitude above home; ``autopilot`` the vehicle's autopilot (:mod:`swarmctl.link.autopilot`);
+    ``failsafe_params`` its own failsafe parameters (None: ``FlightConfig.failsafe_params``).
     """
 
-    def __init__(self, index: int, link: Link, telemetry: VehicleTelemetry, altitude_m: float) -> None:
+    def __init__(
+        self,
+        index: int,
+        link: Link,
+        telemetry: VehicleTelemetry,
+        altitude_m: float,
+        autopilot: Autopilot = PX4,
+        failsafe_params: tuple[tuple[str, int | float], ...] | None = None,
+    ) -> None:
         self.index = index
         self.vid = index + 1
         self.link = link
         self.tel = telemetry
         self.altitude_m = float(altitude_m)
+        self.autopilot = autopilot
+        self.failsafe_params = failsafe_params
         self.outbox: list[MessageSpec] = []
         self.hold: tuple[float, float, float] | None = None
         """Local NED position streamed as a setpoint every tick (before Offboard, while others catch up)."""
         self.offboard_wall = math.inf
-        """Wall time of the accepted Offboard switch (later heartbeats must show OFFBOARD)."""
+        """Wall time of the accepted switch to external control (later heartbeats must show that mode)."""
         self.texts_seen = 0
         """STATUSTEXTs already checked for failsafe reports."""
         self.member = "active"
@@ -393,7 +412,8 @@ class Flight:
 
     def _connect(self, v: VehicleIO) -> Tick:
         start = self.clock.now()
-        while v.tel.heartbeat is None or not v.tel.positions:
+        # An autopilot that streams nothing unasked (ArduPilot) is connected once it is heard.
+        while v.tel.heartbeat is None or not (v.tel.positions or v.autopilot.streams_on_request):
             if self.clock.now() - start > self.cfg.connect_timeout_s:
                 what = "no HEARTBEAT" if v.tel.heartbeat is None else "no LOCAL_POSITION_NED"
                 where = getattr(v.link, "name", "its link")
@@ -407,12 +427,16 @@ class Flight:
             result = yield from self.command(v, cmds.set_message_interval(msg_id, hz), accept=(0, 1, 2, 3, 4))
             if result != 0 and hz > 0:
                 self.event("stream_unsupported", v, kind="warning", message_id=msg_id)
-        for name, value in self.cfg.failsafe_params:
+        params = self.cfg.failsafe_params if v.failsafe_params is None else v.failsafe_params
+        for name, value in params:
             yield from self._set_param(v, name, value)
-        if self.cfg.failsafe_params:
-            self.event("failsafe_params", v, params=dict(self.cfg.failsafe_params))
+        if params:
+            self.event("failsafe_params", v, params=dict(params))
         # PX4 streams HOME_POSITION too; the request only makes it come sooner (older PX4: UNSUPPORTED).
         yield from self.command(v, cmds.request_message(MSG_HOME_POSITION), accept=(0, 1, 2, 3, 4))
+        if v.autopilot.streams_on_request:
+            yield from self._wait_estimate(v)
+            return
         asked = self.flight_time()
         while v.tel.home is None:
             self._check_link(v)
@@ -422,11 +446,28 @@ class Flight:
                 )
             yield
 
+    def _wait_estimate(self, v: VehicleIO) -> Tick:
+        """Until the vehicle reports a local position and a home (its EKF origin), asking for the home again
+        every few seconds (ArduPilot sends it once when it is set)."""
+        asked = start = self.flight_time()
+        while v.tel.home is None or not v.tel.positions:
+            self._check_link(v)
+            now = self.flight_time()
+            if now - start > self.cfg.estimate_timeout_s:
+                what = "LOCAL_POSITION_NED" if not v.tel.positions else "HOME_POSITION"
+                raise PreflightError(f"no {what} within {self.cfg.estimate_timeout_s:g} s: the estimator has no "
+                                     "origin", vehicle=v.vid, check="home")
+            if v.tel.home is None and now - asked > self.cfg.home_timeout_s:
+                asked = now
+                v.outbox.append(cmds.command_long(v.address, cmds.request_message(MSG_HOME_POSITION)))
+            yield
+        self.event("estimate", v, t_wait_s=round(self.flight_time() - start, 3))
+
     def _set_param(self, v: VehicleIO, name: str, value: int | float) -> Tick:
         """PARAM_SET until the vehicle's PARAM_VALUE reports ``value`` (resent like a command)."""
         v.tel.params.pop(name, None)
         attempt = 0
-        v.outbox.append(cmds.param_set(v.address, name, value))
+        v.outbox.append(v.autopilot.param_set(v.address, name, value))
         sent = self.clock.now()
         while True:
             yield
@@ -438,7 +479,7 @@ class Flight:
                 if attempt > self.cfg.command_retries:
                     said = "no PARAM_VALUE" if got is None else f"it reports {got:g}"
                     raise PreflightError(f"could not set {name} = {value} ({said})", vehicle=v.vid, check="failsafe")
-                v.outbox.append(cmds.param_set(v.address, name, value))
+                v.outbox.append(v.autopilot.param_set(v.address, name, value))
                 sent = self.clock.now()
 
     def _preflight(self, v: VehicleIO) -> Tick:
@@ -450,7 +491,7 @@ class Flight:
                 missing = "SYS_STATUS" if v.tel.sys_status is None else "EXTENDED_SYS_STATE"
                 raise PreflightError(f"no {missing}", vehicle=v.vid, check="status")
             yield
-        problems = preflight_problems(v.tel, self.cfg)
+        problems = preflight_problems(v.tel, self.cfg, v.autopilot)
         if problems:
             check, message = problems[0]
             raise PreflightError(f"preflight check failed: {message}", vehicle=v.vid, check=check)
@@ -458,12 +499,40 @@ class Flight:
         self.event("preflight_ok", v, battery_pct=battery)
 
     def _arm(self, v: VehicleIO) -> Tick:
-        yield from self.command(v, cmds.arm())
-        self.event("arm", v)
+        ap = v.autopilot
+        if ap.control_before_arm and v.tel.mode != ap.external_mode:
+            yield from self.command(v, ap.set_mode(ap.external_mode))  # ArduCopter takes off in GUIDED only
+            self.event("mode", v, mode=ap.external_mode)
+        if not ap.arm_until_armable:
+            yield from self.command(v, cmds.arm())
+            self.event("arm", v)
+            return
+        attempts = yield from self._arm_when_armable(v)
+        self.event("arm", v, attempts=attempts)
+
+    def _arm_when_armable(self, v: VehicleIO) -> Tick:
+        """Arm, asking again every ``arm_retry_s`` while the vehicle answers FAILED (or TEMPORARILY_REJECTED)
+        because its estimator is not ready, up to ``armable_timeout_s`` of flight time; returns the attempts."""
+        start = self.flight_time()
+        attempts = 0
+        while True:
+            attempts += 1
+            result = yield from self.command(v, cmds.arm(), accept=(0, 1, 4))
+            if result == 0:
+                return attempts
+            if self.flight_time() - start > self.cfg.armable_timeout_s:
+                said = cmds.MAV_RESULT.get(result, str(result))
+                raise CommandRejected(
+                    f"COMPONENT_ARM_DISARM refused for {self.cfg.armable_timeout_s:g} s ({attempts} tries, "
+                    f"last {said}){self._why(v)}", vehicle=v.vid, command="COMPONENT_ARM_DISARM", result=said)
+            again = self.flight_time() + self.cfg.arm_retry_s
+            while self.flight_time() < again:
+                self._check_link(v)
+                yield
 
     def _takeoff(self, v: VehicleIO) -> Tick:
         assert v.tel.home is not None  # the preflight made sure
-        yield from self.command(v, cmds.takeoff(v.tel.home.alt_amsl_m + v.altitude_m))
+        yield from self.command(v, v.autopilot.takeoff(v.tel.home.alt_amsl_m, v.altitude_m))
         self.event("takeoff", v, altitude_m=v.altitude_m)
         tol, slow = self.cfg.altitude_tolerance_m, self.cfg.settled_speed_m_s
 
@@ -479,10 +548,14 @@ class Flight:
         self.event("at_altitude", v, z_m=round(last.ned[2], 3))
 
     def _offboard(self, v: VehicleIO) -> Tick:
-        start = self.flight_time()
-        while self.flight_time() - start < self.cfg.offboard_stream_s:
-            yield  # the hold setpoint streams meanwhile (keepalive)
-        yield from self.command(v, cmds.set_mode("OFFBOARD"))
+        """Hand the vehicle to the swarm's setpoints: PX4 Offboard once the hold setpoint streams; ArduCopter
+        is in GUIDED since before it armed, and selecting it again marks the hand-over (no change for it)."""
+        ap = v.autopilot
+        if not ap.control_before_arm:
+            start = self.flight_time()
+            while self.flight_time() - start < self.cfg.offboard_stream_s:
+                yield  # the hold setpoint streams meanwhile (keepalive)
+        yield from self.command(v, ap.set_mode(ap.external_mode))
         v.offboard_wall = self.clock.now()
         self.event("offboard", v)
 
@@ -552,17 +625,18 @@ class Flight:
                 if "offboard" in low:
                     # Our setpoints stopped reaching it (a cut uplink): it holds; Offboard again once we reach it.
                     return f"failsafe: {text.text}", False, True
-                if "geofence" in low:
+                if "fence" in low:  # PX4's "Geofence breached", ArduPilot's fence texts
                     return f"failsafe: {text.text}", True, False  # PX4 holds on a breach: swarmctl lands it
                 if "battery" in low:
                     return f"failsafe: {text.text}", False, False  # the vehicle lands itself
                 return f"failsafe: {text.text}", False, False
         v.texts_seen = len(texts)
         hb = v.tel.heartbeat
-        if hb is not None and v.tel.heartbeat_wall > v.offboard_wall and hb.mode != "OFFBOARD":
+        external = v.autopilot.external_mode
+        if hb is not None and v.tel.heartbeat_wall > v.offboard_wall and hb.mode != external:
             self.event("failsafe", v, kind="warning", mode=hb.mode)
             # Someone else switched it (a pilot, another ground station): leave it to them.
-            return f"left Offboard (now {hb.mode})", False, False
+            return f"left {'Offboard' if external == 'OFFBOARD' else external} (now {hb.mode})", False, False
         insane = self.formation.health(v.index)
         if insane is not None:
             return f"estimator: {insane}", True, False
@@ -574,7 +648,7 @@ class Flight:
         v.rejoin_after = self.flight_time()
         self.event("vehicle_lost", v, kind="warning", reason=why, land=land, rejoin=may_rejoin and self.cfg.rejoin)
         if land and v.link.sysid is not None and not v.muted:
-            v.outbox.append(cmds.command_long(v.address, cmds.land()))  # once: it lands only if it hears
+            v.outbox.append(cmds.command_long(v.address, v.autopilot.land()))  # once: it lands only if it hears
 
     def _controllers(self, stopped: frozenset[int]) -> None:
         """Apply ``controller_stopped`` faults: a stopped controller sends nothing; restarted, it rejoins."""
@@ -614,7 +688,8 @@ class Flight:
         """Bring a vehicle back: from the air straight to Offboard; otherwise down, disarmed, the preflight
         again, arm, take off, Offboard."""
         tel = v.tel
-        flying = tel.armed and tel.landed_state == "IN_AIR" and tel.mode not in ("LAND", "RTL", "TERMINATION")
+        landing = ("LAND", "RTL", "SMART_RTL", "TERMINATION")
+        flying = tel.armed and tel.landed_state == "IN_AIR" and tel.mode not in landing
         if flying and tel.positions:
             ned = tel.positions[-1].ned
             v.hold = (ned[0], ned[1], v.z_down_m)
@@ -624,13 +699,13 @@ class Flight:
                 lambda: not tel.armed and tel.landed_state == "ON_GROUND",
                 40.0 + v.altitude_m / self.cfg.land_speed_m_s,
             )
-            problems = preflight_problems(tel, self.cfg)
+            problems = preflight_problems(tel, self.cfg, v.autopilot)
             if problems:
                 raise PreflightError(f"cannot rejoin: {problems[0][1]}", vehicle=v.vid, check=problems[0][0])
-            if tel.mode == "OFFBOARD":
+            if tel.mode == v.autopilot.external_mode and not v.autopilot.control_before_arm:
                 # PX4 goes back to the user's mode after a failsafe landing: Offboard, which refuses to arm
                 # without a setpoint stream. Arm in Hold, as at the start.
-                yield from self.command(v, cmds.set_mode("HOLD"))
+                yield from self.command(v, v.autopilot.set_mode(v.autopilot.hold_mode))
             yield from self._arm(v)
             yield from self._takeoff(v)
         yield from self._offboard(v)
@@ -665,7 +740,7 @@ class Flight:
             yield from self._wait(v, "still armed after disarming", lambda: not tel.armed, 5.0)
             self.event("disarmed", v)
             return
-        yield from self.command(v, cmds.land())
+        yield from self.command(v, v.autopilot.land())
         self.event("land", v)
         yield from self._wait(
             v,
@@ -687,20 +762,24 @@ class Flight:
         self.event("disarmed", v)
 
 
-def preflight_problems(tel: VehicleTelemetry, cfg: FlightConfig) -> list[tuple[str, str]]:
+def preflight_problems(
+    tel: VehicleTelemetry, cfg: FlightConfig, autopilot: Autopilot = PX4
+) -> list[tuple[str, str]]:
     """(check, reason) for every preflight check ``tel`` fails; empty when the vehicle may arm.
 
-    Checks: PX4 autopilot and a multicopter; gyro, accelerometer and (if reported) attitude estimate
-    healthy, and a local position published; home known; battery above ``cfg.min_battery_pct`` (if
-    reported); on the ground, disarmed, and PX4's own pre-arm check passing.
+    Checks: the profile's autopilot (``autopilot``) and a multicopter; gyro, accelerometer and (if
+    reported) attitude estimate healthy, and a local position published; home known; battery above
+    ``cfg.min_battery_pct`` (if reported); on the ground, disarmed, and the autopilot's own pre-arm check
+    passing (not for one that is asked to arm until it can, ArduCopter: its EKF is ready later).
     """
     out: list[tuple[str, str]] = []
     hb, st = tel.heartbeat, tel.sys_status
     if hb is None or st is None:
         return [("status", "no HEARTBEAT or SYS_STATUS yet")]
-    if hb.autopilot != MAV_AUTOPILOT_PX4:
+    if hb.autopilot != autopilot.mav_autopilot:
+        label = "PX4" if autopilot.name == "px4" else "ArduPilot"
         out.append(
-            ("autopilot", f"autopilot type {hb.autopilot}, swarmctl fly needs PX4 ({MAV_AUTOPILOT_PX4})")
+            ("autopilot", f"autopilot type {hb.autopilot}, swarmctl fly needs {label} ({autopilot.mav_autopilot})")
         )
     if hb.vehicle_type not in MULTICOPTER_TYPES:
         out.append(("autopilot", f"vehicle type {hb.vehicle_type} is not a multicopter"))
@@ -724,6 +803,6 @@ def preflight_problems(tel: VehicleTelemetry, cfg: FlightConfig) -> list[tuple[s
         out.append(("armable", "already armed (another controller may be flying it)"))
     if tel.landed_state not in (None, "ON_GROUND"):
         out.append(("armable", f"not on the ground ({tel.landed_state})"))
-    if st.present & SENSOR_PREARM_CHECK and not st.health & SENSOR_PREARM_CHECK:
+    if st.present & SENSOR_PREARM_CHECK and not st.health & SENSOR_PREARM_CHECK and not autopilot.arm_until_armable:
         out.append(("armable", f"PX4 pre-arm check failing (mode {hb.mode})"))
     return out

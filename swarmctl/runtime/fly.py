@@ -41,11 +41,12 @@ from sitl.mavlink.config import EmulatorConfig
 
 from ..config.loader import LoadedMission
 from ..config.mission import HEADLESS_ONLY
+from ..config.vehicle import VehicleProfile
 from ..core.agent import Measurements
 from ..dashboard import DashboardOptions
 from ..errors import ConfigError, LinkError, LinkTimeout, SwarmctlError
 from ..link import commands as cmds
-from ..link import setpoints as sp
+from ..link.autopilot import PX4, Autopilot, for_profile
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
 from ..link.decode import local_offset_m
 from ..link.mavlink_link import open_link
@@ -108,7 +109,8 @@ class FlyStatus:
 
     @property
     def offboard(self) -> int:
-        return sum(1 for mode in self.modes if mode == "OFFBOARD")
+        """Vehicles in external control (PX4 OFFBOARD, ArduCopter GUIDED)."""
+        return sum(1 for mode in self.modes if mode in ("OFFBOARD", "GUIDED"))
 
 
 def vehicle_rows(vehicles: Sequence[VehicleIO], now_wall: float, cfg: FlightConfig) -> tuple[VehicleRow, ...]:
@@ -121,7 +123,8 @@ def vehicle_rows(vehicles: Sequence[VehicleIO], now_wall: float, cfg: FlightConf
         else:
             age = now_wall - tel.heartbeat_wall
             link = "ok" if age < 1.5 else f"silent {age:.1f} s"
-        problems = [why for check, why in preflight_problems(tel, cfg) if check in ("status", "estimator", "home")]
+        problems = [why for check, why in preflight_problems(tel, cfg, v.autopilot)
+                    if check in ("status", "estimator", "home")]
         rows.append(VehicleRow(v.vid, link, tel.mode or "?", tel.armed, problems[0] if problems else "ok",
                                v.link.stats.packets_in))
     return tuple(rows)
@@ -482,6 +485,8 @@ class Formation:
         self._pos = np.full((n, 2), np.nan)
         self._vel = np.full((n, 2), np.nan)
         self._alt = np.full(n, np.nan)
+        self._vertical: list[tuple[float, float] | None] = [None] * n
+        """Each vehicle's (z m, vz m/s) NED at its epoch, for autopilots that hold the altitude from it."""
         self.max_covariance = m.safety.max_covariance
         self.proximity = m.controller.collision is not None
         """The collision term needs each vehicle's proximity sensor (OBSTACLE_DISTANCE, 72 sectors)."""
@@ -561,7 +566,9 @@ class Formation:
                 self._pos[i] = (self.home_ne[i, 0] + a.ned[0], self.home_ne[i, 1] + a.ned[1])
                 self._vel[i] = a.vel[0:2]
                 self._alt[i] = -a.ned[2]
+                self._vertical[i] = (a.ned[2], a.vel[2])
             else:
+                self._vertical[i] = None
                 self._pos[i] = self._vel[i] = np.nan
                 self._alt[i] = np.nan
             got = tel.ranges_at(t, period)
@@ -594,10 +601,11 @@ class Formation:
             if not alive[i]:
                 continue
             stamp = epochs[i] // 1000
+            ap, vertical = v.autopilot, self._vertical[i]
             if self.kind == "acceleration":
-                spec = sp.acceleration_setpoint(cmd.accel[i], v.z_down_m, stamp, v.address)
+                spec = ap.acceleration_setpoint(cmd.accel[i], v.z_down_m, vertical, stamp, v.address)
             else:
-                spec = sp.velocity_setpoint(cmd.velocity[i], v.z_down_m, stamp, v.address)
+                spec = ap.velocity_setpoint(cmd.velocity[i], v.z_down_m, vertical, stamp, v.address)
             v.outbox.append(spec)
         self.flight_t.append(self.loop.flight_time())
         self.wall_end = self.clock.now()
@@ -671,7 +679,7 @@ def _hold_in_place(vehicles: Sequence[VehicleIO]) -> None:
     """Ask every vehicle to hold where it is (PX4 Hold), once, without waiting: the operator aborted."""
     for v in vehicles:
         try:
-            v.link.send([cmds.command_long(v.address, cmds.set_mode("HOLD"))])
+            v.link.send([cmds.command_long(v.address, v.autopilot.set_mode(v.autopilot.hold_mode))])
         except (OSError, SwarmctlError):
             pass  # best effort: a vehicle we cannot reach runs into its offboard-loss failsafe
 
@@ -738,6 +746,21 @@ def flight_config(loaded: LoadedMission) -> FlightConfig:
     )
 
 
+def vehicle_profiles(loaded: LoadedMission) -> list[VehicleProfile]:
+    """Each vehicle's profile: its ``vehicles.fleet`` entry's, else the mission's."""
+    n = loaded.mission.vehicles.count
+    return [v.profile for v in loaded.fleet] if len(loaded.fleet) == n else [loaded.profile] * n
+
+
+def _own_failsafe(
+    loaded: LoadedMission, profile: VehicleProfile, autopilot: Autopilot
+) -> tuple[tuple[str, int | float], ...] | None:
+    """A vehicle's failsafe parameters when they are not the flight's (a PX4 of the mission's profile: None)."""
+    if autopilot is PX4 and profile is loaded.profile:
+        return None
+    return () if profile.failsafe is None else tuple(autopilot.failsafe_params(profile.failsafe).items())
+
+
 def run_fly(
     loaded: LoadedMission,
     run_dir: Path | None = None,
@@ -770,7 +793,7 @@ def run_fly(
     clock = clock or MonotonicClock()
     stop = stop or threading.Event()
     external = m.vehicles.external
-    if external and loaded.profile.autopilot != "px4":
+    if external and loaded.profile.autopilot not in ("px4", "ardupilot"):
         # The built-in emulator flies any profile as a PX4 vehicle with that airframe's limits;
         # real vehicles must speak PX4's offboard protocol.
         raise ConfigError(
@@ -823,8 +846,12 @@ def run_fly(
     try:
         own = (GROUND_SYSID, GROUND_COMPID)
         altitudes = m.altitudes(loaded.profile.altitude)
+        profiles = vehicle_profiles(loaded)
+        autopilots = [for_profile(p.autopilot, p.velocity_time_constant) for p in profiles]
         vehicles = [
-            VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own), altitudes[i]) for i in range(n)
+            VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own, autopilots[i]), altitudes[i],
+                      autopilots[i], _own_failsafe(loaded, profiles[i], autopilots[i]))
+            for i in range(n)
         ]
         cfg = config or flight_config(loaded)
         if not cfg.streams_hz:

@@ -41,6 +41,11 @@ def _watch_stdin(stop: threading.Event) -> None:
     stop.set()
 
 
+def _personality(autopilot: str) -> str:
+    """The emulator personality of a profile's ``autopilot``: Crazyflies fly the PX4 stand-in."""
+    return "ardupilot" if autopilot == "ardupilot" else "px4"
+
+
 def serve_sitl(
     *,
     mission: Path | None = None,
@@ -55,6 +60,8 @@ def serve_sitl(
     signing_key_env: str | None = None,
     require_signing: bool = False,
     shared_port: bool = False,
+    autopilot: str = "px4",
+    arming_delay_s: float | None = None,
     out: Callable[[str], None] = print,
 ) -> int:
     """Run the emulator until Ctrl-C (or ``duration_s`` wall seconds, or EOF on stdin with
@@ -62,6 +69,9 @@ def serve_sitl(
 
     ``truth`` receives the mission world's ground truth (``.npz``, see ``WorldSensors.truth``) on exit.
     The key options override the mission's key; ``require_signing`` or the mission's makes it required.
+    Each vehicle of a mission has the personality of its profile (``autopilot: ardupilot``: ArduCopter,
+    else PX4); without a mission every vehicle has ``autopilot``'s. ``arming_delay_s``: the ArduCopter
+    arming delay in sim s (None: the emulator's default, 42 s as SITL).
     Raises ConfigError for a bad mission or key and OSError when a port cannot be bound.
     """
     clock = ClockMode.LOCKSTEP if lockstep else ClockMode.REALTIME
@@ -71,15 +81,18 @@ def serve_sitl(
         lm = load_mission(mission, overrides)
         signing = mission_signing(lm.mission.security, lm.path)
         n = lm.mission.vehicles.count
+        profiles = [v.profile for v in lm.fleet] if len(lm.fleet) == n else [lm.profile] * n
         config = emulator_config(
             lm.mission, lm.profile, ports=PortLayout.from_base(base_port, vehicles=n, shared=shared_port),
-            clock=clock,
+            clock=clock, autopilots=tuple(_personality(p.autopilot) for p in profiles),
         )
         world = WorldSensors(lm.mission, lm.profile)
     else:
         n = int(vehicles or 1)
         config = EmulatorConfig.grid(n, ports=PortLayout.from_base(base_port, vehicles=n, shared=shared_port),
-                                     clock=clock)
+                                     clock=clock, autopilots=(_personality(autopilot),) * n)
+    if arming_delay_s is not None:
+        config = replace(config, ardupilot_arming_delay_s=arming_delay_s)
     try:
         if signing_key_file is not None:
             signing = SigningConfig(read_key_file(signing_key_file))

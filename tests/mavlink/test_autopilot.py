@@ -1,0 +1,182 @@
+"""The autopilot seam (swarmctl.link.autopilot): PX4's encodings unchanged, ArduCopter's as the notes say."""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Any
+
+import numpy as np
+import pytest
+
+from swarmctl.config.vehicle import FailsafeConfig
+from swarmctl.link import autopilot as ap
+from swarmctl.link import commands as cmds
+from swarmctl.link import setpoints as sp
+from swarmctl.link.base import VehicleAddress
+from swarmctl.link.telemetry import VehicleTelemetry
+from swarmctl.runtime.flight import FlightConfig, preflight_problems
+
+TARGET = VehicleAddress(3)
+
+
+def test_px4_adapter_is_the_px4_encoding() -> None:
+    px4 = ap.for_profile("px4", 0.3)
+    assert px4 is ap.PX4 and ap.for_profile("crazyflie") is ap.PX4  # the emulator flies Crazyflies as PX4
+    assert px4.set_mode("OFFBOARD") == cmds.set_mode("OFFBOARD")
+    assert px4.takeoff(488.0, 15.0) == cmds.takeoff(503.0)  # AMSL
+    assert px4.land() == cmds.land()
+    a = np.array([0.3, -0.2])
+    assert px4.acceleration_setpoint(a, -15.0, (-14.0, 0.5), 7, TARGET) == sp.acceleration_setpoint(a, -15.0, 7, TARGET)
+    assert px4.velocity_setpoint(a, -15.0, None, 7, TARGET) == sp.velocity_setpoint(a, -15.0, 7, TARGET)
+    assert px4.failsafe_params(FailsafeConfig()) == FailsafeConfig().px4_params()
+    assert px4.param_set(TARGET, "NAV_DLL_ACT", 3) == cmds.param_set(TARGET, "NAV_DLL_ACT", 3)
+    assert px4.mode_name(6 << 16) == "OFFBOARD" and px4.external_mode == "OFFBOARD"
+    assert not (px4.control_before_arm or px4.streams_on_request or px4.arm_until_armable)
+
+
+def test_arducopter_modes_both_ways_and_commands() -> None:
+    copter = ap.for_profile("ardupilot")
+    assert isinstance(copter, ap.ArduCopter) and copter is not ap.for_profile("ardupilot")  # one per vehicle
+    for name, number in (
+        ("STABILIZE", 0),
+        ("ALT_HOLD", 2),
+        ("AUTO", 3),
+        ("GUIDED", 4),
+        ("LOITER", 5),
+        ("RTL", 6),
+        ("LAND", 9),
+        ("BRAKE", 17),
+    ):
+        assert copter.mode_name(number) == name
+        assert copter.set_mode(name) == cmds.CommandRequest(176, (1.0, float(number)))
+    assert copter.mode_name(99) == "UNKNOWN(99)"
+    assert (copter.external_mode, copter.hold_mode, copter.land_mode) == ("GUIDED", "BRAKE", "LAND")
+    assert copter.control_before_arm and copter.streams_on_request and copter.arm_until_armable
+    takeoff = copter.takeoff(488.0, 15.0)
+    assert takeoff.command == 22 and takeoff.params[6] == 15.0 and not any(takeoff.params[:6])  # m above home
+    assert copter.land() == copter.set_mode("LAND")
+    assert copter.mav_autopilot == 3 and ap.PX4.mav_autopilot == 12
+
+
+def _fields(spec: tuple[str, dict[str, Any]]) -> dict[str, Any]:
+    name, fields = spec
+    assert name == "SET_POSITION_TARGET_LOCAL_NED" and fields["coordinate_frame"] == 1
+    return fields
+
+
+def test_arducopter_velocity_setpoint_holds_the_altitude_with_vz() -> None:
+    copter = ap.ArduCopter()
+    f = _fields(copter.velocity_setpoint(np.array([1.5, -0.5]), -15.0, (-14.6, 0.0), 12, TARGET))
+    assert f["type_mask"] == 3527 == sp.VELOCITY_ONLY
+    assert (f["vx"], f["vy"]) == (1.5, -0.5) and f["vz"] == pytest.approx(-0.4)  # 0.4 m low: climb at 1/s
+    assert f["x"] == f["y"] == f["z"] == 0.0 and f["afx"] == f["afy"] == f["afz"] == 0.0
+    assert _fields(copter.velocity_setpoint(np.zeros(2), -15.0, (0.0, 0.0), 12, TARGET))["vz"] == -ap.ALT_SPEED_MAX
+    assert _fields(copter.velocity_setpoint(np.zeros(2), -15.0, None, 12, TARGET))["vz"] == 0.0  # no state: level
+
+
+def test_arducopter_acceleration_setpoint_is_led_by_the_lag_and_holds_the_altitude() -> None:
+    copter = ap.ArduCopter(accel_lag_s=0.3)
+    f = _fields(copter.acceleration_setpoint(np.array([0.2, 0.0]), -15.0, (-15.5, 0.25), 1000, TARGET))
+    assert f["type_mask"] == 3135 == sp.ACCEL_ONLY
+    # The first has no lead; az = 1 * (z_sp - z) - 2 * vz = 0.5 - 0.5 = 0 (moving toward the altitude).
+    assert (f["afx"], f["afy"], f["afz"]) == pytest.approx((0.2, 0.0, 0.0))
+    assert f["vx"] == f["vy"] == f["vz"] == 0.0 and f["x"] == f["y"] == f["z"] == 0.0
+    # Then a = u + tau (u - u_prev) / dt: 0.4 + 0.3 * 0.2 / 0.1.
+    f = _fields(copter.acceleration_setpoint(np.array([0.4, 0.0]), -15.0, (-15.0, 0.0), 1100, TARGET))
+    assert f["afx"] == pytest.approx(1.0) and f["afz"] == pytest.approx(0.0)
+    # After a gap the previous acceleration is stale: no lead.
+    f = _fields(copter.acceleration_setpoint(np.array([0.1, 0.0]), -15.0, (-14.0, 0.0), 2100, TARGET))
+    assert f["afx"] == pytest.approx(0.1) and f["afz"] == -ap.ALT_ACCEL_MAX  # 1 m low: the limit
+    with pytest.raises(ValueError):
+        copter.acceleration_setpoint(np.array([math.nan, 0.0]), -15.0, None, 2200, TARGET)
+
+
+def test_arducopter_failsafe_parameters() -> None:
+    copter = ap.ArduCopter()
+    assert copter.failsafe_params(FailsafeConfig()) == {
+        "GUID_TIMEOUT": 1.0,
+        "MAV_GCS_SYSID": 245,
+        "FS_GCS_ENABLE": 5,
+        "FS_GCS_TIMEOUT": 5.0,
+        "BATT_FS_CRT_ACT": 1,
+        "FENCE_ACTION": 4,
+    }
+    other = FailsafeConfig(
+        offboard_loss_timeout=2.5,
+        link_loss_action="disabled",
+        link_loss_timeout=8,
+        low_battery_action="return",
+        geofence_action="land",
+    )
+    assert copter.failsafe_params(other) == {
+        "GUID_TIMEOUT": 2.5,
+        "FS_GCS_ENABLE": 0,
+        "FS_GCS_TIMEOUT": 8.0,
+        "BATT_FS_CRT_ACT": 2,
+        "FENCE_ACTION": 2,
+    }  # no GCS failsafe: no need for it to know swarmctl's system id
+    assert copter.failsafe_params(FailsafeConfig(link_loss_action="hold"))["FS_GCS_ENABLE"] == 7  # Brake or Land
+
+
+def test_arducopter_parameters_travel_c_cast() -> None:
+    copter = ap.ArduCopter()
+    name, f = copter.param_set(TARGET, "FS_GCS_ENABLE", 5)
+    assert name == "PARAM_SET" and (f["param_value"], f["param_type"]) == (5.0, 6)
+    assert copter.param_set(TARGET, "GUID_TIMEOUT", 1.5)[1]["param_value"] == 1.5
+    assert cmds.param_set(TARGET, "NAV_DLL_ACT", 3)[1]["param_value"] == struct.unpack("<f", struct.pack("<i", 3))[0]
+    assert copter.param_from_wire(5.0, 2) == 5.0 and ap.PX4.param_from_wire(5.0, 2) != 5.0
+
+
+class _Msg:
+    def __init__(self, kind: str, **fields: Any) -> None:
+        self._kind = kind
+        self.__dict__.update(fields)
+
+    def get_type(self) -> str:
+        return self._kind
+
+
+def test_telemetry_decodes_with_the_vehicles_autopilot() -> None:
+    tel = VehicleTelemetry("vehicle 1", (245, 190), ap.ArduCopter())
+    tel.ingest(
+        [
+            _Msg("HEARTBEAT", autopilot=3, type=2, custom_mode=4, base_mode=89 | 128, system_status=4),
+            _Msg(
+                "PARAM_VALUE", param_id="FS_GCS_ENABLE", param_value=5.0, param_type=2, param_count=30, param_index=20
+            ),
+        ],
+        1.0,
+    )
+    assert tel.mode == "GUIDED" and tel.armed and tel.params["FS_GCS_ENABLE"] == 5.0
+    px4 = VehicleTelemetry("vehicle 1", (245, 190))
+    px4.ingest([_Msg("HEARTBEAT", autopilot=12, type=2, custom_mode=4, base_mode=1, system_status=3)], 1.0)
+    assert px4.mode == "UNKNOWN(0x00000004)"  # the same number means something else to PX4
+
+
+def test_preflight_checks_the_profiles_autopilot_and_leaves_arming_to_the_retries() -> None:
+    tel = VehicleTelemetry("vehicle 1", (245, 190), ap.ArduCopter())
+    present = 0x1 | 0x2 | 0x200000 | 0x10000000
+    tel.ingest(
+        [
+            _Msg("HEARTBEAT", autopilot=3, type=2, custom_mode=4, base_mode=89, system_status=3),
+            _Msg(
+                "SYS_STATUS",
+                onboard_control_sensors_present=present,
+                onboard_control_sensors_enabled=present,
+                onboard_control_sensors_health=present & ~0x10000000,
+                voltage_battery=16200,
+                battery_remaining=100,
+            ),
+            _Msg("LOCAL_POSITION_NED", time_boot_ms=1000, x=0.0, y=0.0, z=0.0, vx=0.0, vy=0.0, vz=0.0),
+            _Msg("HOME_POSITION", latitude=473977420, longitude=85455940, altitude=488000),
+            _Msg("EXTENDED_SYS_STATE", landed_state=1, vtol_state=0),
+        ],
+        1.0,
+    )
+    cfg = FlightConfig()
+    assert preflight_problems(tel, cfg, ap.ArduCopter()) == []  # the pre-arm bit: arming is retried instead
+    assert preflight_problems(tel, cfg) == [
+        ("autopilot", "autopilot type 3, swarmctl fly needs PX4 (12)"),
+        ("armable", "PX4 pre-arm check failing (mode GUIDED)"),
+    ]
