@@ -3,8 +3,9 @@ blocks, params, commander, high-level commander, supervisor) against the emulato
 in real time, through the unchanged flight sequence.
 
 The bounds are those measured on this 20 s flight (docs/hardware.md): five runs on a 2-core machine gave
-formation tail means 0.40-0.77 m, tracking 0.20-0.38 m, relative localization 0.010 m, target position
-0.002 m and a minimum separation of 0.24-0.29 m; real time is not reproducible, so they have margins.
+formation tail means 0.26-0.33 m, tracking 0.14-0.17 m, relative localization 0.007-0.009 m, target
+position 0.002 m and a minimum separation of 0.18-0.24 m (0.49-0.54 m over the tail); headless the same
+mission gives 0.30, 0.21, 0.021, 0.003 and 0.31 m. Real time is not reproducible: the bounds have margins.
 """
 
 from __future__ import annotations
@@ -35,11 +36,11 @@ def test_four_crazyflies_fly_the_lab_mission_through_cflib(tmp_path: Path) -> No
     assert all(-3 <= o <= 0 for o in m["flight"]["target_clock_offset_steps"]), m["flight"]
     e = m["errors"]
     msg = json.dumps(e)
-    assert e["formation"]["tail_mean"] < 1.0, msg  # 0.40-0.77 measured: 20 s is short of convergence
-    assert e["tracking"]["tail_mean"] < 0.6, msg  # 0.20-0.38
-    assert e["relative_localization"]["tail_mean"] < 0.05, msg  # 0.010
-    assert e["target_position"]["tail_mean"] < 0.02, msg  # 0.002
-    assert m["min_separation_m"] > 0.15  # 0.24-0.29; Crazyflies are 92 mm across
+    assert e["formation"]["tail_mean"] < 0.5, msg  # 0.26-0.33 measured: 20 s is short of convergence (rho 0.4)
+    assert e["tracking"]["tail_mean"] < 0.3, msg  # 0.14-0.17
+    assert e["relative_localization"]["tail_mean"] < 0.03, msg  # 0.007-0.009
+    assert e["target_position"]["tail_mean"] < 0.01, msg  # 0.002
+    assert m["min_separation_m"] > 0.12 and m["tail_min_separation_m"] > 0.35  # 0.18-0.24, 0.49-0.54
     assert not any(ev["event"] in ("emergency_stop", "vehicle_lost", "error") for ev in r.events)
     for vid in range(1, 5):
         mine = [ev["event"] for ev in r.events if ev.get("vehicle") == vid]
