@@ -173,6 +173,8 @@ class VehicleIO:
         self.altitude_m = float(altitude_m)
         self.autopilot = autopilot
         self.failsafe_params = failsafe_params
+        self.arm_done = False
+        """Its arming was accepted once (the others of a mixed swarm arm after it)."""
         self.outbox: list[MessageSpec] = []
         self.hold: tuple[float, float, float] | None = None
         """Local NED position streamed as a setpoint every tick (before Offboard, while others catch up)."""
@@ -504,10 +506,17 @@ class Flight:
             yield from self.command(v, ap.set_mode(ap.external_mode))  # ArduCopter takes off in GUIDED only
             self.event("mode", v, mode=ap.external_mode)
         if not ap.arm_until_armable:
+            # In a mixed swarm the others wait for the vehicles whose estimator is slow (ArduCopter): an armed
+            # PX4 disarms itself after COM_DISARM_PRFLT (10 s) on the ground, before the takeoff.
+            while not all(o.arm_done for o in self.vehicles if o.autopilot.arm_until_armable):
+                self._check_link(v)
+                yield
             yield from self.command(v, cmds.arm())
+            v.arm_done = True
             self.event("arm", v)
             return
         attempts = yield from self._arm_when_armable(v)
+        v.arm_done = True
         self.event("arm", v, attempts=attempts)
 
     def _arm_when_armable(self, v: VehicleIO) -> Tick:

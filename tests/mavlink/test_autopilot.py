@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import struct
+import threading
 from typing import Any
 
 import numpy as np
@@ -180,3 +181,55 @@ def test_preflight_checks_the_profiles_autopilot_and_leaves_arming_to_the_retrie
         ("autopilot", "autopilot type 3, swarmctl fly needs PX4 (12)"),
         ("armable", "PX4 pre-arm check failing (mode GUIDED)"),
     ]
+
+
+class _SlowArmer(ap.Px4):
+    """PX4's encodings, but arming is refused until the estimator is ready (as ArduCopter's)."""
+
+    arm_until_armable = True
+
+
+def test_a_mixed_swarm_arms_the_others_after_the_slow_estimators() -> None:
+    """An armed PX4 disarms itself after 10 s on the ground: it arms only once the vehicle that waits for its
+    estimator (refused with FAILED for the first 4 s here) is armed; the refusals are retried every 1 s."""
+    from swarmctl.link.mavlink_link import memory_link_pair
+    from swarmctl.runtime.clock import ManualClock
+    from swarmctl.runtime.flight import Flight, VehicleIO, stream_plan
+    from tests.mavlink.test_flight_sequence import ScriptedPx4, StubFormation
+
+    clock = ManualClock()
+    pxs, vehicles = [], []
+    for i, adapter in enumerate((ap.PX4, _SlowArmer())):
+        swarm, vehicle = memory_link_pair(i + 1, wall_clock=clock.wall)
+        pxs.append(ScriptedPx4(vehicle, i + 1, results={400: 4} if i else {}))
+        tel = VehicleTelemetry(f"vehicle {i + 1}", (245, 190), adapter)
+        vehicles.append(VehicleIO(i, swarm, tel, altitude_m=6.0, autopilot=adapter))
+    flight = Flight(
+        vehicles,
+        clock,
+        clock.now,
+        StubFormation(vehicles, 3),
+        threading.Event(),
+        FlightConfig(streams_hz=stream_plan(10.0)[:2]),
+    )
+    gen = flight.run()
+    for _ in range(600):
+        clock.advance(0.1)
+        if clock.now() >= 4.0:
+            pxs[1].results = {}
+        for p in pxs:
+            p.tick()
+        for v in vehicles:
+            v.tel.ingest(v.link.drain(), clock.now())
+        try:
+            next(gen)
+        except StopIteration:
+            break
+        for v in vehicles:
+            v.link.send(v.outbox)
+            v.outbox = []
+    assert flight.error is None, flight.error
+    arms = {e["vehicle"]: e for e in flight.events if e["event"] == "arm"}
+    assert arms[2]["attempts"] >= 3 and arms[2]["t"] >= 4.0
+    assert arms[1]["t"] >= arms[2]["t"] and "attempts" not in arms[1]
+    assert pxs[1].commands().count(400) >= arms[2]["attempts"]
