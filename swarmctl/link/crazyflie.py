@@ -47,8 +47,9 @@ then sees a silent vehicle.
 The swarm sensors come from a local UDP feed in the project's MAVLink dialect (``feed``: a
 ``udpin:HOST:PORT`` the link binds; UWB_RANGE_SET/UWB_RANGE, TARGET_DETECTION, OBSTACLE_DISTANCE of
 the vehicle's system id), passed through as they arrive: stamped on the Crazyflie's clock
-(``feed_clock="vehicle"``: the emulator, or a bridge that knows that clock) or on arrival
-(``"arrival"``: the link maps its wall clock onto the Crazyflie's with the log stream's offset).
+(``feed_clock="vehicle"``, the default for ``udp://``: the emulator, or a bridge that knows that clock)
+or on arrival (``"arrival"``, the default for a radio: the link maps its wall clock onto the Crazyflie's
+with the log stream's offset).
 """
 
 from __future__ import annotations
@@ -160,7 +161,10 @@ class CrazyflieSettings:
     ground_loss: float = 5.0
     """Airborne, no ground HEARTBEAT this long (after one was heard): the link lands the vehicle."""
     connect_timeout: float = 20.0
-    feed_clock: Literal["vehicle", "arrival"] = "vehicle"
+    feed_clock: Literal["vehicle", "arrival"] | None = None
+    """How the sensor feed is stamped: on the Crazyflie's clock (``vehicle``: the emulator's personality),
+    or to be stamped on arrival (``arrival``: a bridge that cannot know that clock); None: ``vehicle``
+    for a ``udp://`` Crazyflie, ``arrival`` for any other."""
     home: tuple[float, float, float] = DEFAULT_HOME
 
 
@@ -267,6 +271,8 @@ class CrazyflieLink:
         self._ground = dialect.MAVLink(None, srcSystem=GROUND_SYSID, srcComponent=GROUND_COMPID)
         self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
         self._feed: MavlinkLink | None = open_link(feed, sysid=sysid) if feed is not None else None
+        clock = self.settings.feed_clock or ("vehicle" if uri.startswith("udp://") else "arrival")
+        self._feed_arrival = clock == "arrival"
         self._v = _Vehicle()
         self.failsafe: dict[str, Any] = {
             "offboard_loss": self.settings.offboard_loss,
@@ -438,7 +444,7 @@ class CrazyflieLink:
                 return
             if not msgs:
                 continue
-            if self.settings.feed_clock == "arrival":
+            if self._feed_arrival:
                 self._restamp(msgs)
             self._push(msgs, packed=True)
 
