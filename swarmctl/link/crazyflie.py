@@ -178,6 +178,22 @@ def _stop_incoming(cf: Any, timeout_s: float = 1.0) -> None:
     incoming.join(timeout_s)
 
 
+CFLIB_SCHEMES = ("radio://", "usb://", "udp://", "tcp://", "serial://")
+"""URI schemes of cflib's drivers (``radio://0/80/2M/E7E7E7E7E7``, ``udp://127.0.0.1:19850``, ...)."""
+
+
+def uri_problem(uri: str) -> str | None:
+    """Why ``uri`` is not a cflib URI (one line), None when it is one: for the mission's checks of a
+    Crazyflie's ``vehicles.fleet[].url``."""
+    if not uri.startswith(CFLIB_SCHEMES):
+        return f"{uri!r} is not a cflib URI (radio://0/80/2M/E7E7E7E7E7, udp://HOST:PORT, usb://0, ...)"
+    if uri.startswith(("udp://", "tcp://")):
+        host, sep, port = uri.split("://", 1)[1].rpartition(":")
+        if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            return f"{uri!r} must be {uri.split('://')[0]}://HOST:PORT"
+    return None
+
+
 def default_feed(uri: str, index: int) -> str:
     """The sensor feed a Crazyflie's link listens on unless told: ``PORT + 100`` next to a ``udp://``
     Crazyflie (the emulator's personality), ``19950 + index`` for a radio."""

@@ -22,7 +22,7 @@ from swarmctl.errors import ConfigError  # noqa: E402
 from swarmctl.link import commands as cmds  # noqa: E402
 from swarmctl.link import setpoints as sp  # noqa: E402
 from swarmctl.link.base import GROUND_COMPID, GROUND_SYSID, VehicleAddress  # noqa: E402
-from swarmctl.link.crazyflie import CrazyflieLink, CrazyflieSettings, default_feed, open_links  # noqa: E402
+from swarmctl.link.crazyflie import CrazyflieLink, CrazyflieSettings, default_feed, open_links, uri_problem  # noqa: E402
 from swarmctl.link.telemetry import VehicleTelemetry  # noqa: E402
 from swarmctl.mavlink import dialect  # noqa: E402
 
@@ -218,3 +218,11 @@ def test_closing_the_link_in_the_air_lands_first_and_a_foreign_feed_gets_arrival
     v.link.close()
     assert time.monotonic() - start < 4.0
     assert v.swarm.positions_world()[0, 2] > -0.05 and not v.swarm.motors[0]
+
+
+def test_cflib_uris_are_told_from_mavlink_urls() -> None:
+    assert uri_problem("radio://0/80/2M/E7E7E7E701") is None and uri_problem("udp://127.0.0.1:19850") is None
+    assert "not a cflib URI" in (uri_problem("udpin:127.0.0.1:14540") or "")
+    assert "HOST:PORT" in (uri_problem("udp://127.0.0.1") or "")
+    assert default_feed("udp://127.0.0.1:19850", 0) == "udpin:127.0.0.1:19950"
+    assert default_feed("radio://0/80/2M/E7E7E7E703", 2) == "udpin:127.0.0.1:19952"
