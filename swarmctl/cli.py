@@ -223,11 +223,65 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _mesh_address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"must be HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from .config import load_mission
+    from .runtime.companion import run_agent
+
+    overrides = _overrides(args)
+    lm = load_mission(args.mission, overrides)
+    for key, msg in lm.warnings:
+        print(f"swarmctl: warning: {lm.path}: {key}: {msg}", file=sys.stderr)
+    run_dir = args.out or Path("runs") / f"{lm.mission.name}-agents"
+    stop = threading.Event()
+    received: list[int] = []
+
+    def on_signal(signum: int, frame: Any) -> None:
+        received.append(signum)
+        if len(received) > 1:
+            raise KeyboardInterrupt
+        stop.set()
+        print(f"\nswarmctl agent {args.vehicle}: landing (again aborts at once)", file=sys.stderr)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        result = run_agent(lm, args.vehicle, run_dir, autopilot=args.autopilot, mesh=args.mesh,
+                           realtime=args.realtime, overrides=overrides, stop=stop, engine=args.engine)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if not args.quiet:
+        print(f"agent {args.vehicle}: {result.steps} formation steps, phase {result.status['phase']}, "
+              f"part {result.part} (merge the parts: swarmctl report {run_dir})")
+    if result.interrupted:
+        return 128 + (received[0] if received else signal.SIGINT)
+    if result.error is not None:
+        print(f"swarmctl: error: agent {args.vehicle}: {result.error}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from .report.compare import report_lines
     from .report.figures import render_figures
     from .rundir import load_run
+    from .runtime.companion import has_parts, merge_parts
 
+    if has_parts(args.run_dir):
+        from .config import load_mission
+
+        if not (args.run_dir / "mission.yaml").is_file():
+            raise ConfigError("agents' parts but no mission.yaml", source=str(args.run_dir))
+        merge_parts(args.run_dir, load_mission(args.run_dir / "mission.yaml"), truth_path=args.truth)
     run = load_run(args.run_dir)
     paths = [] if args.no_figures else render_figures(run, run.path / "figures")
     if args.json:
@@ -419,7 +473,33 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     r.add_argument("--no-figures", action="store_true", help="print the table only")
     r.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    r.add_argument("--truth", type=Path, metavar="NPZ",
+                   help="agents' parts: the emulator's ground truth (default: RUN_DIR/sitl/truth.npz)")
     r.set_defaults(func=cmd_report)
+
+    a = sub.add_parser("agent", help="run one vehicle's agent (companion-side; no central process)",
+                       description="Fly vehicle K of MISSION with its own agent: its own MAVLink link to its "
+                                   "autopilot, its neighbours' messages over the swarm network (UDP, the swarmctl "
+                                   "dialect, signed with the mission's key). Every agent waits at a start barrier "
+                                   "until the whole swarm is heard, so they arm and start together. Writes its "
+                                   "part agent-K/ of the run directory; 'swarmctl report RUN_DIR' merges the "
+                                   "parts. See docs/deploy.md.")
+    a.add_argument("mission", type=Path, help="mission file (YAML)")
+    a.add_argument("--vehicle", type=int, required=True, metavar="K", help="this agent's vehicle id (from 1)")
+    a.add_argument("--autopilot", metavar="URL",
+                   help="the vehicle's MAVLink URL (default: its vehicles.fleet url, else vehicle K of "
+                        "'swarmctl sitl': udpin:127.0.0.1:14540+K-1)")
+    a.add_argument("--mesh", type=_mesh_address, metavar="HOST:PORT",
+                   help="where this agent listens for its neighbours (default: the mission's comms.mesh)")
+    a.add_argument("--realtime", action="store_true", help="run on the wall clock (real vehicles)")
+    a.add_argument("--seed", type=_seed, help="override the mission's seed (every agent must use the same)")
+    a.add_argument("--duration", type=_positive_float, metavar="S", help="override the formation's duration, s")
+    a.add_argument("--out", type=Path, metavar="DIR",
+                   help="run directory shared by the swarm's agents (default: runs/<name>-agents/)")
+    a.add_argument("--engine", choices=["auto", "numpy", "compiled"], default="auto",
+                   help="the agent's implementation (the numbers are the same)")
+    a.add_argument("--quiet", action="store_true", help="print nothing on success")
+    a.set_defaults(func=cmd_agent)
 
     rp = sub.add_parser("replay", help="open a run's recorded dashboard",
                         description="Open RUN_DIR/dashboard.rrd in the native rerun viewer, or with --serve in "

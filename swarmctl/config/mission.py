@@ -254,6 +254,10 @@ class MeshConfig(Section):
     step_wait: Annotated[Pos, Field(le=60)] = 2.0
     """s (wall), lockstep only: how long an agent waits for a neighbour's message of the current step before
     it goes on without it (a killed neighbour must not stop the swarm)."""
+    phase_chunks_per_step: PosInt | None = None
+    """AGENT_PHASES messages (16 phase-table entries each) an agent sends per step, in turn; None: the whole
+    table every step. Fewer keep large swarms' traffic bounded, at the price of older relayed phases: keep
+    ``formation.phase_max_age`` above diameter x ceil(N / 16 / this) steps (docs/large-swarms.md)."""
 
 
 class CommsConfig(Section):

@@ -68,6 +68,18 @@ def is_connected(adjacency: FloatArray) -> bool:
     return bool(seen.all())
 
 
+def diameter(adjacency: FloatArray) -> int:
+    """Longest shortest path (hops) of the graph of ``adjacency`` (n, n) > 0; n for a disconnected one."""
+    a = np.asarray(adjacency) > 0
+    n = a.shape[0]
+    reach = np.eye(n, dtype=bool)
+    for hops in range(n):
+        if reach.all():
+            return hops
+        reach = reach | ((reach.astype(np.int64) @ a.astype(np.int64)) > 0)
+    return n
+
+
 def is_circulant(adjacency: FloatArray) -> bool:
     """True if every row is the previous row shifted right by one."""
     return all(np.allclose(np.roll(adjacency[0], i), adjacency[i]) for i in range(adjacency.shape[0]))

@@ -11,12 +11,14 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from swarmctl.mavlink.dialect import (  # noqa: E402  (the environment must be set first)
     DIALECT_NAME,
+    MSG_ID_AGENT_PHASES,
+    MSG_ID_AGENT_READY,
+    MSG_ID_AGENT_STATE,
     MSG_ID_SWARM_STEP,
     MSG_ID_SWARM_STEP_ACK,
     MSG_ID_TARGET_DETECTION,
     MSG_ID_UWB_RANGE,
     MSG_ID_UWB_RANGE_SET,
-    RESERVED_AGENT_STATE_IDS,
     cache_dir,
     flattened_xml,
     load,
@@ -26,12 +28,14 @@ from swarmctl.mavlink.dialect import (  # noqa: E402  (the environment must be s
 
 __all__ = [
     "DIALECT_NAME",
+    "MSG_ID_AGENT_PHASES",
+    "MSG_ID_AGENT_READY",
+    "MSG_ID_AGENT_STATE",
     "MSG_ID_SWARM_STEP",
     "MSG_ID_SWARM_STEP_ACK",
     "MSG_ID_TARGET_DETECTION",
     "MSG_ID_UWB_RANGE",
     "MSG_ID_UWB_RANGE_SET",
-    "RESERVED_AGENT_STATE_IDS",
     "cache_dir",
     "flattened_xml",
     "load",

@@ -37,9 +37,10 @@ MSG_ID_UWB_RANGE = 59010
 MSG_ID_TARGET_DETECTION = 59011
 MSG_ID_SWARM_STEP = 59012
 MSG_ID_SWARM_STEP_ACK = 59013
+MSG_ID_AGENT_STATE = 59014
+MSG_ID_AGENT_PHASES = 59015
+MSG_ID_AGENT_READY = 59016
 MSG_ID_UWB_RANGE_SET = 59020
-RESERVED_AGENT_STATE_IDS = range(59014, 59020)
-"""Ids kept free for the swarm side's agent-state message(s)."""
 
 # Bump when the way the module is generated changes, so old cache entries are not reused.
 _GENERATOR_REVISION = "1"

@@ -26,7 +26,8 @@ FloatArray = NDArray[np.float64]
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    # The process id keeps writers of one file apart (the agents of a flight share their mission.yaml).
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
 

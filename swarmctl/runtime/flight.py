@@ -260,6 +260,10 @@ class Flight:
     error: SwarmctlError | None = None
     formation_step: int = -1
     """Last mission step run (-1: none)."""
+    barrier: Callable[[str], Tick] | None = None
+    """Agents on several computers (``swarmctl agent``): ``barrier("arm")`` before arming,
+    ``barrier("offboard")`` before the switch to Offboard and ``barrier("formation")`` before the formation
+    return once every agent of the swarm is there."""
 
     def __post_init__(self) -> None:
         self._wall0 = self.clock.now()
@@ -289,9 +293,14 @@ class Flight:
             yield from self._together("connect", self._connect)
             yield from self._together("configure", self._configure)
             yield from self._together("preflight", self._preflight)
+            yield from self._meet("arm")
             yield from self._together("arm", self._arm)
             yield from self._together("takeoff", self._takeoff)
+            # Every agent switches in the same tick, as one process does: the formation, and the emulator's
+            # mission clock (it starts once all are in Offboard), then begin together.
+            yield from self._meet("offboard")
             yield from self._together("offboard", self._offboard)
+            yield from self._meet("formation")
             yield from self._formation()
         except SwarmctlError as exc:
             self.error = exc
@@ -307,6 +316,22 @@ class Flight:
             v.hold = None
             v.muted = False
         yield from self._together("land", self._land, stop_on_error=False)
+
+    def _meet(self, phase: str) -> Tick:
+        """Wait at the swarm's start barrier (agents in other processes), holding what is held."""
+        if self.barrier is None:
+            return
+        self.phase = f"barrier_{phase}"
+        gen = self.barrier(phase)
+        while True:
+            self._check_stop()
+            try:
+                next(gen)
+            except StopIteration:
+                break
+            self._keepalive()
+            yield
+        self.event("barrier", phase=phase)
 
     def _check_stop(self) -> None:
         if self.stop.is_set():

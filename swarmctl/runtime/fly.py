@@ -42,7 +42,7 @@ from sitl.mavlink.config import EmulatorConfig
 from ..config.loader import LoadedMission
 from ..config.mission import HEADLESS_ONLY
 from ..config.vehicle import VehicleProfile
-from ..core.agent import Measurements
+from ..core.agent import AgentParams, Measurements
 from ..dashboard import DashboardOptions
 from ..errors import ConfigError, LinkError, LinkTimeout, SwarmctlError
 from ..link import commands as cmds
@@ -449,9 +449,11 @@ class Formation:
         clock: Clock,
         child_cpu: Callable[[], float | None] | None = None,
         reference: tuple[float, float] | None = None,
+        sysid_of: Callable[[int], int | None] | None = None,
     ) -> None:
         """``reference``: latitude and longitude (deg) of the display frame's origin (the built-in
-        emulator's world origin); None: vehicle 1's home."""
+        emulator's world origin); None: vehicle 1's home. ``sysid_of``: the system id of vehicle j (from 0),
+        whose UWB ranges the agents take; None: the id its link learnt (every vehicle is in ``vehicles``)."""
         m = loaded.mission
         self.steps = m.steps
         self.period_us = int(round(m.period * 1e6))
@@ -491,6 +493,11 @@ class Formation:
         self.proximity = m.controller.collision is not None
         """The collision term needs each vehicle's proximity sensor (OBSTACLE_DISTANCE, 72 sectors)."""
         self.stops = [f for f in m.faults if f.kind == "controller_stopped"]
+        self.sysid_of = sysid_of or (lambda j: self.vehicles[j].link.sysid)
+        self.start_wall: Callable[[], float | None] = lambda: None
+        """Real time, agents in several processes: the Unix time at which the swarm's formation begins; step 0
+        is then every vehicle's last sensor epoch before it (one clock grid: the same step on every agent)."""
+        self._row = {v.index: r for r, v in enumerate(vehicles)}
 
     def start(self) -> None:
         n = len(self.vehicles)
@@ -500,16 +507,21 @@ class Formation:
             if home is not None and ref is not None:
                 self.home_ne[i] = local_offset_m(home.lat_deg, home.lon_deg, *ref)
         self.peer = [
-            [
-                self.vehicles[int(self.nbr[i, d])].link.sysid if self.used[i, d] else None
-                for d in range(self.nbr.shape[1])
-            ]
+            [self.sysid_of(int(self.nbr[i, d])) if self.used[i, d] else None for d in range(self.nbr.shape[1])]
             for i in range(n)
         ]
         if isinstance(self.loop, LockstepLoop):
             self.epoch0 = [self.loop.t_us] * n
         else:
             self.epoch0 = [self._latest_epoch(v) for v in self.vehicles]
+            agreed = self.start_wall()
+            if agreed is not None:
+                agreed -= self.clock.wall() - self.clock.now()  # on the clock the telemetry is stamped with
+            for i, v in enumerate(self.vehicles):
+                offset = v.tel.clock_offset_us
+                if agreed is not None and offset is not None:
+                    at = int((agreed - REALTIME_MARGIN_S) * 1e6 - offset)  # that instant on the vehicle's clock
+                    self.epoch0[i] = min(self.epoch0[i], at - at % self.period_us)
             tel = self.vehicles[0].tel
             if tel.clock_offset_us is not None:
                 # Tick when the epoch's data is in: a period after epoch 0 (on the wall clock) plus a margin.
@@ -616,7 +628,8 @@ class Formation:
 
 
     def health(self, i: int) -> str | None:
-        x, cov = self.agents.state.x[i], self.agents.state.cov[i]
+        row = self._row[i]  # vehicle index -> the agent batch's row (they differ on a companion computer)
+        x, cov = self.agents.state.x[row], self.agents.state.cov[row]
         if not np.isfinite(x).all():
             return "non-finite target estimate"
         trace = float(np.trace(cov))
@@ -631,6 +644,18 @@ class Formation:
         t = k * self.period_us * 1e-6
         return frozenset(f.vehicle - 1 for f in self.stops
                          if f.at <= t + 1e-9 and (f.restarts_at is None or t + 1e-9 < f.restarts_at))
+
+
+def idle_measurements(params: AgentParams, proximity: bool) -> Measurements:
+    """A batch's measurements of a step with nothing measured (to load a compiled engine)."""
+    b, d = params.batch, params.nbr.shape[1]
+    return Measurements(
+        delta=np.zeros((b, 2)),
+        ranges=np.full((b, d), np.nan),
+        target=np.full((b, 2), np.nan),
+        target_valid=np.zeros(b, dtype=bool),
+        proximity=np.full((b, PROXIMITY_SECTORS, 2), np.nan) if proximity else None,
+    )
 
 
 def _fill_truth(
@@ -684,7 +709,7 @@ def _hold_in_place(vehicles: Sequence[VehicleIO]) -> None:
             pass  # best effort: a vehicle we cannot reach runs into its offboard-loss failsafe
 
 
-def _loop_stats(loop: LockstepLoop | RealtimeLoop, period_s: float) -> dict[str, Any]:
+def loop_stats(loop: LockstepLoop | RealtimeLoop, period_s: float) -> dict[str, Any]:
     work = np.array(loop.tick_wall) if loop.tick_wall else np.zeros(1)
     out: dict[str, Any] = {
         "ticks": loop.ticks,
@@ -817,17 +842,8 @@ def run_fly(
     agents = SwarmAgents(loaded, rng_comms, agent_seed, m.steps, engine)
     out = RunOutput(loaded, agents, run_dir, overrides, dashboard or DashboardOptions(), clock.wall, mavlink=True,
                     realtime=realtime)
-    d = agents.params.nbr.shape[1]
     # A compiled engine loads in the first call: do it now, not in the first formation step.
-    agents.warm_up(
-        Measurements(
-            delta=np.zeros((n, 2)),
-            ranges=np.full((n, d), np.nan),
-            target=np.full((n, 2), np.nan),
-            target_valid=np.zeros(n, dtype=bool),
-            proximity=np.full((n, PROXIMITY_SECTORS, 2), np.nan) if m.controller.collision is not None else None,
-        )
-    )
+    agents.warm_up(idle_measurements(agents.params, m.controller.collision is not None))
     child: EmulatorProcess | None = None
     wall_start = clock.now()
     try:
@@ -972,7 +988,7 @@ def run_fly(
         "emulator_formation_s": child_cpu,
         "emulator_total_s": None if child is None or child.cpu_s is None else round(child.cpu_s, 6),
     }
-    metrics["loop"] = _loop_stats(loop, m.period)
+    metrics["loop"] = loop_stats(loop, m.period)
     if metrics["ground_truth"]:
         out.finish(metrics, series=series, arrays=arrays, events=events)
     else:

@@ -47,6 +47,12 @@ class SwarmAgents:
         Capacity of the recorder (control steps).
     engine
         :func:`swarmctl.fast.engine` name: ``auto``, ``numpy`` or ``compiled``.
+    rows
+        The vehicles (indices from 0) whose agents this process runs; None: all of them. A companion
+        computer runs one (``swarmctl agent``).
+    bus
+        Carries the batch's messages (``exchange(outbox, alive) -> inbox``); None: the in-process
+        :class:`~.bus.Bus`, which needs the whole swarm in the batch.
     """
 
     def __init__(
@@ -56,12 +62,17 @@ class SwarmAgents:
         agent_seed: int,
         steps: int,
         engine: str = "auto",
+        *,
+        rows: list[int] | None = None,
+        bus: Any = None,
     ) -> None:
         m = loaded.mission
         self.impl = fast.engine(engine)
         self.params = agent_params(m, loaded.profile)
+        if rows is not None:
+            self.params = self.params.select(np.asarray(rows, dtype=np.int64))
         self.state = self.impl.init(self.params, agent_seed)
-        self.bus = Bus(
+        self.bus = bus if bus is not None else Bus(
             self.params.nbr,
             self.params.nbr_used,
             m.vehicles.count,
@@ -71,7 +82,7 @@ class SwarmAgents:
             check=self.impl.plausible,
             max_latency_steps=max((f.steps for f in m.faults if f.kind == "message_latency"), default=0),
         )
-        self.rec = mx.Recorder(steps=steps, n=m.vehicles.count, d=self.params.nbr.shape[1])
+        self.rec = mx.Recorder(steps=steps, n=self.params.batch, d=self.params.nbr.shape[1])
         self._loss = [f for f in m.faults if f.kind == "message_loss"]
         self._late = [f for f in m.faults if f.kind == "message_latency"]
         self.message_faults = MessageFaults(

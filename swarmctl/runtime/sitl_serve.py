@@ -13,6 +13,7 @@ Signing (docs/safety.md): a key from ``--signing-key-file``/``--signing-key-env`
 
 from __future__ import annotations
 
+import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -108,12 +109,20 @@ def serve_sitl(
     if signing is not None:
         config = replace(config, signing_key=signing.key, require_signing=require)
         out(f"signing: {'required' if require else 'on (unsigned packets accepted)'}")
+    if truth is not None:
+        truth.parent.mkdir(parents=True, exist_ok=True)  # fail now, not after the flight
     stop = threading.Event()
     if exit_with_parent:
         threading.Thread(target=_watch_stdin, args=(stop,), daemon=True, name="parent-watch").start()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        # A service manager (or a test harness) stops us with SIGTERM: finish as for Ctrl-C, truth written.
+        previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         serve(config, world, duration_s=duration_s, stop_event=stop, out=out)
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         if world is not None and truth is not None:
             world.save_truth(truth)
     return 0

@@ -67,7 +67,7 @@ def test_message_ids_and_round_trip() -> None:
     mod = sm.load()
     assert (mod.MAVLINK_MSG_ID_UWB_RANGE, mod.MAVLINK_MSG_ID_TARGET_DETECTION) == (59010, 59011)
     assert (mod.MAVLINK_MSG_ID_SWARM_STEP, mod.MAVLINK_MSG_ID_SWARM_STEP_ACK) == (59012, 59013)
-    assert not any(i in mod.mavlink_map for i in sm.RESERVED_AGENT_STATE_IDS)
+    assert (mod.MAVLINK_MSG_ID_AGENT_STATE, mod.MAVLINK_MSG_ID_AGENT_PHASES) == (sm.MSG_ID_AGENT_STATE, 59015)
     assert 0 in mod.mavlink_map and 331 in mod.mavlink_map  # common.xml is included
     sender = mod.MAVLink(None, srcSystem=7, srcComponent=1)
     msgs = [
@@ -128,6 +128,9 @@ def test_flattened_xml_is_self_contained() -> None:
         "SWARM_STEP",
         "SWARM_STEP_ACK",
         "UWB_RANGE_SET",
+        "AGENT_STATE",
+        "AGENT_PHASES",
+        "AGENT_READY",
     ]
     full_text = sm.flattened_xml()
     full = ET.fromstring(full_text)
