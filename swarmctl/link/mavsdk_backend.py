@@ -462,15 +462,17 @@ class MavsdkLink:
 
         return self._call(cmds.MAV_CMD_NAV_TAKEOFF, "Action.takeoff()", go())
 
-    def start_offboard(self, hold_ned: tuple[float, float, float]) -> MavsdkCall:
+    def start_offboard(self, hold_ned: tuple[float, float, float] | None) -> MavsdkCall:
         """Offboard.set_position_ned(the hold point, local NED m) and Offboard.start(): the mode switch.
 
-        The hold point only satisfies MAVSDK's rule that a setpoint be set before ``start()``; the setpoints
-        PX4 needs (fresh at the switch) are swarmctl's stream, and MAVSDK's re-sends are not sent."""
+        The hold point only satisfies MAVSDK's rule that a setpoint be set before ``start()`` (None: the
+        origin); the setpoints PX4 needs (fresh at the switch) are swarmctl's stream, and MAVSDK's re-sends
+        are not sent."""
         from mavsdk.plugins.offboard import PositionNedYaw
 
         offboard = self._offboard
-        hold = PositionNedYaw(float(hold_ned[0]), float(hold_ned[1]), float(hold_ned[2]), 0.0)
+        n, e, d = hold_ned if hold_ned is not None else (0.0, 0.0, 0.0)
+        hold = PositionNedYaw(float(n), float(e), float(d), 0.0)
 
         async def go() -> None:
             await offboard.set_position_ned(hold)

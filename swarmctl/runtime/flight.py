@@ -25,6 +25,7 @@ from ..link import commands as cmds
 from ..link import setpoints as sp
 from ..link.autopilot import PX4, Autopilot
 from ..link.base import Link, MessageSpec, VehicleAddress
+from ..link.mavsdk_backend import MavsdkCall, MavsdkLink, wait_call
 from ..link.telemetry import VehicleTelemetry
 from .clock import Clock
 
@@ -414,6 +415,14 @@ class Flight:
                 v.outbox.append(cmds.command_long(v.address, req, attempt))
                 sent = self.clock.now()
 
+    def _act(self, v: VehicleIO, req: cmds.CommandRequest, mavsdk: Callable[[MavsdkLink], MavsdkCall]) -> Tick:
+        """``req`` as a COMMAND_LONG, or for a vehicle with ``link: mavsdk`` its MAVSDK call ``mavsdk(link)``,
+        polled once per tick like the COMMAND_ACK (swarmctl/link/mavsdk_backend.py)."""
+        if isinstance(v.link, MavsdkLink):
+            yield from wait_call(mavsdk(v.link), v.vid, self.clock.now, lambda: self._why(v))
+        else:
+            yield from self.command(v, req)
+
     @staticmethod
     def _why(v: VehicleIO) -> str:
         """The vehicle's latest warning text, which usually says why it refused."""
@@ -536,7 +545,7 @@ class Flight:
             while not all(o.arm_done for o in self.vehicles if o.autopilot.arm_until_armable):
                 self._check_link(v)
                 yield
-            yield from self.command(v, cmds.arm())
+            yield from self._act(v, cmds.arm(), lambda m: m.arm())
             v.arm_done = True
             self.event("arm", v)
             return
@@ -566,7 +575,9 @@ class Flight:
 
     def _takeoff(self, v: VehicleIO) -> Tick:
         assert v.tel.home is not None  # the preflight made sure
-        yield from self.command(v, v.autopilot.takeoff(v.tel.home.alt_amsl_m, v.altitude_m))
+        yield from self._act(
+            v, v.autopilot.takeoff(v.tel.home.alt_amsl_m, v.altitude_m), lambda m: m.takeoff(v.altitude_m)
+        )
         self.event("takeoff", v, altitude_m=v.altitude_m)
         tol, slow = self.cfg.altitude_tolerance_m, self.cfg.settled_speed_m_s
 
@@ -589,7 +600,7 @@ class Flight:
             start = self.flight_time()
             while self.flight_time() - start < self.cfg.offboard_stream_s:
                 yield  # the hold setpoint streams meanwhile (keepalive)
-        yield from self.command(v, ap.set_mode(ap.external_mode))
+        yield from self._act(v, ap.set_mode(ap.external_mode), lambda m: m.start_offboard(v.hold))
         v.offboard_wall = self.clock.now()
         self.event("offboard", v)
 
@@ -769,12 +780,12 @@ class Flight:
             return
         on_ground = tel.landed_state == "ON_GROUND"
         if on_ground:
-            yield from self.command(v, cmds.disarm())
+            yield from self._act(v, cmds.disarm(), lambda m: m.disarm())
             self.event("disarm", v)
             yield from self._wait(v, "still armed after disarming", lambda: not tel.armed, 5.0)
             self.event("disarmed", v)
             return
-        yield from self.command(v, v.autopilot.land())
+        yield from self._act(v, v.autopilot.land(), lambda m: m.land())
         self.event("land", v)
         yield from self._wait(
             v,
@@ -788,7 +799,7 @@ class Flight:
             self._check_link(v)
             if self.flight_time() - touchdown > self.cfg.disarm_wait_s:
                 # PX4 auto-disarms a couple of seconds after landing; if it did not, ask once.
-                yield from self.command(v, cmds.disarm())
+                yield from self._act(v, cmds.disarm(), lambda m: m.disarm())
                 self.event("disarm", v)
                 yield from self._wait(v, "still armed after disarming", lambda: not tel.armed, 5.0)
                 break

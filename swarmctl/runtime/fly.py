@@ -46,6 +46,7 @@ from ..core.agent import AgentParams, Measurements
 from ..dashboard import DashboardOptions
 from ..errors import ConfigError, LinkError, LinkTimeout, SwarmctlError
 from ..link import commands as cmds
+from ..link import mavsdk_backend
 from ..link.autopilot import PX4, Autopilot, for_profile
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
 from ..link.decode import local_offset_m
@@ -860,6 +861,9 @@ def run_fly(
     for link in links:
         out.add_flusher(link.flush)
     try:
+        # The vehicles with link: mavsdk get MAVSDK on their link, connected before the flight starts.
+        links, close_mavsdk = mavsdk_backend.attach(loaded, links, lockstep=not realtime)
+        closers.append(close_mavsdk)
         own = (GROUND_SYSID, GROUND_COMPID)
         altitudes = m.altitudes(loaded.profile.altitude)
         profiles = vehicle_profiles(loaded)
