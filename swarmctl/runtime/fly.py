@@ -49,12 +49,14 @@ from ..link import commands as cmds
 from ..link import mavsdk_backend
 from ..link.autopilot import PX4, Autopilot, for_profile
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
+from ..link.crazyflie import open_fleet
 from ..link.decode import local_offset_m
 from ..link.mavlink_link import open_link
 from ..link.network import NetworkTransport
 from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
 from .clock import Clock, MonotonicClock
+from .crazyflie_child import CrazyflieProcess
 from .flight import Flight, FlightConfig, VehicleIO, preflight_problems, stream_plan
 from .metrics import closest_pair
 from .run import RunOutput, SwarmAgents, run_metrics
@@ -819,7 +821,11 @@ def run_fly(
     clock = clock or MonotonicClock()
     stop = stop or threading.Event()
     external = m.vehicles.external
-    if external and loaded.profile.autopilot not in ("px4", "ardupilot"):
+    # Crazyflies fly through cflib on the wall clock (it has no lockstep): real ones always, the emulator's
+    # Crazyflie personality in real time; lockstep keeps the PX4 stand-in with the Crazyflie's limits.
+    cflib = loaded.profile.autopilot == "crazyflie" and (external or realtime)
+    realtime = realtime or cflib
+    if external and loaded.profile.autopilot not in ("px4", "ardupilot", "crazyflie"):
         # The built-in emulator flies any profile as a PX4 vehicle with that airframe's limits;
         # real vehicles must speak PX4's offboard protocol.
         raise ConfigError(
@@ -848,7 +854,11 @@ def run_fly(
     child: EmulatorProcess | None = None
     wall_start = clock.now()
     try:
-        if external:
+        if cflib:
+            child = None if external else CrazyflieProcess(loaded, work, rng=port_rng)
+            links = open_fleet(loaded, run_dir, clock.wall) if child is None else child.start(
+                run_dir=run_dir, wall_clock=clock.wall)
+        elif external:
             links = _links_of(loaded, run_dir, clock)
         else:
             child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng, shared_port=shared_port)
@@ -952,7 +962,7 @@ def run_fly(
         tmp.cleanup()
     steps = agents.rec.count
     formation_wall = formation.wall_end - formation.wall_start if steps else 0.0
-    transport = "mavlink-realtime" if realtime else "mavlink-lockstep"
+    transport = "crazyflie-realtime" if cflib else "mavlink-realtime" if realtime else "mavlink-lockstep"
     metrics, series, arrays, _ = run_metrics(
         loaded, agents, transport=transport, wall_s=formation_wall, ground_truth=truth_info["ground_truth"]
     )
