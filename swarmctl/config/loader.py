@@ -353,6 +353,22 @@ def load_mission(path: str | os.PathLike[str], overrides: dict[str, Any] | None 
     )
 
 
+def _url_problem(url: str, autopilot: str) -> str | None:
+    """Why ``url`` cannot reach a vehicle of ``autopilot`` (None: it can): a cflib URI for a Crazyflie, a
+    MAVLink URL for the others."""
+    if autopilot == "crazyflie":
+        from ..link.crazyflie import uri_problem  # the grammars live with their links
+
+        return uri_problem(url)
+    from ..link.url import parse_url
+
+    try:
+        parse_url(url)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def _fleet(
     mission: Mission, path: Path, default: VehicleProfile, default_path: Path
 ) -> tuple[tuple[VehicleSettings, ...], list[Problem]]:
@@ -386,6 +402,10 @@ def _fleet(
         else:
             alt = float(prof.altitude)
         url, sysid = (e.url, e.sysid) if e is not None else (None, None)
+        if url is not None:
+            why = _url_problem(url, prof.autopilot)
+            if why is not None:
+                raise ConfigError(why, source=str(path), key=f"{key}.url")
         if v.base_port is not None:
             url, sysid = f"udpin:127.0.0.1:{v.base_port + i}", vid
         link = (e.link if e is not None else None) or v.link or getattr(prof, "link", None) or "pymavlink"

@@ -587,9 +587,8 @@ PHASE_STEP_BUDGET = 0.1
 
 def _link_problems(v: VehiclesConfig) -> list[Problem]:
     """Per-vehicle settings: ids within 1..count and not repeated, a URL for every vehicle or for none,
-    parseable URLs and mesh addresses, distinct system ids."""
-    from ..link.url import parse_url  # the URL grammar lives with the links
-
+    parseable mesh addresses, distinct system ids (the URLs' grammar depends on the vehicle's profile: the
+    loader checks them)."""
     n = v.count
     with_url = [e for e in v.fleet or () if e.url is not None]
     if with_url and v.base_port is not None:
@@ -603,11 +602,6 @@ def _link_problems(v: VehiclesConfig) -> list[Problem]:
             why = "is repeated" if e.id in seen else f"is out of range (vehicle ids run from 1 to {n})"
             problems.append((f"vehicles.fleet[{k}].id", f"id {e.id} {why}"))
         seen.add(e.id)
-        if e.url is not None:
-            try:
-                parse_url(e.url)
-            except ValueError as exc:
-                problems.append((f"vehicles.fleet[{k}].url", str(exc)))
         if e.mesh is not None and not _host_port(e.mesh):
             problems.append((f"vehicles.fleet[{k}].mesh", f"must be HOST:PORT with a port in 1..65535, got {e.mesh!r}"))
     if with_url and len(with_url) != n:

@@ -73,3 +73,13 @@ def test_a_run_directory_keeps_the_fleet_profiles(tmp_path):
     assert (run / "vehicles" / "crazyflie.yaml").is_file()
     before = lm.mission.altitudes(lm.profile.altitude)
     assert again.mission.altitudes(again.profile.altitude).tolist() == before.tolist()
+
+
+def test_urls_follow_each_vehicle_s_link(tmp_path, capsys):
+    radios = [{"id": i, "url": f"radio://0/80/2M/E7E7E7E7E{i}"} for i in range(1, 5)]
+    lm = load_mission(_mission(tmp_path, profile="crazyflie", fleet=radios))  # cflib URIs for Crazyflies
+    assert lm.fleet[3].url == "radio://0/80/2M/E7E7E7E7E4"
+    mixed = [*radios[:3], {"id": 4, "url": "radio://0/80/2M/E7E7E7E7E4", "profile": "px4_x500"}]
+    assert main(["check", str(_mission(tmp_path, profile="crazyflie", fleet=mixed))]) == 2
+    err = capsys.readouterr().err
+    assert "vehicles.fleet[3].url: unknown link URL 'radio://0/80/2M/E7E7E7E7E4'" in err  # a PX4 needs MAVLink

@@ -116,8 +116,8 @@ def test_a_lab_mission_flies_with_velocity_setpoints_and_the_collision_term(runs
     assert e["relative_localization"]["tail_mean"] < 0.1 and e["target_position"]["tail_mean"] < 0.05
     assert r.metrics["tail_min_separation_m"] > 0.3
     # The proximity sensor keeps them apart, if less than headless (0.33 m): the autopilot's velocity loop
-    # realises the collision term later. Measured 0.109 m at 9.1 s (0.086 m without the sensor); the lab's
-    # 0.08 m emergency stop never trips.
+    # realises the collision term later. Measured 0.309 m (0.109 m with the profile's former tau = 0.1 s); the
+    # lab's 0.08 m emergency stop never trips.
     assert not any(ev["event"] in ("collision_term_off", "emergency_stop") for ev in r.events)
     assert np.nanmin(r.series["min_separation"]) > 0.1
     log = dialect.mavlink_connection(str(r.run_dir / "vehicle2.tlog"))  # type: ignore[operator]
