@@ -41,6 +41,8 @@ class VehicleSettings:
     """``pymavlink`` or ``mavsdk``."""
     mesh: tuple[str, int]
     """(host, port) where this vehicle's agent takes its neighbours' messages."""
+    feed: str | None = None
+    """Where the vehicle's swarm sensors arrive, when not on its autopilot link."""
 
     def summary(self) -> dict[str, object]:
         """The settings as plain values, for ``swarmctl check``."""
@@ -49,6 +51,7 @@ class VehicleSettings:
             "url": self.url or "built-in SITL", "sysid": self.sysid if self.sysid is not None else "auto",
             "altitude_m": self.altitude_m, "setpoint": self.profile.setpoint, "max_speed": self.profile.max_speed,
             "max_accel": self.profile.max_accel, "mesh": f"{self.mesh[0]}:{self.mesh[1]}",
+            "feed": self.feed or "autopilot link",
         }
 
 
@@ -415,5 +418,5 @@ def _fleet(
         else:
             where = (mesh.host, mesh.base_port + i)
         out.append(VehicleSettings(id=vid, profile=prof, profile_path=prof_path, altitude_m=alt, url=url,
-                                   sysid=sysid, link=link, mesh=where))
+                                   sysid=sysid, link=link, mesh=where, feed=None if e is None else e.feed))
     return tuple(out), warnings

@@ -38,6 +38,11 @@ class VehicleEntry(Section):
     mesh: Str | None = None
     """``HOST:PORT`` where this vehicle's agent (``swarmctl agent``) takes its neighbours' messages; None: the
     mesh layout of ``comms.mesh`` (docs/deploy.md)."""
+    feed: Str | None = None
+    """``udpin:HOST:PORT`` where the vehicle's swarm sensors arrive when they are not on its autopilot link:
+    UWB_RANGE(_SET) and TARGET_DETECTION in the swarmctl dialect, sent with the vehicle's system id (a UWB
+    module's or a camera's bridge on the companion computer; a Crazyflie's feed). None: the autopilot link
+    (the emulator), or for a Crazyflie its default feed (docs/hardware.md)."""
 
 
 class VehiclesConfig(Section):
@@ -589,6 +594,8 @@ def _link_problems(v: VehiclesConfig) -> list[Problem]:
     """Per-vehicle settings: ids within 1..count and not repeated, a URL for every vehicle or for none,
     parseable mesh addresses, distinct system ids (the URLs' grammar depends on the vehicle's profile: the
     loader checks them)."""
+    from ..link.url import parse_url  # the URL grammar lives with the links
+
     n = v.count
     with_url = [e for e in v.fleet or () if e.url is not None]
     if with_url and v.base_port is not None:
@@ -602,6 +609,11 @@ def _link_problems(v: VehiclesConfig) -> list[Problem]:
             why = "is repeated" if e.id in seen else f"is out of range (vehicle ids run from 1 to {n})"
             problems.append((f"vehicles.fleet[{k}].id", f"id {e.id} {why}"))
         seen.add(e.id)
+        if e.feed is not None:
+            try:
+                parse_url(e.feed)
+            except ValueError as exc:
+                problems.append((f"vehicles.fleet[{k}].feed", str(exc)))
         if e.mesh is not None and not _host_port(e.mesh):
             problems.append((f"vehicles.fleet[{k}].mesh", f"must be HOST:PORT with a port in 1..65535, got {e.mesh!r}"))
     if with_url and len(with_url) != n:

@@ -867,7 +867,7 @@ def fleet_targets(loaded: Any) -> list[tuple[str, int, str | None]]:
     """(cflib URI, MAVLink system id, sensor feed) of each vehicle of a mission that names its
     Crazyflies (a :class:`~swarmctl.config.loader.LoadedMission`): the ``vehicles.fleet`` URLs, or
     ``udp://127.0.0.1:base_port + i`` (the emulator's Crazyflie personality started apart); the feeds
-    are :func:`default_feed`'s."""
+    are the fleet's ``feed`` URLs, else :func:`default_feed`'s."""
     base = loaded.mission.vehicles.base_port
     out = []
     for i, vehicle in enumerate(loaded.fleet):
@@ -875,7 +875,7 @@ def fleet_targets(loaded: Any) -> list[tuple[str, int, str | None]]:
         if uri is None:
             raise ConfigError(f"vehicle {i + 1} has no url", source=str(loaded.path), key="vehicles.fleet")
         sysid = int(vehicle.sysid) if vehicle.sysid is not None else i + 1
-        out.append((str(uri), sysid, default_feed(str(uri), i)))
+        out.append((str(uri), sysid, vehicle.feed or default_feed(str(uri), i)))
     return out
 
 

@@ -48,12 +48,14 @@ def phase_chunks(n_total: int) -> int:
     return max(1, math.ceil(n_total / PHASES_PER_MESSAGE))
 
 
-def chunks_at(step: int, n_total: int, per_step: int | None) -> range | list[int]:
-    """The chunk numbers sent at ``step``: all of them, or ``per_step`` in turn (staggered)."""
+def chunks_at(step: int, n_total: int, per_step: int | None, sender: int = 0) -> range | list[int]:
+    """The chunk numbers ``sender`` (vehicle index) sends at ``step``: all of them, or ``per_step`` in turn,
+    staggered by sender so that a receiver's neighbours send different chunks (the relayed phases then age
+    by about diameter + chunks steps instead of diameter x chunks; docs/large-swarms.md)."""
     total = phase_chunks(n_total)
     if per_step is None or per_step >= total:
         return range(total)
-    return [(step * per_step + c) % total for c in range(per_step)]
+    return [(step * per_step + c + sender) % total for c in range(per_step)]
 
 
 def state_specs(row: NDArray[np.float64], n_total: int, chunks: Sequence[int]) -> list[MessageSpec]:

@@ -123,7 +123,7 @@ def fleet_lines(lm: LoadedMission) -> list[str]:
         out.append(
             f"  {s['id']:>3}: {s['profile']} ({s['autopilot']}, {s['setpoint']} setpoints, {s['max_speed']:g} m/s, "
             f"{s['max_accel']:g} m/s^2), link {s['link']}, {s['url']}, sysid {s['sysid']}, "
-            f"altitude {s['altitude_m']:g} m, mesh {s['mesh']}"
+            f"altitude {s['altitude_m']:g} m, mesh {s['mesh']}, sensors {s['feed']}"
         )
     return out
 

@@ -43,10 +43,11 @@ from ..config.loader import LoadedMission
 from ..config.mission import HEADLESS_ONLY
 from ..core import graph
 from ..core.agent import AgentParams
-from ..core.messages import STAMP, AgentMessage, Inbox, empty_messages, plausible
+from ..core.messages import SENDER, STAMP, AgentMessage, Inbox, empty_messages, plausible
 from ..errors import ConfigError, LinkTimeout, SwarmctlError
+from ..link.autopilot import for_profile
 from ..link.base import GROUND_COMPID, GROUND_SYSID
-from ..link.mavlink_link import open_link
+from ..link.mavlink_link import MavlinkLink, open_link
 from ..link.mesh import Mesh, PeerTable, chunks_at, state_specs
 from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
@@ -62,6 +63,7 @@ from .fly import (
     flight_config,
     idle_measurements,
     loop_stats,
+    own_failsafe,
     quiet_collector,
 )
 from .params import agent_params
@@ -139,13 +141,14 @@ class MeshBus:
                 self.table.take(j, frame)
 
     def _complete(self, j: int, k: int) -> bool:
-        return self.table.complete(j, k, chunks_at(k, self.n_total, self.per_step))
+        return self.table.complete(j, k, chunks_at(k, self.n_total, self.per_step, j))
 
     def exchange(self, outbox: AgentMessage, alive: np.ndarray | None = None) -> Inbox:
         """Send this step's message; wait for the neighbours' of the same step; return the inbox (1, D)."""
         row = outbox.data[0]
         k = int(row[STAMP])
-        self.mesh.send(state_specs(row, self.n_total, chunks_at(k, self.n_total, self.per_step)))
+        me = int(row[SENDER])
+        self.mesh.send(state_specs(row, self.n_total, chunks_at(k, self.n_total, self.per_step, me)))
         self.sent += len(self.slots)
         start = self.clock.now()
         deadline = start + self.wait_s
@@ -352,6 +355,44 @@ class AgentResult:
     status: dict[str, Any]
 
 
+class WithFeed:
+    """A vehicle's autopilot link whose :meth:`drain` also returns what its local sensor feed brought (a UWB
+    module's or a camera's bridge sending the dialect's ranges and detections with the vehicle's id)."""
+
+    def __init__(self, link: MavlinkLink, feed: MavlinkLink) -> None:
+        self.link, self.feed = link, feed
+
+    @property
+    def sysid(self) -> int | None:
+        return self.link.sysid
+
+    @property
+    def stats(self) -> Any:
+        return self.link.stats
+
+    @property
+    def name(self) -> str:
+        return self.link.name
+
+    def send(self, specs: Sequence[Any]) -> None:
+        self.link.send(specs)
+
+    def drain(self) -> list[Any]:
+        return self.link.drain() + self.feed.drain()
+
+    def fileno(self) -> int | None:
+        # Ticks follow the autopilot (its positions, or the lockstep clock); the feed is read at each tick.
+        return self.link.fileno()
+
+    def flush(self) -> None:
+        self.link.flush()
+        self.feed.flush()
+
+    def close(self) -> None:
+        self.link.close()
+        self.feed.close()
+
+
 def _check_agent_mission(loaded: LoadedMission) -> None:
     for i, fault in enumerate(loaded.mission.faults):
         if fault.kind in HEADLESS_ONLY or fault.kind.startswith("message_"):
@@ -413,11 +454,17 @@ def run_agent(
         link = open_link(url, sysid=settings.sysid if settings.sysid is not None else (vehicle if sitl else None),
                          tlog=part.tlog if part is not None else None, wall_clock=clock.wall, signing=signing)
         closers.append(link.close)
+        if settings.feed is not None:
+            feed = open_link(settings.feed, sysid=own_sysid, wall_clock=clock.wall, signing=signing)
+            closers.append(feed.close)
+            link = WithFeed(link, feed)  # type: ignore[assignment]
         if part is not None:
             part._flushers.append(link.flush)
             closers.append(part.close)
-        v = VehicleIO(me, link, VehicleTelemetry(f"vehicle {vehicle}", (GROUND_SYSID, GROUND_COMPID)),
-                      settings.altitude_m)
+        profile = settings.profile
+        autopilot = for_profile(profile.autopilot, profile.velocity_time_constant)  # PX4 or ArduCopter, as fly
+        v = VehicleIO(me, link, VehicleTelemetry(f"vehicle {vehicle}", (GROUND_SYSID, GROUND_COMPID), autopilot),
+                      settings.altitude_m, autopilot, own_failsafe(loaded, profile, autopilot))
         cfg = config or flight_config(loaded)
         if not cfg.streams_hz:
             cfg = dataclasses.replace(cfg, streams_hz=stream_plan(REALTIME_POSITION_HZ if realtime else 10.0))

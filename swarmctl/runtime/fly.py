@@ -780,7 +780,7 @@ def vehicle_profiles(loaded: LoadedMission) -> list[VehicleProfile]:
     return [v.profile for v in loaded.fleet] if len(loaded.fleet) == n else [loaded.profile] * n
 
 
-def _own_failsafe(
+def own_failsafe(
     loaded: LoadedMission, profile: VehicleProfile, autopilot: Autopilot
 ) -> tuple[tuple[str, int | float], ...] | None:
     """A vehicle's failsafe parameters when they are not the flight's (a PX4 of the mission's profile: None)."""
@@ -880,7 +880,7 @@ def run_fly(
         autopilots = [for_profile(p.autopilot, p.velocity_time_constant) for p in profiles]
         vehicles = [
             VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own, autopilots[i]), altitudes[i],
-                      autopilots[i], _own_failsafe(loaded, profiles[i], autopilots[i]))
+                      autopilots[i], own_failsafe(loaded, profiles[i], autopilots[i]))
             for i in range(n)
         ]
         cfg = config or flight_config(loaded)

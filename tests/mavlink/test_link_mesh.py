@@ -81,6 +81,7 @@ def test_unsigned_or_foreign_packets_are_dropped(rng: np.random.Generator) -> No
 def test_staggered_chunks_merge_by_their_own_stamps(rng: np.random.Generator) -> None:
     n = 40  # three chunks; one per step in turn
     assert [list(chunks_at(k, n, 1)) for k in range(4)] == [[0], [1], [2], [0]]
+    assert [list(chunks_at(k, n, 1, sender=1)) for k in range(3)] == [[1], [2], [0]]  # staggered by sender
     base = free_port_block(2)
     a = Mesh(("127.0.0.1", base), sysid=2, peers={}, destinations=[("127.0.0.1", base + 1)])
     b = Mesh(("127.0.0.1", base + 1), sysid=1, peers={2: 1}, destinations=[])

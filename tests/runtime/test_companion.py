@@ -172,3 +172,32 @@ def test_agents_in_real_time_keep_the_10_hz_loop(swarm: Any) -> None:
         assert part["bus"]["delivered"] >= 0.95 * part["bus"]["sent"], part
         late = part["loop"]["formation"]
         assert late["later_than_period"] == 0 and late["p99_late_s"] <= 0.020, part["loop"]
+
+
+def test_a_local_sensor_feed_joins_the_autopilot_link() -> None:
+    """``vehicles.fleet[].feed``: a UWB module's or camera's bridge sends the dialect's messages with the
+    vehicle's system id to a local port; the agent's link drains them with the autopilot's."""
+    from swarmctl.link.mavlink_link import open_link
+    from swarmctl.runtime.companion import WithFeed
+
+    base = free_port_block(2)
+    autopilot = open_link(f"udpin:127.0.0.1:{base}", sysid=2)
+    feed = open_link(f"udpin:127.0.0.1:{base + 1}", sysid=2)
+    bridge = open_link(f"udpout:127.0.0.1:{base + 1}", source=(2, 158))  # the vehicle's id, a peripheral's
+    stranger = open_link(f"udpout:127.0.0.1:{base + 1}", source=(9, 158))
+    link = WithFeed(autopilot, feed)
+    try:
+        detection = ("TARGET_DETECTION", {"time_usec": 5, "x": 1.0, "y": 2.0, "z": 3.0, "position_std": 0.1,
+                                          "flags": 1})
+        bridge.send([detection])
+        stranger.send([detection])
+        got: list = []
+        deadline = time.monotonic() + 2.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.02)
+            got = link.drain()
+        assert [(m.get_type(), m.get_srcSystem(), m.y) for m in got] == [("TARGET_DETECTION", 2, 2.0)]
+        assert link.sysid == 2 and link.fileno() == autopilot.fileno()
+    finally:
+        for x in (link, bridge, stranger):
+            x.close()
