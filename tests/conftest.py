@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import fcntl
+import os
 import random
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -45,3 +48,28 @@ def free_port_block(n: int) -> int:
             for s in socks:
                 s.close()
     raise RuntimeError("no free port block")
+
+
+@pytest.fixture(autouse=True)
+def _realtime_runs_alone(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Under pytest-xdist (``pytest -n 2``), a test marked ``realtime`` runs alone.
+
+    Its numbers depend on the wall clock (late ticks, messages in their period), which the other worker's
+    lockstep flights would take from it on two cores. It holds a lock file exclusively and every other test
+    shares it; a turnstile taken first keeps a waiting real-time test from being starved by the shared holders.
+    """
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        yield
+        return
+    locks = tmp_path_factory.getbasetemp().parent  # shared by the workers of one session
+    alone = request.node.get_closest_marker("realtime") is not None
+    with open(locks / "turnstile.lock", "a") as gate, open(locks / "realtime.lock", "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        finally:
+            fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)

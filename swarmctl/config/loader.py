@@ -412,6 +412,10 @@ def _fleet(
         if v.base_port is not None:
             url, sysid = f"udpin:127.0.0.1:{v.base_port + i}", vid
         link = (e.link if e is not None else None) or v.link or getattr(prof, "link", None) or "pymavlink"
+        if link == "mavsdk" and prof.autopilot != "px4":
+            where = f"{key}.link" if e is not None and e.link is not None else "vehicles.link"
+            raise ConfigError(f"vehicle {vid}: link: mavsdk drives PX4 vehicles; its profile {prof.name} is "
+                              f"{prof.autopilot} (use link: pymavlink)", source=str(path), key=where)
         if e is not None and e.mesh is not None:
             host, _, port = e.mesh.rpartition(":")
             where = (host, int(port))

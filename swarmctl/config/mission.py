@@ -616,10 +616,9 @@ def _link_problems(v: VehiclesConfig) -> list[Problem]:
                 problems.append((f"vehicles.fleet[{k}].feed", str(exc)))
         if e.mesh is not None and not _host_port(e.mesh):
             problems.append((f"vehicles.fleet[{k}].mesh", f"must be HOST:PORT with a port in 1..65535, got {e.mesh!r}"))
-    if with_url and len(with_url) != n:
-        have = {e.id for e in with_url}
-        missing = min(set(range(1, n + 1)) - have)
-        problems.append(("vehicles.fleet", f"give a url for every vehicle or for none: vehicle {missing} has none"))
+    lacking = sorted(set(range(1, n + 1)) - {e.id for e in with_url}) if with_url else []
+    if lacking:
+        problems.append(("vehicles.fleet", f"give a url for every vehicle or for none: vehicle {lacking[0]} has none"))
     sysids = [e.sysid for e in v.fleet or () if e.sysid is not None]
     for s in sorted(set(sysids)):
         if sysids.count(s) > 1:

@@ -524,11 +524,10 @@ def attach(
     if not any(use):
         return list(links), lambda: None
     for i, (link, on) in enumerate(zip(links, use, strict=True)):
-        autopilot = loaded.fleet[i].profile.autopilot
-        if on and (autopilot == "ardupilot" or not isinstance(link, MavlinkLink)):
+        # The loader refuses link: mavsdk for ArduPilot and Crazyflie profiles; this is the link's own side.
+        if on and not isinstance(link, MavlinkLink):
             raise ConfigError(
-                f"vehicle {i + 1}: link: mavsdk drives PX4 vehicles over MAVLink; its profile "
-                f"{loaded.fleet[i].profile.name} is {autopilot} (use link: pymavlink)",
+                f"vehicle {i + 1}: link: mavsdk drives PX4 vehicles over MAVLink (use link: pymavlink)",
                 source=str(loaded.path),
                 key="vehicles.link",
             )

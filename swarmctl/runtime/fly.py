@@ -825,14 +825,6 @@ def run_fly(
     # Crazyflie personality in real time; lockstep keeps the PX4 stand-in with the Crazyflie's limits.
     cflib = loaded.profile.autopilot == "crazyflie" and (external or realtime)
     realtime = realtime or cflib
-    if external and loaded.profile.autopilot not in ("px4", "ardupilot", "crazyflie"):
-        # The built-in emulator flies any profile as a PX4 vehicle with that airframe's limits;
-        # real vehicles must speak PX4's offboard protocol.
-        raise ConfigError(
-            f"swarmctl fly flies PX4 vehicles; profile {loaded.profile.name} is {loaded.profile.autopilot}",
-            source=str(loaded.path),
-            key="vehicles.profile",
-        )
     for i, fault in enumerate(m.faults):
         if fault.kind in HEADLESS_ONLY or external:
             where = "real vehicles" if external else "the emulator (its odometry is its exact state)"

@@ -190,6 +190,7 @@ def test_a_refused_arm_is_a_command_rejected_naming_the_command_and_the_reason(r
     assert not r.emu.vehicle(0).armed
 
 
+@pytest.mark.realtime
 def test_in_real_time_calls_are_polled_while_the_link_is_drained(rig: Callable[..., Rig]) -> None:
     r = rig(lockstep=False)
     call = r.link.arm()

@@ -57,6 +57,7 @@ def _last_tlog_stamp(path: Path) -> float:
     return last
 
 
+@pytest.mark.realtime
 def test_kill_9_mid_flight_leaves_a_readable_run(tmp_path: Path) -> None:
     run_dir = tmp_path / "killed"
     proc = subprocess.Popen(

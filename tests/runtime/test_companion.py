@@ -154,6 +154,7 @@ def test_a_killed_agent_leaves_its_vehicle_to_its_failsafes_and_the_others_re_fo
     assert m["tail_min_separation_m"] > 2.0
 
 
+@pytest.mark.realtime
 @pytest.mark.slow
 def test_agents_in_real_time_keep_the_10_hz_loop(swarm: Any) -> None:
     vehicles = {**yaml.safe_load((MISSIONS / "track.yaml").read_text())["vehicles"], "altitude": 3.0}

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import yaml
 
 from swarmctl.link import commands as cmds
@@ -39,6 +40,7 @@ def _formation_started(run_dir: Path) -> bool:
                for line in path.read_text().split("\n")[:-1] if line)
 
 
+@pytest.mark.realtime
 def test_swarmctl_killed_mid_flight_every_vehicle_holds_then_lands(tmp_path: Path) -> None:
     base = free_port_block(N)
     doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())

@@ -250,6 +250,7 @@ def test_lockstep_runs_are_deterministic(runs: Any) -> None:
     assert (a.run_dir / "timeseries.csv").read_bytes() == (b.run_dir / "timeseries.csv").read_bytes()  # type: ignore
 
 
+@pytest.mark.realtime
 def test_realtime_keeps_its_10_hz_loop_and_converges_as_in_lockstep(runs: Any) -> None:
     rt = runs("track", realtime=True, duration=20)
     _completed(rt, slip_steps=1)
@@ -376,12 +377,14 @@ def test_fly_and_sitl_help_and_bad_input(tmp_path: Path, capsys: pytest.CaptureF
     assert main(["fly", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "vehicles.fleet[0].url: unknown link URL 'http://x'" in err
-    doc["vehicles"]["profile"] = "crazyflie"
+    doc["vehicles"]["profile"] = "ardupilot_copter"
     doc["vehicles"]["fleet"] = None
-    doc["vehicles"]["base_port"] = 14540  # real vehicles: they must be PX4 (the built-in SITL flies any)
+    doc["vehicles"]["link"] = "mavsdk"  # MAVSDK drives PX4 only: refused on loading, before any process starts
     bad.write_text(yaml.safe_dump(doc))
     assert main(["fly", str(bad), "--out", str(tmp_path / "r")]) == 2
-    assert "swarmctl fly flies PX4 vehicles; profile crazyflie is crazyflie" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "vehicles.link: vehicle 1: link: mavsdk drives PX4 vehicles" in err
+    assert not (tmp_path / "r").exists()
 
 
 def test_sitl_serves_n_vehicles_until_ctrl_c() -> None:

@@ -26,6 +26,7 @@ from tests.conftest import MISSIONS, mission  # noqa: E402
 PER_VEHICLE = ["connected", "preflight_ok", "arm", "takeoff", "at_altitude", "offboard", "land", "landed", "disarmed"]
 
 
+@pytest.mark.realtime
 def test_four_crazyflies_fly_the_lab_mission_through_cflib(tmp_path: Path) -> None:
     r = run_fly(mission("lab_crazyflie"), tmp_path / "run", realtime=True)
     m = r.metrics
