@@ -352,6 +352,9 @@ class Emulator:
         self._links: list[_Link] = []
         self._selector = selectors.DefaultSelector()
         self._foreign_sysids: set[int] = set()
+        """System ids whose first word was an autopilot's HEARTBEAT: everything they send is ignored."""
+        self._client_sysids: set[int] = set()
+        """System ids that have sent a message the emulator handles (a command, a setpoint, an ack)."""
         self._clients: dict[tuple[int, int, int], _Client] = {}
         self._param_jobs: list[_ParamListJob] = []
         self._last_param_burst = 0.0
@@ -908,9 +911,12 @@ class Emulator:
         if msg.sysid in self._foreign_sysids:
             return
         if msg.msgid == 0 and msg.fields["autopilot"] != MAV_AUTOPILOT_INVALID and msg.fields["type"] != MAV_TYPE_GCS:
-            # Another autopilot (e.g. a different simulator sending to our port, or one of our own
-            # vehicles looped back): never a client of ours.
-            self._foreign_sysids.add(msg.sysid)
+            # Another autopilot (e.g. a different simulator sending to our port, or one of our own vehicles
+            # looped back): never a client of ours. A system id that has already been a client keeps its
+            # standing: one forged HEARTBEAT with a ground station's id must not cut that station off (found
+            # by fuzzing).
+            if msg.sysid not in self._client_sysids:
+                self._foreign_sysids.add(msg.sysid)
             return
         if msg.compid == 1 and msg.sysid in self._sysid_to_vehicle:
             return  # an autopilot of this emulator heard back; not a client
@@ -921,6 +927,7 @@ class Emulator:
         handler = self._handlers.get(msg.msgid)
         if handler is None:
             return
+        self._client_sysids.add(msg.sysid)
         try:
             handler(link, addr, msg)
         except Exception:  # a malformed message must never stop the other vehicles

@@ -14,7 +14,7 @@ import yaml
 
 from swarmctl.mavlink import dialect
 from swarmctl.runtime.fly import FlyResult, run_fly
-from tests.conftest import MISSIONS, mission
+from tests.conftest import MISSIONS, ROOT, mission
 
 PER_VEHICLE = [
     "connected",
@@ -104,3 +104,14 @@ def test_the_tlog_holds_ardupilot_traffic(flight: FlyResult) -> None:
     assert masks.get(3135) == 1500 and set(masks) <= {3135, 3576}  # accelerations, a few holds before them
     assert acked == {22, 176, 400, 511, 512}  # takeoff, modes, arming, streams, home: setpoints never
     assert params["FS_GCS_ENABLE"] == (5.0, 2) and params["GUID_TIMEOUT"] == (1.0, 9)  # values, C-cast
+
+
+def test_the_shipped_arducopter_mission_is_track_yaml() -> None:
+    """missions/track_ardupilot.yaml is what this test flies: track.yaml with the ArduCopter profile."""
+    track = yaml.safe_load((MISSIONS / "track.yaml").read_text())
+    ardu = yaml.safe_load((MISSIONS / "track_ardupilot.yaml").read_text())
+    assert ardu["vehicles"] == _vehicles()
+    assert {k: v for k, v in ardu.items() if k not in ("name", "vehicles")} == {
+        k: v for k, v in track.items() if k not in ("name", "vehicles")
+    }
+    assert (ROOT / "vehicles" / "ardupilot_copter.yaml").is_file()

@@ -213,7 +213,8 @@ def test_the_watchdogs_spare_high_level_flight_only(swarm: Any, connect: Any) ->
         time.sleep(0.01)
     assert 0.45 < seen["b level"] < 0.7  # the commander watchdog levels it after 0.5 s
     assert 1.9 < seen["b off"] < 2.2  # and stops its motors after 2 s
-    assert 0.95 < seen["c locked"] < 1.2 and not armed.motors[0]  # 1 s after the last ping
+    # 1 s after the last ping, which left up to one ping period before ``quiet`` (measured 0.946-1.0 s).
+    assert 0.85 < seen["c locked"] < 1.2 and not armed.motors[0]
     assert a.setpoint_kind == "takeoff" and a.hl_active and s.motors[0]  # 2.4 s without a packet: still up
     assert s.positions_world()[0, 2] == pytest.approx(-0.5, abs=0.05)
     assert cfc.supervisor.is_locked

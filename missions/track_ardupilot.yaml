@@ -1,0 +1,38 @@
+# track.yaml flown by ArduCopter vehicles (vehicles/ardupilot_copter.yaml): GUIDED, acceleration targets
+# (3135) led by the profile's lag, altitude held by a vertical correction (docs/flying.md, "ArduPilot vehicles").
+# Everything but the name and the profile is track.yaml's (tests/runtime/test_fly_ardupilot.py checks it).
+name: track-ardupilot
+seed: 1
+duration: 150                   # s
+period: 0.1                     # T, s
+vehicles:
+  profile: ardupilot_copter
+  count: 4
+  initial_positions: [[1, -3], [-3, 1], [-1, 2], [-2, -1]]   # m, world frame (simulation only)
+  altitude: 15                  # m
+topology:
+  kind: ring
+  weight: 0.3333                # a_ij
+  target_weight: 0.3333         # a_i0
+target:
+  initial_position: [0, 0]
+  motion: {kind: constant_velocity, velocity: [1, 0]}
+formation:
+  radius: 4                     # rho, m
+  phase_step: 0.05              # delta theta, rad per step
+estimator:
+  rlse: {forgetting: 0.9, gamma0: 1.0}
+  dkf: {consensus_gain: 0.1, p0: 1.0, target_process_noise: 0.04, vehicle_process_noise: 0.001}
+controller:
+  kp: 0.9
+  kv: 0.5
+  u_max: 0.7                    # U_trac, m/s^2
+  setpoint: acceleration
+sensors:
+  odometry_noise: 0.01          # std, m per step (R_i = 1e-4 I)
+  range_noise: 0.01             # std, m
+  target_noise: 0.01            # std, m
+  camera_fov_deg: 90
+world:
+  process_noise: 0.001          # Q_i
+metrics: {tail_fraction: 0.25, settle_threshold: 0.4}
