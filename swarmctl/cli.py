@@ -346,7 +346,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
                       base_port=args.base_port, lockstep=args.lockstep, truth=args.truth,
                       exit_with_parent=args.exit_with_parent, signing_key_file=args.signing_key_file,
                       signing_key_env=args.signing_key_env, require_signing=args.require_signing,
-                      shared_port=args.shared_port, out=lambda line: print(line, flush=True))
+                      shared_port=args.shared_port, autopilot=args.autopilot, arming_delay_s=args.arming_delay,
+                      out=lambda line: print(line, flush=True))
 
 
 def _int_in(low: int, high: int, what: str) -> Callable[[str], int]:
@@ -593,6 +594,10 @@ def parser() -> argparse.ArgumentParser:
                         "(SWARM_STEP / SWARM_STEP_ACK); real time by default")
     t.add_argument("--seed", type=_seed, help="override the mission's seed (target and sensor noise)")
     t.add_argument("--truth", type=Path, metavar="FILE", help="write the world's ground truth (.npz) on exit")
+    t.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
+                   help="with --vehicles: every vehicle's personality (a mission's vehicles take their profile's)")
+    t.add_argument("--arming-delay", type=_positive_float, metavar="S",
+                   help="ArduCopter personality: sim seconds after boot before it is armable (default 42, as SITL)")
     t.add_argument("--exit-with-parent", action="store_true",
                    help="exit when standard input closes (how 'swarmctl fly' runs it)")
     sg = t.add_argument_group("signing", "MAVLink 2 message signing (docs/safety.md); the key is never taken on "
