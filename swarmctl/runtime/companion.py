@@ -61,6 +61,7 @@ from .fly import (
     LockstepLoop,
     RealtimeLoop,
     flight_config,
+    hold_in_place,
     idle_measurements,
     loop_stats,
     own_failsafe,
@@ -314,6 +315,10 @@ class PartWriter:
         self._last = -math.inf
         self._flushers: list[Callable[[], None]] = []
 
+    def add_flusher(self, flush: Callable[[], None]) -> None:
+        """Also call ``flush`` (the vehicle's tlog) whenever the part is saved."""
+        self._flushers.append(flush)
+
     @property
     def tlog(self) -> Path:
         return self.dir / f"vehicle{self.vid}.tlog"
@@ -439,7 +444,14 @@ def run_agent(
     peers = {sysid_of(loaded, j): j for j in range(n) if j != me}
     destinations = [loaded.fleet[i].mesh for i in listeners(full, me)]
     part = PartWriter(run_dir, vehicle, loaded, overrides, clock.wall) if run_dir is not None else None
-    net = Mesh(mesh or settings.mesh, own_sysid, peers, destinations, signing, clock.wall)
+    closers: list[Callable[[], None]] = [part.close] if part is not None else []
+    try:
+        net = Mesh(mesh or settings.mesh, own_sysid, peers, destinations, signing, clock.wall)
+    except BaseException:
+        for close in closers:
+            close()
+        raise
+    closers.append(net.close)
     barrier_box: list[StartBarrier] = []
     bus = MeshBus(net, full.select(np.array([me])), clock=clock,
                   wait_s=m.comms.mesh.step_wait if not realtime else REALTIME_MESH_WAIT * m.period,
@@ -449,7 +461,7 @@ def run_agent(
     # A compiled engine loads in its first call (seconds): now, not in formation step 0, where the
     # emulator would drop a client that long silent.
     agents.warm_up(idle_measurements(agents.params, m.controller.collision is not None))
-    closers: list[Callable[[], None]] = [net.close]
+    v: VehicleIO | None = None
     try:
         link = open_link(url, sysid=settings.sysid if settings.sysid is not None else (vehicle if sitl else None),
                          tlog=part.tlog if part is not None else None, wall_clock=clock.wall, signing=signing)
@@ -459,8 +471,7 @@ def run_agent(
             closers.append(feed.close)
             link = WithFeed(link, feed)  # type: ignore[assignment]
         if part is not None:
-            part._flushers.append(link.flush)
-            closers.append(part.close)
+            part.add_flusher(link.flush)
         profile = settings.profile
         autopilot = for_profile(profile.autopilot, profile.velocity_time_constant)  # PX4 or ArduCopter, as fly
         v = VehicleIO(me, link, VehicleTelemetry(f"vehicle {vehicle}", (GROUND_SYSID, GROUND_COMPID), autopilot),
@@ -514,6 +525,10 @@ def run_agent(
         if part is not None:
             part.save(agents, formation, final, force=True)
         return AgentResult(vehicle, agents.rec.count, error, stop.is_set(), part.dir if part else None, final)
+    except KeyboardInterrupt:  # a second Ctrl-C: hold where it is, once, and abort (what was recorded stays)
+        if v is not None:
+            hold_in_place([v])
+        raise
     finally:
         for close in reversed(closers):
             close()

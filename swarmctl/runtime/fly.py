@@ -703,7 +703,7 @@ def _links_of(loaded: LoadedMission, run_dir: Path | None, clock: Clock) -> list
     return links
 
 
-def _hold_in_place(vehicles: Sequence[VehicleIO]) -> None:
+def hold_in_place(vehicles: Sequence[VehicleIO]) -> None:
     """Ask every vehicle to hold where it is (PX4 Hold), once, without waiting: the operator aborted."""
     for v in vehicles:
         try:
@@ -934,7 +934,7 @@ def run_fly(
             child.stop()
     except BaseException as exc:  # a second Ctrl-C, or a bug: stop the emulator now (it would go with us anyway)
         if isinstance(exc, KeyboardInterrupt):
-            _hold_in_place(vehicles)
+            hold_in_place(vehicles)
         if child is not None:
             child.kill()
         out.close()  # what was recorded so far stays readable
