@@ -79,9 +79,10 @@ def _serve_until_interrupted(viewers: Any, term: Any) -> None:
 
     if not viewers.serving:
         return
-    term.note(f"swarmctl: serving the dashboard at {viewers.web_url} until Ctrl-C")
     done = threading.Event()
+    # The handlers first: whoever reads the line below may signal us at once.
     handlers = {sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    term.note(f"swarmctl: serving the dashboard at {viewers.web_url} until Ctrl-C")
     try:
         while viewers.serving and not done.wait(0.2):
             pass
