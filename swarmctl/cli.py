@@ -22,7 +22,26 @@ EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The mission overrides of the command line: ``--set KEY=VALUE`` (dotted keys), ``--seed``, ``--duration``."""
     out: dict[str, Any] = {}
+    sets = getattr(args, "set", None) or []
+    if sets:
+        from .config.loader import read_yaml
+        from .sweep import Setting, overrides_for
+
+        point: dict[str, Any] = {}
+        for text in sets:
+            try:
+                setting = Setting.parse(text)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
+            if len(setting.values) != 1:
+                raise ConfigError(f"{text!r}: one value per key (swarmctl sweep takes several)", source="--set")
+            point[setting.key] = setting.values[0]
+        raw = read_yaml(args.mission)
+        out = overrides_for(raw, point, 0)
+        if "seed" not in point:
+            del out["seed"]  # overrides_for always sets one; here the mission's own stays
     if getattr(args, "seed", None) is not None:
         out["seed"] = args.seed
     if getattr(args, "duration", None) is not None:
@@ -41,7 +60,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     from .config import load_mission
     from .report import check_lines
 
-    lm = load_mission(args.mission)
+    lm = load_mission(args.mission, _overrides(args))
     for line in check_lines(lm):
         print(line)
     return EXIT_OK
@@ -399,8 +418,15 @@ def _viewer_ports(p: argparse.ArgumentParser) -> None:
                    help=f"loopback port of the web viewer with --serve (default {DEFAULT_WEB_PORT})")
 
 
+def _set_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a mission key, dotted, the value read as YAML (repeatable), e.g. "
+                        "--set vehicles.profile=ardupilot_copter --set controller.kp=0.5")
+
+
 def _run_args(p: argparse.ArgumentParser, duration_help: str) -> None:
     """The options ``sim`` and ``fly`` share (after MISSION): overrides, output, engine, dashboard."""
+    _set_arg(p)
     p.add_argument("--seed", type=_seed, help="override the mission's seed")
     p.add_argument("--duration", type=_positive_float, metavar="S", help=duration_help)
     p.add_argument("--out", type=Path, metavar="DIR", help="run directory (default: runs/<name>-<time>/)")
@@ -440,6 +466,7 @@ def parser() -> argparse.ArgumentParser:
                                    "interval for k_v, the circling speed and the speed the vehicles need. "
                                    "Exit 2 if the mission is invalid.")
     c.add_argument("mission", type=Path, help="mission file (YAML)")
+    _set_arg(c)
     c.set_defaults(func=cmd_check)
 
     s = sub.add_parser("sim", help="run a mission headless, in process, as fast as possible",
@@ -494,6 +521,7 @@ def parser() -> argparse.ArgumentParser:
     a.add_argument("--mesh", type=_mesh_address, metavar="HOST:PORT",
                    help="where this agent listens for its neighbours (default: the mission's comms.mesh)")
     a.add_argument("--realtime", action="store_true", help="run on the wall clock (real vehicles)")
+    _set_arg(a)
     a.add_argument("--seed", type=_seed, help="override the mission's seed (every agent must use the same)")
     a.add_argument("--duration", type=_positive_float, metavar="S", help="override the formation's duration, s")
     a.add_argument("--out", type=Path, metavar="DIR",

@@ -205,3 +205,17 @@ def test_serve_binds_loopback_and_stops_on_sigterm(tmp_path):
         if proc.poll() is None:
             proc.kill()
         proc.communicate()
+
+
+def test_set_overrides_dotted_mission_keys(capsys):
+    path = str(MISSIONS / "track.yaml")
+    assert main(["check", path, "--set", "vehicles.profile=ardupilot_copter", "--set", "controller.kv=0.6"]) == 0
+    out = capsys.readouterr().out
+    assert "4 x ardupilot_copter" in out and "k_v = 0.6: satisfied" in out
+    assert "1: ardupilot_copter (ardupilot," in out
+    for argv, fragment in ((["--set", "controller.kp=fast"], f"{path}: controller.kp: must be a number"),
+                           (["--set", "controller.kp=1,2"], "one value per key"),
+                           (["--set", "nokey"], "expected KEY=VALUE")):
+        assert main(["check", path, *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and fragment in err, err
