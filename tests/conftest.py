@@ -30,14 +30,15 @@ def rng():
     return np.random.default_rng(20261213)
 
 
-def free_port_block(n: int) -> int:
-    """A base port B with B..B+n-1 and B+40..B+40+n-1 free on loopback (the emulator's layout)."""
+def free_port_block(n: int, offset: int = 40) -> int:
+    """A base port B with B..B+n-1 and B+offset..B+offset+n-1 free on loopback (the emulator's layout: 40;
+    the Crazyflie personality's sensor feeds: its FEED_OFFSET)."""
     rng = random.Random()
-    for _ in range(100):
+    for _ in range(200):
         base = rng.randrange(20000, 31000)
         socks = []
         try:
-            for port in [*range(base, base + n), *range(base + 40, base + 40 + n)]:
+            for port in [*range(base, base + n), *range(base + offset, base + offset + n)]:
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 socks.append(s)
                 s.bind(("127.0.0.1", port))

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from sitl.crazyflie.server import BASE_PORT, CrazyflieSwarm, SwarmConfig
 from sitl.mavlink.sensing import ExactSensors, SwarmSensorProvider
+from sitl.mavlink.serve import watch_parent
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,14 +67,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _watch_stdin(stop: threading.Event) -> None:
-    try:
-        while sys.stdin.buffer.read(4096):
-            pass
-    except (OSError, ValueError):
-        pass
-    stop.set()
-
 
 def main(argv: Sequence[str] | None = None, out: Callable[[str], None] = lambda s: print(s, flush=True)) -> int:
     args = build_parser().parse_args(argv)
@@ -113,7 +106,7 @@ def main(argv: Sequence[str] | None = None, out: Callable[[str], None] = lambda 
             sensors = ExactSensors(target_world=args.target)
     stop = threading.Event()
     if args.exit_with_parent:
-        threading.Thread(target=_watch_stdin, args=(stop,), daemon=True, name="parent-watch").start()
+        watch_parent(stop)
     try:
         swarm = CrazyflieSwarm(config, sensors)
     except OSError as exc:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -10,6 +11,21 @@ from collections.abc import Callable, Sequence
 from sitl.mavlink.config import ClockMode, EmulatorConfig, PortLayout
 from sitl.mavlink.emulator import Emulator
 from sitl.mavlink.sensing import ExactSensors, SwarmSensorProvider
+
+
+def watch_parent(stop: threading.Event) -> None:
+    """Set ``stop`` once standard input closes (the parent that runs this emulator is done or gone); starts
+    a daemon thread and returns."""
+
+    def watch() -> None:
+        try:
+            while sys.stdin.buffer.read(4096):
+                pass
+        except (OSError, ValueError):
+            pass
+        stop.set()
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
 def describe(emulator: Emulator) -> list[str]:

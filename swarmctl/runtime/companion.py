@@ -60,12 +60,12 @@ from .fly import (
     Formation,
     LockstepLoop,
     RealtimeLoop,
+    drive,
     flight_config,
     hold_in_place,
     idle_measurements,
     loop_stats,
     own_failsafe,
-    quiet_collector,
 )
 from .params import agent_params
 from .run import SwarmAgents, run_metrics
@@ -507,19 +507,7 @@ def run_agent(
             if part is not None:
                 part.save(agents, formation, {**status(), "finished": False})
 
-        loop_error: SwarmctlError | None = None
-        gen = flight.run()
-        try:
-            with quiet_collector():
-                if isinstance(loop, LockstepLoop):
-                    loop.run(gen, on_tick)
-                else:
-                    loop.run(gen, on_tick, lambda: flight.phase)
-        except SwarmctlError as exc:
-            loop_error = exc
-            flight.event("error", kind="error", message=str(exc))
-            gen.close()
-        error = loop_error or flight.error
+        error = drive(loop, flight, on_tick) or flight.error
         final = {**status(), "finished": True, "completed": error is None, "interrupted": stop.is_set(),
                  "error": None if error is None else str(error), "loop": loop_stats(loop, m.period)}
         if part is not None:

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import os
 import random
-import select
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -23,7 +21,7 @@ from typing import Any
 from ..config.loader import LoadedMission
 from ..errors import LinkError
 from ..link.crazyflie import FEED_OFFSET, CrazyflieLink, CrazyflieSettings, close_links, connect_links, make_links
-from .sitl_child import PORT_RANGE, READY_TIMEOUT_S, EmulatorProcess, _free
+from .sitl_child import PORT_RANGE, EmulatorProcess, _free
 
 
 class CrazyflieProcess(EmulatorProcess):
@@ -90,7 +88,7 @@ class CrazyflieProcess(EmulatorProcess):
         close_links(self.links)
         super().stop(timeout_s, pump)
 
-    def _launch(self, mission: Path, base: int) -> bool:
+    def _command(self, mission: Path, base: int) -> tuple[list[str], dict[str, str]]:
         cmd = [
             sys.executable,
             "-m",
@@ -105,30 +103,4 @@ class CrazyflieProcess(EmulatorProcess):
             str(self.truth_path),
             "--exit-with-parent",
         ]
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        log = open(self.log_path, "wb")  # the child inherits it; our copy is closed below
-        try:
-            self.proc = subprocess.Popen(
-                cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env, start_new_session=True
-            )
-        finally:
-            log.close()
-        assert self.proc.stdout is not None
-        fd = self.proc.stdout.fileno()
-        buf = b""
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline:
-            ready, _, _ = select.select([fd], [], [], 0.1)
-            if ready:
-                chunk = os.read(fd, 65536)
-                if not chunk:
-                    break  # it exited before it was ready
-                buf += chunk
-                if sum(1 for line in buf.split(b"\n")[:-1] if line.startswith(b"vehicle ")) >= self.n:
-                    return True
-            elif self.proc.poll() is not None:
-                break
-        self.stop(timeout_s=2.0)
-        return False
+        return cmd, dict(os.environ)

@@ -649,6 +649,23 @@ class Formation:
                          if f.at <= t + 1e-9 and (f.restarts_at is None or t + 1e-9 < f.restarts_at))
 
 
+def drive(loop: LockstepLoop | RealtimeLoop, flight: Flight, on_tick: Callable[[], None]) -> SwarmctlError | None:
+    """Run the flight's sequence on ``loop`` (the collector kept quiet); returns the loop's own failure, if any
+    (the sequence's failures are ``flight.error``)."""
+    gen = flight.run()
+    try:
+        with quiet_collector():
+            if isinstance(loop, LockstepLoop):
+                loop.run(gen, on_tick)
+            else:
+                loop.run(gen, on_tick, lambda: flight.phase)
+    except SwarmctlError as exc:  # the loop itself failed: no more ticks, nothing more can be flown
+        flight.event("error", kind="error", message=str(exc))
+        gen.close()
+        return exc
+    return None
+
+
 def idle_measurements(params: AgentParams, proximity: bool) -> Measurements:
     """A batch's measurements of a step with nothing measured (to load a compiled engine)."""
     b, d = params.batch, params.nbr.shape[1]
@@ -913,18 +930,7 @@ def run_fly(
                 progress(FlyStatus(flight.phase, loop.flight_time(), k, m.steps, rtf, formation.tracking_est_m,
                                    tuple(v.tel.mode or "?" for v in vehicles), rows[0], eta))
 
-        loop_error: SwarmctlError | None = None
-        gen = flight.run()
-        try:
-            with quiet_collector():
-                if isinstance(loop, LockstepLoop):
-                    loop.run(gen, on_tick)
-                else:
-                    loop.run(gen, on_tick, lambda: flight.phase)
-        except SwarmctlError as exc:  # the loop itself failed: no more ticks, nothing more can be flown
-            loop_error = exc
-            flight.event("error", kind="error", message=str(exc))
-            gen.close()
+        loop_error = drive(loop, flight, on_tick)
         sim_end, wall_end = loop.flight_time(), clock.now()
         out.poll(force=True)  # every live row out before the truth overwrites the recorder
         if child is not None:

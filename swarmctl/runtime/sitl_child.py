@@ -151,27 +151,8 @@ class EmulatorProcess:
         raise LinkError(f"cannot start the built-in emulator: {last_error}")
 
     def _launch(self, mission: Path, base: int) -> bool:
-        cmd = [
-            sys.executable,
-            "-m",
-            "swarmctl",
-            "sitl",
-            str(mission),
-            "--base-port",
-            str(base),
-            "--truth",
-            str(self.truth_path),
-            "--exit-with-parent",
-        ]
-        if self.lockstep:
-            cmd.append("--lockstep")
-        if self.shared_port:
-            cmd.append("--shared-port")
-        env = dict(os.environ)
-        env.pop(KEY_ENV, None)
-        if self.signing is not None:
-            cmd += ["--signing-key-env", KEY_ENV] + (["--require-signing"] if self.signing.require else [])
-            env[KEY_ENV] = self.signing.key.hex()
+        """Start the child on ports from ``base``; True once it announced every vehicle."""
+        cmd, env = self._command(mission, base)
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         log = open(self.log_path, "wb")  # the child inherits it; our copy is closed below
@@ -203,6 +184,31 @@ class EmulatorProcess:
                 break
         self.stop(timeout_s=2.0)
         return False
+
+    def _command(self, mission: Path, base: int) -> tuple[list[str], dict[str, str]]:
+        """The child's command line and environment (a subclass runs another emulator)."""
+        cmd = [
+            sys.executable,
+            "-m",
+            "swarmctl",
+            "sitl",
+            str(mission),
+            "--base-port",
+            str(base),
+            "--truth",
+            str(self.truth_path),
+            "--exit-with-parent",
+        ]
+        if self.lockstep:
+            cmd.append("--lockstep")
+        if self.shared_port:
+            cmd.append("--shared-port")
+        env = dict(os.environ)
+        env.pop(KEY_ENV, None)
+        if self.signing is not None:
+            cmd += ["--signing-key-env", KEY_ENV] + (["--require-signing"] if self.signing.require else [])
+            env[KEY_ENV] = self.signing.key.hex()
+        return cmd, env
 
     def _log_tail(self) -> str:
         try:

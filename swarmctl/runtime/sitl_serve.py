@@ -14,7 +14,6 @@ Signing (docs/safety.md): a key from ``--signing-key-file``/``--signing-key-env`
 from __future__ import annotations
 
 import signal
-import sys
 import threading
 from collections.abc import Callable
 from dataclasses import replace
@@ -22,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from sitl.mavlink import ClockMode, EmulatorConfig, PortLayout, serve
+from sitl.mavlink.serve import watch_parent
 from sitl.mavlink.world_sensors import WorldSensors, emulator_config
 
 from ..config import load_mission
@@ -31,15 +31,6 @@ from ..link.signing import SigningConfig, mission_signing, read_key_env, read_ke
 PX4_BASE_PORT = 14540
 """PX4 SITL's first API-link client port (vehicle i: 14540 + i)."""
 
-
-def _watch_stdin(stop: threading.Event) -> None:
-    """Set ``stop`` when standard input closes: the parent (``swarmctl fly``) is done or gone."""
-    try:
-        while sys.stdin.buffer.read(4096):
-            pass
-    except (OSError, ValueError):
-        pass
-    stop.set()
 
 
 def _personality(autopilot: str) -> str:
@@ -113,7 +104,7 @@ def serve_sitl(
         truth.parent.mkdir(parents=True, exist_ok=True)  # fail now, not after the flight
     stop = threading.Event()
     if exit_with_parent:
-        threading.Thread(target=_watch_stdin, args=(stop,), daemon=True, name="parent-watch").start()
+        watch_parent(stop)
     previous = None
     if threading.current_thread() is threading.main_thread():
         # A service manager (or a test harness) stops us with SIGTERM: finish as for Ctrl-C, truth written.

@@ -3,7 +3,6 @@ flown against the emulator's Crazyflie personality over cflib's UDP driver."""
 
 from __future__ import annotations
 
-import random
 import socket
 import sys
 import time
@@ -25,28 +24,12 @@ from swarmctl.link.base import GROUND_COMPID, GROUND_SYSID, VehicleAddress  # no
 from swarmctl.link.crazyflie import CrazyflieLink, CrazyflieSettings, default_feed, open_links, uri_problem  # noqa: E402
 from swarmctl.link.telemetry import VehicleTelemetry  # noqa: E402
 from swarmctl.mavlink import dialect  # noqa: E402
+from tests.conftest import free_port_block  # noqa: E402
 
 FAST = CrazyflieSettings(takeoff_speed=1.0, land_speed=1.0)  # 1 s takeoffs and landings from 1 m
 HOME_ALT = FAST.home[2]
 
 
-def _free_base(n: int) -> int:
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 31000)
-        socks = []
-        try:
-            for port in [*range(base, base + n), *range(base + FEED_OFFSET, base + FEED_OFFSET + n)]:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
 
 
 class Vehicle:
@@ -94,7 +77,7 @@ def vehicle(tmp_path: Path) -> Iterator[Callable[..., Vehicle]]:
     made: list[tuple[CrazyflieSwarm, CrazyflieLink]] = []
 
     def make(settings: CrazyflieSettings = FAST, **swarm_kw: Any) -> Vehicle:
-        base = _free_base(1)
+        base = free_port_block(1, FEED_OFFSET)
         swarm = CrazyflieSwarm(SwarmConfig.grid(1, base_port=base, **swarm_kw), ExactSensors(target_world=[1, 2, 0]))
         swarm.start()
         links = open_links(

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import gc
 import math
-import random
 import socket
 import threading
 import time
@@ -31,29 +30,12 @@ from sitl.crazyflie.firmware import LOG_TOC, PARAM_TOC  # noqa: E402
 from sitl.crazyflie.server import BASE_PORT, FEED_OFFSET, CrazyflieSwarm, SwarmConfig  # noqa: E402
 from sitl.mavlink.sensing import ExactSensors  # noqa: E402
 from swarmctl.mavlink import dialect  # noqa: E402
+from tests.conftest import free_port_block  # noqa: E402
 
 if not cflib_crtp.CLASSES:  # cflib's drivers, once per process (a second init lists each twice)
     cflib_crtp.init_drivers()
 
 
-def _free_base(n: int) -> int:
-    """A base port with base..base+n-1 and their feed ports free on loopback."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 31000)
-        socks = []
-        try:
-            for port in [*range(base, base + n), *range(base + FEED_OFFSET, base + FEED_OFFSET + n)]:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
 
 
 @pytest.fixture
@@ -62,7 +44,7 @@ def swarm() -> Iterator[Callable[..., CrazyflieSwarm]]:
     made: list[CrazyflieSwarm] = []
 
     def make(n: int = 1, sensors: Any = None, **kw: Any) -> CrazyflieSwarm:
-        kw.setdefault("base_port", _free_base(n))
+        kw.setdefault("base_port", free_port_block(n, FEED_OFFSET))
         s = CrazyflieSwarm(SwarmConfig.grid(n, **kw), sensors)
         s.start()
         made.append(s)
@@ -224,7 +206,7 @@ def test_the_watchdogs_spare_high_level_flight_only(swarm: Any, connect: Any) ->
 
 
 def test_the_sensor_feed_carries_ranges_and_detections_on_the_vehicles_clock(swarm: Any) -> None:
-    base = _free_base(2)
+    base = free_port_block(2, FEED_OFFSET)
     feed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     feed.bind(("127.0.0.1", base + FEED_OFFSET + 1))
     feed.settimeout(2.0)
@@ -245,7 +227,7 @@ def test_the_sensor_feed_carries_ranges_and_detections_on_the_vehicles_clock(swa
 
 
 def test_the_command_line_prints_one_uri_per_vehicle(capsys: pytest.CaptureFixture[str]) -> None:
-    base = _free_base(3)
+    base = free_port_block(3, FEED_OFFSET)
     lines: list[str] = []
     assert cli_main(["--vehicles", "3", "--base-port", str(base), "--duration", "0.2"], out=lines.append) == 0
     vehicles = [ln for ln in lines if ln.startswith("vehicle ")]
