@@ -70,6 +70,7 @@ from .. import mavlink as swarm_mavlink
 from ..errors import ConfigError, LinkError, LinkTimeout
 from . import commands as cmds
 from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, MessageSpec
+from .intake import HotFrame
 from .mavlink_link import MavlinkLink, open_link
 from .tlog import TlogWriter
 
@@ -470,7 +471,10 @@ class CrazyflieLink:
             return
         t_us = int(self._wall() * 1e6 - offset)
         for msg in msgs:
-            if hasattr(msg, "time_usec"):
+            if isinstance(msg, HotFrame):
+                if msg.has("time_usec"):
+                    msg.set("time_usec", t_us)
+            elif hasattr(msg, "time_usec"):
                 msg.time_usec = t_us
 
     # ------------------------------------------------------------------ synthesised messages

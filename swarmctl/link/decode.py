@@ -60,6 +60,22 @@ class RangeSample(NamedTuple):
     valid: bool
 
 
+class RangeSet(NamedTuple):
+    """One UWB ranging round of a vehicle at ``t_us``: ``ranges[k]`` m to ``peers[k]`` (NaN: not measured),
+    one std (m) and one valid flag for the round. Kept whole: the control step reads a few peers of it."""
+
+    t_us: int
+    peers: tuple[int, ...]
+    ranges: tuple[float, ...]
+    std_m: float
+    valid: bool
+
+    def samples(self) -> list[RangeSample]:
+        """One sample per entry (an entry is valid when the round is and its range is measured)."""
+        return [RangeSample(self.t_us, p, r, self.std_m, self.valid and math.isfinite(r) and r >= 0)
+                for p, r in zip(self.peers, self.ranges, strict=True)]
+
+
 class TargetSample(NamedTuple):
     """The target relative to the vehicle (target minus vehicle), NED axes, m."""
 
@@ -192,18 +208,21 @@ def decode_uwb_range(msg: Any) -> RangeSample:
     return RangeSample(int(msg.time_usec), int(msg.peer_sysid), float(msg.range), float(msg.range_std), valid)
 
 
-def decode_uwb_range_set(msg: Any) -> list[RangeSample]:
-    """UWB_RANGE_SET: one sample per used entry (a NaN range is a peer not measured this round)."""
-    t_us, std, ok = int(msg.time_usec), float(msg.range_std), bool(msg.flags & UWB_VALID)
+def decode_uwb_range_set(msg: Any) -> RangeSet:
+    """UWB_RANGE_SET: its used entries (a NaN range is a peer not measured this round)."""
     count = min(int(msg.count), len(msg.peer_sysid))
-    return [RangeSample(t_us, int(peer), float(r), std, ok and math.isfinite(r) and r >= 0)
-            for peer, r in zip(msg.peer_sysid[:count], msg.range[:count], strict=True)]
+    return RangeSet(int(msg.time_usec), tuple(msg.peer_sysid[:count]), tuple(msg.range[:count]),
+                    float(msg.range_std), bool(msg.flags & UWB_VALID))
 
 
 def decode_target_detection(msg: Any) -> TargetSample:
-    ned = (msg.x, msg.y, msg.z)
-    valid = bool(msg.flags & TARGET_VALID) and all(math.isfinite(c) for c in ned)
-    return TargetSample(int(msg.time_usec), ned, float(msg.position_std), valid)
+    return target_sample(int(msg.time_usec), (msg.x, msg.y, msg.z), float(msg.position_std), int(msg.flags))
+
+
+def target_sample(t_us: int, ned: Vec3, std_m: float, flags: int) -> TargetSample:
+    """A TARGET_DETECTION's sample from its fields (valid: flagged so and finite)."""
+    valid = bool(flags & TARGET_VALID) and all(math.isfinite(c) for c in ned)
+    return TargetSample(t_us, ned, std_m, valid)
 
 
 OBSTACLE_ELEMENTS = 72
@@ -245,17 +264,20 @@ def decode_obstacle_distance(msg: Any) -> ProximitySample | None:
     distances = msg.distances
     if len(distances) != OBSTACLE_ELEMENTS:
         return None
+    # One pass in Python into a flat list, then one array: cheaper than a dozen numpy calls on 72 numbers
+    # (most elements say "nothing"; a few see a neighbour).
     none = hi + 1
-    # Most elements say "nothing": a Python pass over the 72 beats a handful of array calls.
-    found = [(j, v) for j, v in enumerate(distances) if v != none and v != UINT16_MAX]
-    if found and max(v for _, v in found) > hi:
-        return None
-    points = np.full((OBSTACLE_ELEMENTS, 2), np.nan)
-    if found:
-        unit = _bearings(inc, offset)
-        for j, v in found:
+    unit = _bearings(inc, offset)
+    flat = [math.nan] * (2 * OBSTACLE_ELEMENTS)
+    for j, v in enumerate(distances):
+        if v != none and v != UINT16_MAX:
+            if v > hi:
+                return None
             c, s = unit[j]
-            points[j] = (0.01 * v * c, 0.01 * v * s)
+            r = 0.01 * v
+            flat[2 * j] = r * c
+            flat[2 * j + 1] = r * s
+    points = np.array(flat).reshape(OBSTACLE_ELEMENTS, 2)
     points.flags.writeable = False
     return ProximitySample(int(msg.time_usec), points, 0.01 * hi)
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import mavlink as swarm_mavlink
+from . import intake
 from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, MessageSpec
 from .frames import FrameCodec
 from .signing import Signer, SigningConfig, Verifier, crc_extras, now_timestamp
@@ -90,6 +91,8 @@ class MavlinkLink:
         self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
         self._crc_extras: dict[int, int] | None = None
         """{msgid: CRC extra}, made when a packet encoded elsewhere must be signed."""
+        self._scanner = intake.Scanner(intake.tables(self._dialect)) if intake.AVAILABLE and self._datagrams else None
+        """The compiled intake (None: the Python path only)."""
 
     def set_signing(self, signing: SigningConfig) -> None:
         """Sign from now on, and verify (``signing.require``: require) signatures of what arrives."""
@@ -159,9 +162,22 @@ class MavlinkLink:
         split = self._frames.split
         datagrams = self._datagrams
         tails = self._tails
+        fast = self._scanner if not self.signing and self.sysid is not None else None
         for data, sender in self.transport.read():
             if datagrams:
-                msgs = None if tails and sender in tails else split(data)
+                if tails and sender in tails:
+                    msgs = None
+                elif fast is not None:
+                    got = self._scanned(fast, data)
+                    if got is not None:  # the vehicle's messages, checked and counted
+                        msgs, kept = got
+                        if kept:
+                            out.extend(msgs)
+                            self._count_in(kept, sender)
+                        continue
+                    msgs = None
+                else:
+                    msgs = split(data)
                 if msgs is None:  # not clean packets only: resynchronise around the garbage
                     msgs, tail = self._frames.scan(tails.pop(sender, b"") + data if tails else data)
                     if tail:
@@ -185,15 +201,53 @@ class MavlinkLink:
                 kept.append(packet if isinstance(packet, bytes) else bytes(packet))
                 out.append(msg)
             if kept:
-                self.stats.packets_in += len(kept)
-                self.stats.bytes_in += sum(map(len, kept))
-                self.transport.accept_from(sender)
-                if self._tlog is not None:
-                    self._tlog.write_many(kept)
+                self._count_in(kept, sender)
         if self.signing:
             rejected = self._frames.rejected
             self.stats.rejected = sum(rejected) + int(self._mav.signing.reject_count)
         return out
+
+    def _count_in(self, kept: list[bytes], sender: Any) -> None:
+        """Packets of the vehicle arrived from ``sender``: counters, answer address, tlog."""
+        self.stats.packets_in += len(kept)
+        self.stats.bytes_in += sum(map(len, kept))
+        self.transport.accept_from(sender)
+        if self._tlog is not None:
+            self._tlog.write_many(kept)
+
+    def _scanned(self, scanner: intake.Scanner, data: bytes) -> tuple[list[Any], list[bytes]] | None:
+        """A clean datagram by the compiled intake: the vehicle's messages (hot ones as HotFrames) and
+        their packets (other systems' are counted as foreign); None when it needs the resynchronising
+        parser. Needs the vehicle's sysid."""
+        got = scanner.scan(data)
+        if got is None:
+            return None
+        rows, values, pts = got
+        out: list[Any] = []
+        kept: list[bytes] = []
+        layouts = scanner.tables.layouts
+        frames = self._frames
+        row_len = scanner.tables.row_len
+        own = self.sysid
+        for k, (start, end, msgid, plen, sysid, compid, seq, kind, good, at) in enumerate(rows):
+            if sysid != own:
+                self.stats.foreign += 1
+                continue
+            packet = data[start:end]
+            kept.append(packet)
+            if kind < 0:
+                layout = frames._layout(msgid)
+                assert layout is not None  # the scan knows only the dialect's ids
+                out.append(frames._frame(layout, msgid, sysid, compid, seq, data[start + 10 : start + 10 + plen],
+                                         packet))
+                continue
+            extra = None
+            if kind == intake.OBSTACLE and good:
+                extra = pts[k].copy()  # the scanner's buffer is reused
+                extra.flags.writeable = False
+            out.append(intake.HotFrame(layouts[kind], msgid, sysid, compid, seq, packet,
+                                       values[at : at + row_len[kind]], extra))
+        return out, kept
 
     @property
     def garbage(self) -> dict[str, int]:

@@ -10,7 +10,6 @@ message type is reported once, and a handler that fails is logged without stoppi
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -20,6 +19,7 @@ from numpy.typing import NDArray
 
 from . import decode as dec
 from .autopilot import PX4, Autopilot
+from .intake import HotFrame
 
 _log = logging.getLogger(__name__)
 
@@ -91,7 +91,8 @@ class VehicleTelemetry:
         self.step_repeats = 0
         """SWARM_STEPs heard again for the latest step (the emulator repeats it while an ack is missing)."""
         self.positions: deque[dec.PositionSample] = deque(maxlen=HISTORY)
-        self.ranges: deque[dec.RangeSample] = deque(maxlen=HISTORY * 8)
+        self.ranges: deque[dec.RangeSet] = deque(maxlen=HISTORY * 8)
+        """UWB ranging rounds (UWB_RANGE_SET; a UWB_RANGE is a round of one), oldest first."""
         self.detections: deque[dec.TargetSample] = deque(maxlen=HISTORY)
         self.proximity: deque[dec.ProximitySample] = deque(maxlen=HISTORY)
         """OBSTACLE_DISTANCE readings in north-aligned frames, oldest first."""
@@ -125,18 +126,26 @@ class VehicleTelemetry:
             "SWARM_STEP": self._on_swarm_step,
             "PARAM_VALUE": self._on_param_value,
         }
+        # The compiled intake's messages (link.intake.HotFrame): their fields by index in the row.
+        self._hot: dict[str, Callable[[Any], None]] = {
+            "LOCAL_POSITION_NED": self._hot_local_position,
+            "UWB_RANGE_SET": self._hot_uwb_range_set,
+            "TARGET_DETECTION": self._hot_target,
+            "OBSTACLE_DISTANCE": self._hot_obstacle_distance,
+            "SWARM_STEP": self._hot_swarm_step,
+        }
 
     # ------------------------------------------------------------------ intake
 
     def ingest(self, msgs: Iterable[Any], wall_s: float) -> None:
         """Apply messages that arrived at wall time ``wall_s`` (s)."""
         self._wall = wall_s
-        handlers = self._handlers
+        handlers, hot = self._handlers, self._hot
         for msg in msgs:
             kind = msg.get_type()
             self.last_wall = wall_s
             self.counts[kind] = self.counts.get(kind, 0) + 1
-            handler = handlers.get(kind)
+            handler = hot[kind] if type(msg) is HotFrame else handlers.get(kind)
             if handler is None:
                 if kind not in IGNORED and kind not in self._warned:
                     self._warned.add(kind)
@@ -177,7 +186,13 @@ class VehicleTelemetry:
     # NaN/inf or absurd samples are dropped here, before any history: one of them would poison the
     # interpolation (position_at), the estimators and the controller downstream.
     def _on_local_position(self, msg: Any) -> None:
-        sample = dec.decode_local_position(msg)
+        self._local_position(dec.decode_local_position(msg))
+
+    def _hot_local_position(self, msg: HotFrame) -> None:
+        v = msg.values  # time_boot_ms, x, y, z, vx, vy, vz
+        self._local_position(dec.PositionSample(int(v[0]) * 1000, (v[1], v[2], v[3]), (v[4], v[5], v[6])))
+
+    def _local_position(self, sample: dec.PositionSample) -> None:
         if dec.plausible_state(sample.ned, sample.vel):
             self._add_position(sample)
         else:
@@ -197,20 +212,35 @@ class VehicleTelemetry:
         if not 0.0 <= sample.range_m <= dec.MAX_POSITION_M:  # NaN, inf, negative: not a range
             self._reject("UWB_RANGE")
             return
-        self.ranges.append(sample)
+        self.ranges.append(dec.RangeSet(sample.t_us, (sample.peer_sysid,), (sample.range_m,), sample.std_m,
+                                        sample.valid))
         self._stamp(sample.t_us)
 
     def _on_uwb_range_set(self, msg: Any) -> None:
-        samples = dec.decode_uwb_range_set(msg)
-        good = [r for r in samples if not math.isfinite(r.range_m) or 0.0 <= r.range_m <= dec.MAX_POSITION_M]
-        if len(good) < len(samples):  # inf, negative or absurd: the round is suspect, its NaNs are not
-            self._reject("UWB_RANGE_SET")
+        self._uwb_range_set(dec.decode_uwb_range_set(msg))
+
+    def _hot_uwb_range_set(self, msg: HotFrame) -> None:
+        v = msg.values  # time_usec, range[20], range_std, count, peer_sysid[20], flags
+        count = min(int(v[22]), 20)
+        self._uwb_range_set(dec.RangeSet(int(v[0]), tuple(int(p) for p in v[23 : 23 + count]), tuple(v[1 : 1 + count]),
+                                         v[21], bool(int(v[43]) & dec.UWB_VALID)))
+
+    def _uwb_range_set(self, rs: dec.RangeSet) -> None:
+        top = dec.MAX_POSITION_M
+        if not all(r != r or 0.0 <= r <= top for r in rs.ranges):  # inf, negative or absurd: the round is
+            self._reject("UWB_RANGE_SET")  # suspect (a NaN is a peer not measured)
             return
-        self.ranges.extend(r for r in good if math.isfinite(r.range_m))
-        self._stamp(int(msg.time_usec))
+        self.ranges.append(rs)
+        self._stamp(rs.t_us)
 
     def _on_target(self, msg: Any) -> None:
-        sample = dec.decode_target_detection(msg)
+        self._target(dec.decode_target_detection(msg))
+
+    def _hot_target(self, msg: HotFrame) -> None:
+        v = msg.values  # time_usec, x, y, z, position_std, flags
+        self._target(dec.target_sample(int(v[0]), (v[1], v[2], v[3]), v[4], int(v[5])))
+
+    def _target(self, sample: dec.TargetSample) -> None:
         p = dec.MAX_POSITION_M
         if not all(-p <= c <= p for c in sample.ned):
             self._reject("TARGET_DETECTION")
@@ -219,7 +249,14 @@ class VehicleTelemetry:
         self._stamp(sample.t_us)
 
     def _on_obstacle_distance(self, msg: Any) -> None:
-        sample = dec.decode_obstacle_distance(msg)
+        self._obstacle_distance(dec.decode_obstacle_distance(msg))
+
+    def _hot_obstacle_distance(self, msg: HotFrame) -> None:
+        v = msg.values  # time_usec, distances[72], min_distance, max_distance, ...
+        points = msg.extra  # the intake's vectors, None for impossible content
+        self._obstacle_distance(None if points is None else dec.ProximitySample(int(v[0]), points, 0.01 * int(v[74])))
+
+    def _obstacle_distance(self, sample: dec.ProximitySample | None) -> None:
         if sample is None:  # a body frame (no attitude here) or impossible content
             self._reject("OBSTACLE_DISTANCE")
             return
@@ -260,7 +297,13 @@ class VehicleTelemetry:
             self.params[name] = self.autopilot.param_from_wire(float(msg.param_value), int(msg.param_type))
 
     def _on_swarm_step(self, msg: Any) -> None:
-        step = dec.decode_swarm_step(msg)
+        self._swarm_step(dec.decode_swarm_step(msg))
+
+    def _hot_swarm_step(self, msg: HotFrame) -> None:
+        v = msg.values  # time_usec, step
+        self._swarm_step(dec.SwarmStep(int(v[1]), int(v[0])))
+
+    def _swarm_step(self, step: dec.SwarmStep) -> None:
         if self.step is None or step.step > self.step.step:
             self.step = step
         elif step.step == self.step.step:
@@ -317,11 +360,13 @@ class VehicleTelemetry:
         """Per peer sysid, the newest valid range taken in (t_us - period_us, t_us]."""
         out: dict[int, dec.RangeSample] = {}
         lo = t_us - period_us
-        for r in reversed(self.ranges):
-            if r.t_us <= lo:
+        for rs in reversed(self.ranges):
+            if rs.t_us <= lo:
                 break
-            if r.t_us <= t_us and r.valid and r.peer_sysid not in out:
-                out[r.peer_sysid] = r
+            if rs.t_us <= t_us and rs.valid:
+                for peer, r in zip(rs.peers, rs.ranges, strict=True):
+                    if r == r and peer not in out:  # NaN: not measured
+                        out[peer] = dec.RangeSample(rs.t_us, peer, r, rs.std_m, True)
         return out
 
     def detection_at(self, t_us: int, period_us: int) -> dec.TargetSample | None:

@@ -92,7 +92,7 @@ def test_message_ids_and_round_trip() -> None:
     assert uwb.range == pytest.approx(4.25) and decoded[0].get_srcSystem() == 7
     assert decoded[1].z == pytest.approx(-3.25) and decoded[2].time_usec == 1_700_000
     assert decoded[3].target_system == 7
-    ranges = decode_uwb_range_set(decoded[4])  # the two measured entries; the NaN one is "not measured"
+    ranges = decode_uwb_range_set(decoded[4]).samples()  # the two measured entries; the NaN one is "not measured"
     assert [(r.t_us, r.peer_sysid, r.valid) for r in ranges] == [(99, 2, True), (99, 3, True), (99, 4, False)]
     assert ranges[1].range_m == pytest.approx(2.5) and math.isnan(ranges[2].range_m)
 

@@ -194,7 +194,8 @@ def test_link_and_telemetry_survive_fuzzing() -> None:
     assert tel.positions[-1].ned[0] == np.float32(sent_valid[-1])
     # Absurd homes are dropped; a random one on the globe is indistinguishable from a real one (signing's job).
     assert tel.home is not None and abs(tel.home.lat_deg) <= 90 and abs(tel.home.lon_deg) <= 180
-    assert all(r.range_m >= 0 for r in tel.ranges) and all(np.isfinite(d.ned).all() for d in tel.detections)
+    assert all(r != r or r >= 0 for rs in tel.ranges for r in rs.ranges)  # NaN: a peer not measured
+    assert all(np.isfinite(d.ned).all() for d in tel.detections)
     print(f"\nlink fuzz: sent {sent} garbage datagrams; rejected by telemetry {tel.rejected}; "
           f"foreign {swarm.stats.foreign}; parser skipped {garbage}; {behind_garbage} positions and "
           f"{fz.pings} PINGs behind garbage, all {len(got_valid)}/{len(sent_valid)} positions delivered")
