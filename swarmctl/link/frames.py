@@ -23,6 +23,7 @@ byte for byte and field for field against pymavlink.
 from __future__ import annotations
 
 import inspect
+import struct
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
@@ -35,6 +36,10 @@ HEADER = 10
 """Bytes before the payload (magic .. msgid)."""
 HEADER_V1 = 6
 """MAVLink 1: bytes before the payload (magic, length, seq, sysid, compid, msgid)."""
+
+
+_HEAD = struct.Struct("<BBBBBBHB")
+"""A MAVLink 2 header after the magic byte: length, flags, seq, sysid, compid, msgid (24 bit)."""
 
 
 def _crc16() -> Any:
@@ -103,6 +108,8 @@ class _Layout:
     """Values of the fields that may be left out (MAVLink 2 extensions), from the generated constructor."""
     flat: tuple[str, ...] | None
     """The field names in wire order when every field is one plain value (most messages), else None."""
+    flat_defaults: tuple[tuple[str, Any, bool], ...] | None
+    """With ``flat``: (name, default, required) in wire order, for :meth:`FrameCodec.encode`."""
 
 
 class FrameCodec:
@@ -148,6 +155,7 @@ class FrameCodec:
                 if par.default is not inspect.Parameter.empty
             }
             flat = None if any(n > 1 or is_char for _, n, is_char in fields) else tuple(f[0] for f in fields)
+            flat_defaults = None if flat is None else tuple((f, defaults.get(f), f not in defaults) for f in flat)
             layout = _Layout(
                 str(cls.msgname),
                 int(cls.crc_extra),
@@ -157,6 +165,7 @@ class FrameCodec:
                 fields,
                 defaults,
                 flat,
+                flat_defaults,
             )
             self._layouts[msgid] = layout
         return layout
@@ -164,32 +173,25 @@ class FrameCodec:
     def encode(self, name: str, fields: dict[str, Any]) -> bytes:
         """One packet of ``name`` (arrays as sequences, chars as str or bytes; extensions may be left out)."""
         msgid = self._ids[name]
-        layout = self._layout(msgid)
+        layout = self._layouts.get(msgid) or self._layout(msgid)
         assert layout is not None
-        values: list[Any] = []
-        for field, count, is_char in layout.fields:
-            value = fields[field] if field in fields else layout.defaults[field]
-            if is_char:
-                values.append(value.encode("ascii") if isinstance(value, str) else bytes(value))
-            elif count > 1:
-                values.extend(value)
-            else:
-                values.append(value)
+        values: list[Any]
+        if layout.flat_defaults is not None:  # one plain value per field: most messages, all setpoints
+            values = [fields[f] if required or f in fields else d for f, d, required in layout.flat_defaults]
+        else:
+            values = []
+            for field, count, is_char in layout.fields:
+                value = fields[field] if field in fields else layout.defaults[field]
+                if is_char:
+                    values.append(value.encode("ascii") if isinstance(value, str) else bytes(value))
+                elif count > 1:
+                    values.extend(value)
+                else:
+                    values.append(value)
         payload = layout.pack(*values).rstrip(b"\0") or b"\0"  # MAVLink 2 truncation keeps one byte
         signer = self.signer
-        head = bytes(
-            (
-                len(payload),
-                0 if signer is None else 1,
-                0,
-                self.seq,
-                self.sysid,
-                self.compid,
-                msgid & 0xFF,
-                (msgid >> 8) & 0xFF,
-                msgid >> 16,
-            )
-        )
+        head = _HEAD.pack(len(payload), 0 if signer is None else 1, 0, self.seq, self.sysid, self.compid,
+                          msgid & 0xFFFF, msgid >> 16)
         self.seq = (self.seq + 1) & 0xFF
         crc = self._crc(head + payload + bytes((layout.crc_extra,)))
         frame = b"\xfd" + head + payload + crc.to_bytes(2, "little")

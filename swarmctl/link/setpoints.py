@@ -75,8 +75,8 @@ def _spec(
 
 
 def _finite(values: NDArray[np.float64] | tuple[float, ...], what: str) -> tuple[float, ...]:
-    out = tuple(float(v) for v in values)
-    if not all(math.isfinite(v) for v in out):
+    out = tuple(values.tolist() if isinstance(values, np.ndarray) else map(float, values))
+    if not all(map(math.isfinite, out)):
         raise ValueError(f"{what} setpoint must be finite, got {out}")
     return out
 

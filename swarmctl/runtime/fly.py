@@ -213,6 +213,7 @@ class _Loop:
         if heartbeat:
             self.next_heartbeat = now + HEARTBEAT_S
             self.next_heartbeat_flight = flight + HEARTBEAT_S
+        beat: set[int] = set()  # swarm networks that carried this tick's heartbeat
         with self._batch():
             for v in self.vehicles:
                 specs = v.outbox
@@ -220,7 +221,13 @@ class _Loop:
                 if v.muted:  # its controller is stopped: only the lockstep clock's bookkeeping goes out
                     specs = []
                 elif heartbeat:
-                    specs.append(cmds.gcs_heartbeat())
+                    # One HEARTBEAT per swarm network: every vehicle on it hears it (it has no target), and
+                    # one per vehicle would make each vehicle take in the whole swarm's.
+                    net = _network(v)
+                    if net is None or net not in beat:
+                        specs.append(cmds.gcs_heartbeat())
+                        if net is not None:
+                            beat.add(net)
                 if extra is not None:
                     specs.extend(extra(v))
                 if specs:
@@ -249,6 +256,12 @@ def quiet_collector() -> Iterator[None]:
     finally:
         gc.set_threshold(*before)
         gc.unfreeze()
+
+
+def _network(v: VehicleIO) -> int | None:
+    """The id of the swarm network (one shared socket) the vehicle's link is on, None for its own link."""
+    t = getattr(v.link, "transport", None)
+    return id(t.hub) if isinstance(t, NetworkTransport) else None
 
 
 def _batcher(vehicles: Sequence[VehicleIO]) -> Callable[[], contextlib.AbstractContextManager[None]]:

@@ -107,3 +107,19 @@ def test_a_lockstep_flight_on_one_port_has_the_numbers_of_a_port_per_vehicle(tmp
     assert a["errors"] == b["errors"] and a["min_separation_m"] == b["min_separation_m"]
     # the same packets, in fewer datagrams
     assert a["mavlink"]["packets_in"] == pytest.approx(b["mavlink"]["packets_in"], rel=0.02)
+    # one ground HEARTBEAT per second on the shared network (every vehicle hears it), not one per vehicle
+    beats = {(shared, v): _ground_heartbeats(tmp_path / str(shared) / f"vehicle{v}.tlog")
+             for shared in (False, True) for v in (1, 2)}
+    assert beats[(True, 2)] == 0 and beats[(False, 2)] > 20
+    assert beats[(True, 1)] == pytest.approx(beats[(False, 2)], abs=3)
+
+
+def _ground_heartbeats(tlog: Path) -> int:
+    """HEARTBEATs of swarmctl's ground ids (245/190) in a tlog (8-byte stamp, then the MAVLink 2 packet)."""
+    data, i, count = tlog.read_bytes(), 0, 0
+    while i < len(data):
+        p = data[i + 8 :]
+        end = 12 + p[1] + (13 if p[2] & 1 else 0)
+        count += p[5] == 245 and p[6] == 190 and (p[7] | p[8] << 8 | p[9] << 16) == 0
+        i += 8 + end
+    return count
