@@ -22,7 +22,9 @@ import socket
 from collections.abc import Iterator
 from typing import Any
 
+from .. import mavlink as swarm_mavlink
 from ..errors import LinkError
+from . import intake
 from .transport import UDP_BUFFER, datagrams, send_datagram
 
 MAGIC_V2, MAGIC_V1 = 0xFD, 0xFE
@@ -74,6 +76,8 @@ class NetworkHub:
         self._all: list[list[tuple[bytes, Any]]] = []
         self._pending: list[bytes] | None = None
         self._open = 0
+        self._scanner = intake.Scanner(intake.tables(swarm_mavlink.load())) if intake.AVAILABLE else None
+        """Finds the packets of clean datagrams in one compiled pass (None: header by header in Python)."""
         self.foreign = 0
         """Packets from a system id no vehicle of the hub has (another program on the network)."""
 
@@ -104,8 +108,18 @@ class NetworkHub:
 
     def _route(self, data: bytes, addr: Any) -> None:
         queues = self._queues
-        pos, n = 0, len(data)
         parts: dict[int, list[bytes]] = {}
+        scanned = self._scanner.scan(data) if self._scanner is not None else None
+        if scanned is not None:  # clean MAVLink 2: the compiled pass found the packets and their senders
+            for start, end, _msgid, _plen, sysid, *_ in scanned[0]:
+                if sysid in queues:
+                    parts.setdefault(sysid, []).append(data[start:end])
+                else:
+                    self.foreign += 1
+            for sysid, chunks in parts.items():
+                queues[sysid].append((chunks[0] if len(chunks) == 1 else b"".join(chunks), addr))
+            return
+        pos, n = 0, len(data)
         while pos < n:
             whole = packet_ends(data, pos)
             if whole is None:  # not packets from here on: every vehicle's scanner looks at the rest

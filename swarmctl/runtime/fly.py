@@ -506,6 +506,10 @@ class Formation:
         self._vertical: list[tuple[float, float] | None] = [None] * n
         """Each vehicle's (z m, vz m/s) NED at its epoch, for autopilots that hold the altitude from it."""
         self.max_covariance = m.safety.max_covariance
+        self._health_of: Any = None
+        """The agents' state that _finite and _trace describe (health is computed once per step)."""
+        self._finite: list[bool] = []
+        self._trace: list[float] = []
         self.proximity = m.controller.collision is not None
         """The collision term needs each vehicle's proximity sensor (OBSTACLE_DISTANCE, 72 sectors)."""
         self.stops = [f for f in m.faults if f.kind == "controller_stopped"]
@@ -644,11 +648,15 @@ class Formation:
 
 
     def health(self, i: int) -> str | None:
+        state = self.agents.state
+        if self._health_of is not state:  # once per step for the whole batch, not per vehicle
+            self._health_of = state
+            self._finite = np.isfinite(state.x).all(axis=1).tolist()
+            self._trace = np.trace(state.cov, axis1=1, axis2=2).tolist()
         row = self._row[i]  # vehicle index -> the agent batch's row (they differ on a companion computer)
-        x, cov = self.agents.state.x[row], self.agents.state.cov[row]
-        if not np.isfinite(x).all():
+        if not self._finite[row]:
             return "non-finite target estimate"
-        trace = float(np.trace(cov))
+        trace = self._trace[row]
         if not trace <= self.max_covariance:  # NaN fails too
             return f"target covariance trace {trace:.3g} m^2 above {self.max_covariance:g}"
         return None
