@@ -63,13 +63,33 @@ class Setting:
     @staticmethod
     def parse(text: str) -> Setting:
         """``controller.kp=0.5,0.9`` -> Setting("controller.kp", (0.5, 0.9)); each value is read as YAML
-        (numbers, ``true``, ``null``, strings)."""
+        (numbers, ``true``, ``null``, strings, ``[1, 4]`` lists: the commas inside brackets are the list's)."""
         key, sep, rest = text.partition("=")
         key = key.strip()
         if not sep or not key or not rest.strip():
             raise ValueError(f"--set {text!r}: expected KEY=VALUE[,VALUE...], e.g. controller.kp=0.5,0.9")
-        values = tuple(yaml.safe_load(v) for v in rest.split(","))
-        return Setting(key, values)
+        values = []
+        for part in _top_level(rest):
+            try:
+                values.append(yaml.safe_load(part))
+            except yaml.YAMLError:
+                raise ValueError(f"--set {key}: {part!r} is not a YAML value (a list is written [1, 4])") from None
+        return Setting(key, tuple(values))
+
+
+def _top_level(text: str) -> list[str]:
+    """``text`` split at the commas outside brackets and braces."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    parts.append(text[start:])
+    return parts
 
 
 def grid(settings: Sequence[Setting]) -> list[dict[str, Any]]:

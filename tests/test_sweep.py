@@ -29,6 +29,10 @@ def test_settings_make_a_grid_of_nested_overrides() -> None:
     assert Setting.parse("formation.phase_init=random,bearing").values == ("random", "bearing")
     with pytest.raises(ValueError, match="expected KEY=VALUE"):
         Setting.parse("controller.kp")
+    # a list is one value: its commas are its own
+    assert Setting.parse("topology.offsets=[1, 4],[1,2, 6]").values == ([1, 4], [1, 2, 6])
+    with pytest.raises(ValueError, match=r"topology.offsets: '\[1' is not a YAML value"):
+        Setting.parse("topology.offsets=[1")
 
 
 def test_a_sweep_runs_every_point_and_seed_as_single_runs_would(tmp_path: Path) -> None:

@@ -632,6 +632,10 @@ def _host_port(text: str) -> bool:
     return bool(sep and host and port.isdigit() and 1 <= int(port) <= 65535)
 
 
+RLSE_MEMORY_RAD = 0.5
+"""Least turn of the pattern (rad) the RLSE's forgetting should keep in memory (docs/large-swarms.md)."""
+
+
 def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     """Relations between keys. Returns (errors, warnings), each a list of (key, message)."""
     errors: list[Problem] = []
@@ -778,6 +782,28 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
         elif 2 * (n - 1) * a * m.period >= 1.0:
             warnings.append((key, f"2 (n - 1) a T = {2 * (n - 1) * a * m.period:.3g} >= 1: the even spread may "
                              f"not survive relay delays (a = {a:.4g})"))
+    if m.formation.phase_graph == "complete" and n > 1:
+        # A phase crosses the graph one hop per message (each hop latency_steps late): the farthest vehicle's
+        # is diameter x (1 + latency) steps old, plus the rounds of a chunked mesh table. Older than
+        # phase_max_age, it leaves the sum, and the agents' rules use different n (docs/large-swarms.md).
+        hops = graph.diameter(m.adjacency())
+        chunks = m.comms.mesh.phase_chunks_per_step
+        refresh = 0 if chunks is None else -(-n // (16 * chunks)) - 1
+        oldest = hops * (1 + m.comms.latency_steps) + refresh
+        limit = float(np.floor(m.formation.phase_max_age / m.period + 1e-9))  # inf for an absurd period
+        if oldest > limit:
+            detail = (f"diameter {hops} x (1 + latency_steps {m.comms.latency_steps})"
+                      + (f" + {refresh} more rounds of the mesh's phase chunks" if refresh else ""))
+            errors.append(("formation.phase_max_age", f"the relayed phases arrive up to {oldest} steps old "
+                           f"({detail}) but only {limit:.0f} steps are kept: give at least "
+                           f"{oldest * m.period:.3g} s, or a graph of smaller diameter (topology.offsets)"))
+    beta = m.estimator.rlse.forgetting
+    memory = abs(m.formation.phase_step) / (1.0 - beta)
+    if memory < RLSE_MEMORY_RAD - 1e-9:
+        warnings.append(("estimator.rlse.forgetting", f"the RLSE remembers |phase_step| / (1 - forgetting) = "
+                         f"{memory:.3g} rad of the turn, below {RLSE_MEMORY_RAD}: its relative positions may be "
+                         f"poor (1 - |phase_step| / 1.5 = {1 - abs(m.formation.phase_step) / 1.5:.4g} remembers "
+                         f"1.5 rad; docs/large-swarms.md)"))
     if m.formation.phase_graph == "topology" and t.kind != "complete":
         warnings.append(
             (

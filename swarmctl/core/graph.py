@@ -69,15 +69,27 @@ def is_connected(adjacency: FloatArray) -> bool:
 
 
 def diameter(adjacency: FloatArray) -> int:
-    """Longest shortest path (hops) of the graph of ``adjacency`` (n, n) > 0; n for a disconnected one."""
-    a = np.asarray(adjacency) > 0
+    """Longest shortest path (hops) of the graph of ``adjacency`` (n, n) > 0; n for a disconnected one.
+
+    Breadth-first searches in C (scipy.sparse.csgraph); a circulant graph looks the same from every vertex,
+    so one search from vertex 0 is enough (missions take up to 4096 vehicles).
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    a = np.asarray(adjacency)
     n = a.shape[0]
-    reach = np.eye(n, dtype=bool)
-    for hops in range(n):
-        if reach.all():
-            return hops
-        reach = reach | ((reach.astype(np.int64) @ a.astype(np.int64)) > 0)
-    return n
+    if n <= 1:
+        return 0
+    edges = csr_matrix(a > 0)
+    starts = [0] if is_circulant(a) else list(range(n))
+    longest = 0
+    for k in range(0, len(starts), 256):  # 256 rows of hop counts at a time: bounded memory
+        hops = shortest_path(edges, unweighted=True, indices=starts[k : k + 256])
+        if not np.isfinite(hops).all():
+            return n
+        longest = max(longest, int(hops.max()))
+    return longest
 
 
 def is_circulant(adjacency: FloatArray) -> bool:

@@ -128,6 +128,30 @@ def test_allow_unproven_gains_turns_the_error_into_a_warning(tmp_path):
     assert any(key == "controller.kv" for key, _ in lm.warnings)
 
 
+def test_a_graph_whose_relay_outlasts_phase_max_age_is_refused_with_the_age_it_needs(capsys):
+    # offsets 1, 2 at n = 64: diameter 16 steps of relay, 10 kept (the formation breaks: docs/large-swarms.md)
+    args = ["check", str(MISSIONS / "swarm64.yaml"), "--set", "topology.offsets=[1, 2]"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"swarmctl: error: {MISSIONS / 'swarm64.yaml'}: formation.phase_max_age: ")
+    assert "up to 16 steps old (diameter 16" in err and "at least 1.6 s" in err and "\n" not in err
+    assert main([*args, "--set", "formation.phase_max_age=1.6"]) == 0
+    # latency and a chunked mesh table age the relayed phases further
+    lm = load_mission(MISSIONS / "swarm64.yaml", {"comms": {"mesh": {"phase_chunks_per_step": 1}}})
+    assert lm.mission.formation.phase_max_age == 1.0  # diameter 4 + 3 more rounds of 16 entries: 7 <= 10
+    with pytest.raises(ConfigError, match=r"up to 11 steps old \(diameter 4 x \(1 \+ latency_steps 1\) \+ 3 more"):
+        load_mission(MISSIONS / "swarm64.yaml", {"comms": {"latency_steps": 1, "mesh": {"phase_chunks_per_step": 1}}})
+
+
+def test_a_short_rlse_memory_is_a_warning_and_the_shipped_missions_have_none():
+    lm = load_mission(MISSIONS / "track.yaml", {"estimator": {"rlse": {"forgetting": 0.6}}})
+    (warning,) = [msg for key, msg in lm.warnings if key == "estimator.rlse.forgetting"]
+    assert "0.125 rad" in warning and "below 0.5" in warning
+    for path in sorted(MISSIONS.glob("*.yaml")):
+        assert not any(key in ("estimator.rlse.forgetting", "formation.phase_max_age")
+                       for key, _ in load_mission(path).warnings), path.name
+
+
 def test_broken_profile_names_the_profile_file(tmp_path):
     (tmp_path / "vehicles").mkdir()
     (tmp_path / "vehicles" / "wobbly.yaml").write_text(

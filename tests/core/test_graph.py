@@ -105,3 +105,22 @@ def test_a_bypass_slot_counts_only_while_the_vehicle_between_is_silent() -> None
     assert graph.usable_graph(t, fresh)[0].tolist() == [True, True, False]
     fresh[0, 0] = False  # vehicle 1 silent
     assert graph.usable_graph(t, fresh)[0].tolist() == [False, True, True]
+
+
+def test_diameter_of_rings_circulants_custom_and_split_graphs() -> None:
+    def circ(n: int, offsets: list[int]) -> np.ndarray:
+        a = np.zeros((n, n))
+        for o in offsets:
+            for i in range(n):
+                a[i, (i + o) % n] = a[(i + o) % n, i] = 1.0
+        return a
+
+    assert graph.diameter(circ(4, [1])) == 2 and graph.diameter(circ(64, [1, 2])) == 16
+    assert graph.diameter(circ(64, [1, 4, 25])) == 4 and graph.diameter(circ(1000, [1])) == 500
+    chord = circ(12, [1])
+    chord[0, 6] = chord[6, 0] = 1.0  # not circulant: every vertex is searched from
+    assert graph.diameter(chord) == 6
+    cut = circ(10, [1])
+    cut[0, 1] = cut[1, 0] = cut[5, 6] = cut[6, 5] = 0.0
+    assert graph.diameter(cut) == 10  # disconnected: n
+    assert graph.diameter(np.zeros((1, 1))) == 0
