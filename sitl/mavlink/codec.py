@@ -14,15 +14,22 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+
+try:  # one compiled pass frames a whole batch (numba); else the Python paths below
+    from sitl.mavlink.codec_kernel import frame_counted as _frame_counted
+    from sitl.mavlink.codec_kernel import frame_rows as _frame_rows
+except ImportError:  # pragma: no cover - numba is optional
+    _frame_rows = _frame_counted = None
 
 MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE
 HEADER_LEN = 10  # magic .. msgid
 SIGNATURE_LEN = 13
 SMALL_BATCH = 32  # rows up to which frame_batch frames message by message (faster than the array path)
+COMPILED_BATCH = 2  # rows from which frame_batch uses the compiled kernel when numba is there
 IFLAG_SIGNED = 0x01
 
 _NUMPY_TYPES = {
@@ -92,11 +99,43 @@ def _spec_from_class(cls: Any) -> MessageSpec:
     )
 
 
+def _cut(raw: bytes, ends: np.ndarray) -> list[bytes]:
+    """The packets of a kernel's buffer: ``raw[ends[r-1]:ends[r]]``."""
+    packets: list[bytes] = []
+    append = packets.append
+    start = 0
+    for end in ends.tolist():
+        append(raw[start:end])
+        start = end
+    return packets
+
+
+def _as_int64(x: Any, m: int) -> np.ndarray:
+    """Per-row integers (m,) int64 from a scalar or an (m,) array, for the compiled kernel."""
+    if isinstance(x, np.ndarray) and x.ndim == 1:
+        return x if x.dtype == np.int64 else x.astype(np.int64)
+    return np.full(m, int(x), dtype=np.int64)
+
+
 def _as_list(x: Any, m: int) -> list[int]:
     """Per-row integers from a scalar or an (m,) array (np.broadcast_to costs microseconds)."""
     if isinstance(x, np.ndarray) and x.ndim == 1:
         return [int(v) for v in x.tolist()]
     return [int(x)] * m
+
+
+class _Decoder(NamedTuple):
+    """What :meth:`Codec.parse` needs of one message id, looked up once per packet."""
+
+    spec: MessageSpec
+    extra: bytes
+    """The CRC extra byte, appended to the checked span."""
+    length: int
+    """Full payload length, bytes (a truncated payload is padded with zeros to it)."""
+    unpack: Callable[[bytes], tuple[Any, ...]]
+    names: tuple[str, ...] | None
+    """Field names in wire order when every field is a scalar number (the dict is built in one call);
+    None: arrays or strings, decoded field by field."""
 
 
 @dataclass(slots=True)
@@ -118,6 +157,7 @@ class Codec:
         self._crc = _crc_function(dialect)
         self._specs: dict[int, MessageSpec] = {}
         self._by_name: dict[str, int] = {}
+        self._decoders: dict[int, _Decoder] = {}
         # Parse rejects (error paths only, so counting costs the valid path nothing).
         self.bad_crc = 0
         """Candidate packets (a magic byte) whose CRC did not match: resynchronised on the next byte."""
@@ -157,6 +197,8 @@ class Codec:
         m = payload.shape[0]
         if m == 0:
             return []
+        if _frame_rows is not None and m >= COMPILED_BATCH:
+            return self._frame_compiled(spec, payload, seq, sysid, compid)
         if m <= SMALL_BATCH:
             return self._frame_small(spec, payload, seq, sysid, compid)
         plen = spec.length
@@ -189,6 +231,54 @@ class Codec:
             append(raw[offset:end] + crc(view[offset + 1 : end + 1]).to_bytes(2, "little"))
             offset += width
         return out
+
+    def frame_counted(
+        self,
+        spec: MessageSpec,
+        payload: np.ndarray,
+        counter: np.ndarray,
+        links: np.ndarray,
+        sysid: np.ndarray,
+        compid: int = 1,
+    ) -> list[bytes]:
+        """:meth:`frame_batch` with the sequence numbers of the sending links: row r goes out on link
+        ``links[r]`` with sequence ``counter[links[r]] & 0xFF`` (``counter``: int64, one per link, incremented
+        row by row, so several rows on one link are numbered in row order)."""
+        m = payload.shape[0]
+        if m == 0:
+            return []
+        if _frame_counted is None:  # pragma: no cover - numba is optional
+            seq = np.empty(m, dtype=np.int64)
+            for r, li in enumerate(links.tolist()):
+                seq[r] = counter[li] & 0xFF
+                counter[li] += 1
+            return self.frame_batch(spec, payload, seq, sysid, compid)
+        plen = spec.length
+        body = np.ascontiguousarray(payload).view(np.uint8).reshape(m, plen)
+        out = np.empty(m * (plen + HEADER_LEN + 2), dtype=np.uint8)
+        ends = np.empty(m, dtype=np.int64)
+        total = _frame_counted(body, counter, links, sysid, compid, spec.msgid, spec.crc_extra, out, ends)
+        return _cut(out[:total].tobytes(), ends)
+
+    def _frame_compiled(
+        self,
+        spec: MessageSpec,
+        payload: np.ndarray,
+        seq: np.ndarray,
+        sysid: np.ndarray,
+        compid: int | np.ndarray,
+    ) -> list[bytes]:
+        """:meth:`frame_batch` in one compiled pass (:mod:`sitl.mavlink.codec_kernel`); Python only cuts the
+        packets out of the kernel's buffer."""
+        assert _frame_rows is not None
+        m = payload.shape[0]
+        plen = spec.length
+        body = np.ascontiguousarray(payload).view(np.uint8).reshape(m, plen)
+        out = np.empty(m * (plen + HEADER_LEN + 2), dtype=np.uint8)
+        ends = np.empty(m, dtype=np.int64)
+        total = _frame_rows(body, _as_int64(seq, m), _as_int64(sysid, m), _as_int64(compid, m), spec.msgid,
+                            spec.crc_extra, out, ends)
+        return _cut(out[:total].tobytes(), ends)
 
     def _frame_small(
         self,
@@ -229,17 +319,34 @@ class Codec:
 
     # ------------------------------------------------------------------ decoding
 
-    def parse(self, data: bytes, check: Callable[[bytes, int, int, int, int], bool] | None = None) -> list[Inbound]:
-        """Decode every valid MAVLink 1/2 packet of a datagram; bad CRCs and unknown ids are skipped.
+    def _decoder(self, msgid: int) -> _Decoder:
+        """How to decode one message id (cached: the parser looks it up once per packet)."""
+        dec = self._decoders.get(msgid)
+        if dec is None:
+            spec = self.spec(msgid)
+            simple = all(count == 1 and not is_str for _, count, is_str in spec.plan)
+            names = tuple(name for name, _, _ in spec.plan) if simple else None
+            dec = _Decoder(spec, bytes((spec.crc_extra,)), spec.length, spec.unpacker.unpack, names)
+            self._decoders[msgid] = dec
+        return dec
+
+    def unpack_all(
+        self, data: bytes, check: Callable[[bytes, int, int, int, int], bool] | None = None
+    ) -> list[tuple[int, int, int, tuple[Any, ...]]]:
+        """Every valid MAVLink 1/2 packet of a datagram as (msgid, sysid, compid, field values in wire order,
+        as ``struct`` unpacks them: char arrays as bytes, arrays flattened); bad CRCs and unknown ids are
+        skipped (and counted). :meth:`parse` builds the messages from these; a receiver that knows a hot
+        message's layout reads its values directly (no dictionary per packet).
 
         ``check(data, start, end, sysid, compid)`` (MAVLink signing) sees every packet with a valid CRC
         (``end`` after its signature, if any) and drops it by returning False.
         """
-        out: list[Inbound] = []
+        out: list[tuple[int, int, int, tuple[Any, ...]]] = []
         n = len(data)
         i = 0
         crc = self._crc
         mavmap = self.dialect.mavlink_map
+        decoders = self._decoders
         while i < n:
             magic = data[i]
             if magic == MAGIC_V2:
@@ -260,8 +367,6 @@ class Codec:
                 sysid = data[i + 5]
                 compid = data[i + 6]
                 body_start = i + HEADER_LEN
-                crc_pos = body_start + plen
-                header_span = (i + 1, crc_pos)
             elif magic == MAGIC_V1:
                 if i + 8 > n:
                     self.truncated += 1
@@ -276,20 +381,20 @@ class Codec:
                 sysid = data[i + 3]
                 compid = data[i + 4]
                 body_start = i + 6
-                crc_pos = body_start + plen
-                header_span = (i + 1, crc_pos)
             else:
                 i += 1
                 continue
-            if msgid not in mavmap:
-                # Its CRC cannot be checked, so its length cannot be trusted either (a stray magic byte
-                # would swallow the packets after it): resynchronise on the next magic byte.
-                self.unknown_ids += 1
-                i += 1
-                continue
-            spec = self.spec(msgid)
-            got = data[crc_pos] | data[crc_pos + 1] << 8
-            if crc(data[header_span[0] : header_span[1]] + bytes((spec.crc_extra,))) != got:
+            dec = decoders.get(msgid)
+            if dec is None:
+                if msgid not in mavmap:
+                    # Its CRC cannot be checked, so its length cannot be trusted either (a stray magic byte
+                    # would swallow the packets after it): resynchronise on the next magic byte.
+                    self.unknown_ids += 1
+                    i += 1
+                    continue
+                dec = self._decoder(msgid)
+            crc_pos = body_start + plen
+            if crc(data[i + 1 : crc_pos] + dec.extra) != data[crc_pos] | data[crc_pos + 1] << 8:
                 self.bad_crc += 1
                 i += 1  # not a packet boundary after all: resynchronise on the next magic byte
                 continue
@@ -297,20 +402,42 @@ class Codec:
                 i = end
                 continue
             body = data[body_start:crc_pos]
-            if len(body) < spec.length:
-                body = body + bytes(spec.length - len(body))
-            elif len(body) > spec.length:
-                body = body[: spec.length]
-            values = spec.unpacker.unpack(body)
-            fields: dict[str, Any] = {}
-            k = 0
-            for name, count, is_str in spec.plan:
-                if count == 1:
-                    value = values[k]
-                    fields[name] = value.rstrip(b"\0").decode("ascii", "replace") if is_str else value
-                else:
-                    fields[name] = values[k : k + count]
-                k += count
-            out.append(Inbound(msgid, spec.name, sysid, compid, fields))
+            length = dec.length
+            if plen < length:
+                body += bytes(length - plen)
+            elif plen > length:
+                body = body[:length]
+            out.append((msgid, sysid, compid, dec.unpack(body)))
             i = end
         return out
+
+    def fields(self, msgid: int, values: tuple[Any, ...]) -> dict[str, Any]:
+        """Field name -> value of a message from :meth:`unpack_all`'s values (char arrays decoded to str,
+        arrays as tuples)."""
+        dec = self._decoders.get(msgid) or self._decoder(msgid)
+        names = dec.names
+        if names is not None:  # scalar fields only: one C-level dict build
+            return dict(zip(names, values, strict=True))
+        fields: dict[str, Any] = {}
+        k = 0
+        for name, count, is_str in dec.spec.plan:
+            if count == 1:
+                value = values[k]
+                fields[name] = value.rstrip(b"\0").decode("ascii", "replace") if is_str else value
+            else:
+                fields[name] = values[k : k + count]
+            k += count
+        return fields
+
+    def inbound(self, msgid: int, sysid: int, compid: int, values: tuple[Any, ...]) -> Inbound:
+        """The :class:`Inbound` of one packet from :meth:`unpack_all`."""
+        return Inbound(msgid, self.spec(msgid).name, sysid, compid, self.fields(msgid, values))
+
+    def parse(self, data: bytes, check: Callable[[bytes, int, int, int, int], bool] | None = None) -> list[Inbound]:
+        """Decode every valid MAVLink 1/2 packet of a datagram; bad CRCs and unknown ids are skipped.
+
+        ``check(data, start, end, sysid, compid)`` (MAVLink signing) sees every packet with a valid CRC
+        (``end`` after its signature, if any) and drops it by returning False.
+        """
+        inbound = self.inbound
+        return [inbound(msgid, sysid, compid, values) for msgid, sysid, compid, values in self.unpack_all(data, check)]

@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -42,6 +42,7 @@ from sitl.mavlink.sensing import (
     OBSTACLE_FRAME,
     OBSTACLE_SENSOR_TYPE,
     SECTOR_DEG,
+    RangeTable,
     SwarmSensorFrame,
     SwarmSensorProvider,
     obstacle_distances,
@@ -52,6 +53,11 @@ from swarmctl.mavlink import dialect as swarm_dialect
 
 _log = logging.getLogger(__name__)
 
+try:  # UWB_RANGE_SET rows from a RangeTable, and the stream schedule, in one compiled pass each (numba)
+    from sitl.mavlink.codec_kernel import due_streams as _due_streams
+    from sitl.mavlink.codec_kernel import range_set_rows as _range_set_rows
+except ImportError:  # pragma: no cover - numba is optional
+    _range_set_rows = _due_streams = None
 try:  # the compiled guard of the state machine and quiet-tick batches (numba); else tick by tick in numpy
     from sitl.mavlink.physics_kernel import quiet_tick as _quiet_tick
     from sitl.mavlink.physics_kernel import quiet_ticks as _quiet_ticks
@@ -95,6 +101,51 @@ TM_AX, TM_AY, TM_AZ = 64, 128, 256
 TM_FORCE, TM_YAW, TM_YAW_RATE = 512, 1024, 2048
 _SP_FIELDS = (("x", TM_X), ("y", TM_Y), ("z", TM_Z), ("vx", TM_VX), ("vy", TM_VY), ("vz", TM_VZ),
               ("afx", TM_AX), ("afy", TM_AY), ("afz", TM_AZ))
+
+# Positions of the fields the hot handlers read in the unpacked values (MAVLink wire order, checked against
+# the dialect when an emulator is built): SET_POSITION_TARGET_LOCAL_NED is time_boot_ms, x, y, z, vx, vy, vz,
+# afx, afy, afz, yaw, yaw_rate, type_mask, target_system, target_component, coordinate_frame.
+_SP_MASK, _SP_TARGET, _SP_FRAME = 12, 13, 15
+_ACK_STEP, _ACK_TARGET = 0, 1  # SWARM_STEP_ACK: step, target_system, target_component
+_HB_TYPE, _HB_AUTOPILOT = 1, 2  # HEARTBEAT: custom_mode, type, autopilot, base_mode, system_status, version
+_FAST_LAYOUT = (
+    (84, "type_mask", _SP_MASK), (84, "target_system", _SP_TARGET), (84, "target_component", _SP_TARGET + 1),
+    (84, "coordinate_frame", _SP_FRAME), (84, "x", 1), (84, "yaw_rate", 11),
+    (_SWARM_STEP_ACK_ID, "step", _ACK_STEP), (_SWARM_STEP_ACK_ID, "target_system", _ACK_TARGET),
+    (_SWARM_STEP_ACK_ID, "target_component", _ACK_TARGET + 1),
+    (0, "type", _HB_TYPE), (0, "autopilot", _HB_AUTOPILOT),
+)
+
+
+class _SetpointPlan(NamedTuple):
+    """What a SET_POSITION_TARGET_LOCAL_NED type_mask leaves to check (see _on_set_position_target_local_ned)."""
+
+    used: tuple[int, ...]
+    """Setpoint entries the mask uses: 0..8 the axes (x, y, z, vx, ..., afz), 9 yaw, 10 yaw rate."""
+    bounded: tuple[tuple[int, float, str], ...]
+    """(entry, plausibility bound, what) of the used axes and yaw rate, in the order they are checked."""
+    refused: str | None
+    """Why the mask alone is refused (after the value checks, as PX4 reports it), None if it is not."""
+
+
+def _setpoint_plan(mask: int) -> _SetpointPlan:
+    bits = [bit for _, bit in _SP_FIELDS] + [TM_YAW, TM_YAW_RATE]
+    used = tuple(k for k, bit in enumerate(bits) if not mask & bit)
+    limits = [SP_MAX_POS] * 3 + [SP_MAX_VEL] * 3 + [SP_MAX_ACC] * 3
+    names = ["position"] * 3 + ["velocity"] * 3 + ["acceleration"] * 3
+    bounded = [(k, limits[k], names[k]) for k in used if k < 9]
+    if 10 in used:
+        bounded.append((10, SP_MAX_YAW_RATE, "yaw rate"))
+    refused = None
+    if mask & TM_FORCE and not all(mask & bit for _, bit in _SP_FIELDS[6:]):
+        refused = "Offboard: force setpoint not supported"
+    elif all(mask & bit for _, bit in _SP_FIELDS):
+        refused = "Offboard: invalid setpoint (all ignored)"
+    return _SetpointPlan(used, tuple(bounded), refused)
+
+
+_SP_PLANS: dict[int, _SetpointPlan] = {}
+"""Plans by type_mask (a client sends one or two masks all flight)."""
 
 MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
@@ -152,6 +203,8 @@ _AP_PREVENT_TABLE = np.array([m in {int(x) for x in ap.PREVENT_ARMING} for m in 
 _AP_BOOT_TEXTS = ("GPS 1: detected", "EKF3 IMU0 origin set", "EKF3 IMU0 is using GPS")
 _NO_TIMEOUT = 1 << 60
 """A setpoint time far in the future: a guided hold or position target never times out."""
+_NEVER = 1 << 62
+"""The due time of a stream that is off (sim µs)."""
 
 
 @dataclass(frozen=True)
@@ -320,11 +373,14 @@ class Emulator:
         self.rtl_phase = np.zeros(n, dtype=np.int64)
         self.rtl_z = np.zeros(n)
         # Offboard setpoint (NED, NaN = unset) and the time it arrived (proof of life).
-        self.sp_pos = np.full((n, 3), np.nan)
-        self.sp_vel = np.full((n, 3), np.nan)
-        self.sp_acc = np.full((n, 3), np.nan)
-        self.sp_yaw = np.full(n, np.nan)
-        self.sp_yaw_rate = np.full(n, np.nan)
+        # One row per vehicle (position, velocity, acceleration, yaw, yaw rate), so that a setpoint is stored in
+        # one assignment; sp_pos .. sp_yaw_rate are views of it.
+        self._sp = np.full((n, 11), np.nan)
+        self.sp_pos = self._sp[:, 0:3]
+        self.sp_vel = self._sp[:, 3:6]
+        self.sp_acc = self._sp[:, 6:9]
+        self.sp_yaw = self._sp[:, 9]
+        self.sp_yaw_rate = self._sp[:, 10]
         self.sp_time_us = np.full(n, -(1 << 60), dtype=np.int64)
         self._statustext_last: dict[tuple[int, str], float] = {}
         self._pending_after_ack: list[Callable[[], None]] = []
@@ -332,6 +388,10 @@ class Emulator:
         self._gcs_heard_us = np.full(n, -1, dtype=np.int64)  # sim time of the last GCS HEARTBEAT (-1 never)
         self._any_gcs = False
         self._dll_latched = np.zeros(n, dtype=bool)  # action applied; cleared by the next GCS HEARTBEAT
+        self._api_cut_mask = np.zeros(n, dtype=bool)  # vehicles whose uplink is cut (cut_link), and their number:
+        self._api_cut_in = 0
+        self._link_state = 0  # counts cuts and data-link latches: what a repeated network heartbeat depends on
+        self._last_network_heartbeat: tuple[int, int, int, int] | None = None
         # No vehicle can lose its GCS before this sim time: a lower bound (heartbeats only move the true
         # deadlines later), recomputed when passed, on a parameter change, a first heartbeat or a latch.
         self._dll_next_us = 1 << 62
@@ -356,6 +416,14 @@ class Emulator:
         self._client_sysids: set[int] = set()
         """System ids that have sent a message the emulator handles (a command, a setpoint, an ack)."""
         self._clients: dict[tuple[int, int, int], _Client] = {}
+        self._wait_k = -1
+        """The step :meth:`_lockstep_wait` waits for (-1: not waiting)."""
+        self._unacked = 0
+        """While waiting: registered clients that have not acknowledged ``_wait_k`` (kept by the ack handler,
+        so a wake-up for one datagram checks one counter, not every client)."""
+        self._dirty: list[int] = []
+        """Indices of the links whose outbox went from empty to non-empty since the last flush: a flush (every
+        service loop and tick) visits these only, not every link."""
         self._param_jobs: list[_ParamListJob] = []
         self._last_param_burst = 0.0
         self._last_peer_sweep = 0.0
@@ -403,8 +471,15 @@ class Emulator:
         self._encoders: list[Callable[[np.ndarray], np.ndarray]] = [
             getattr(self, "_enc_" + name.lower()) for name in STREAM_NAMES
         ]
+        # The messages a lockstep flight brings every step (and every second) are handled from their
+        # unpacked values: (index of target_system in them, -1: none; handler). Every other message gets
+        # its field dictionary and goes through _handlers.
+        self._fast: dict[int, tuple[int, Callable[[_Link, tuple[str, int], int, int, tuple[Any, ...]], None]]] = {
+            0: (-1, self._on_heartbeat),
+            84: (_SP_TARGET, self._on_set_position_target_local_ned),
+            _SWARM_STEP_ACK_ID: (_ACK_TARGET, self._on_swarm_step_ack),
+        }
         self._handlers: dict[int, Callable[[_Link, tuple[str, int], Inbound], None]] = {
-            0: self._on_heartbeat,
             4: self._on_ping,
             11: self._on_set_mode,
             20: self._on_param_request_read,
@@ -413,10 +488,11 @@ class Emulator:
             43: self._on_mission_request_list,
             75: self._on_command,
             76: self._on_command,
-            84: self._on_set_position_target_local_ned,
             111: self._on_timesync,
-            swarm_dialect.MSG_ID_SWARM_STEP_ACK: self._on_swarm_step_ack,
         }
+        for msgid, name, index in _FAST_LAYOUT:
+            if self.codec.spec(msgid).plan[index][0] != name:  # pragma: no cover - a changed dialect
+                raise RuntimeError(f"dialect: {self.codec.spec(msgid).name}.{name} is not field {index}")
         self._refresh_derived()
         if _quiet_tick is not None:  # load the compiled kernels now rather than in the first ticks
             self._update_state_machine(self._t_us)
@@ -553,6 +629,9 @@ class Emulator:
         with self._lock:
             for link in self._vehicle_links(i):
                 link.cut_in, link.cut_out = bool(up), bool(down)
+            self._api_cut_mask[i] = bool(up)
+            self._api_cut_in = int(self._api_cut_mask.sum())
+            self._link_state += 1
 
     def restore_link(self, i: int) -> None:
         """End a :meth:`cut_link` of vehicle i."""
@@ -763,13 +842,33 @@ class Emulator:
 
     def _flush(self) -> None:
         """Send each link's queued packets to its destinations, packed into few datagrams (on a shared
-        port, every vehicle's packets together)."""
-        for link in self._links:
+        port, every vehicle's packets together).
+
+        Only the links queued on since the last flush are visited, in link order (the order the packets of
+        a shared port are packed in); a flush with nothing queued costs one test.
+        """
+        dirty = self._dirty
+        if not dirty:
+            return
+        self._dirty = []
+        dirty.sort()
+        links = self._links
+        shared: list[bytes] = []
+        network: _Link | None = None
+        for li in dirty:
+            link = links[li]
             if link.network is not None:
-                if link is link.network[0]:
-                    self._flush_packets(link, [p for lk in link.network for p in self._take_outbox(lk)])
+                # The shared API network is links 0..n-1: its packets are collected in vehicle order and sent
+                # before any per-vehicle (GCS) link, as when every link was visited in order.
+                network = link.network[0]
+                shared += self._take_outbox(link)
                 continue
+            if network is not None:
+                self._flush_packets(network, shared)
+                network, shared = None, []
             self._flush_packets(link, self._take_outbox(link))
+        if network is not None:
+            self._flush_packets(network, shared)
 
     def _take_outbox(self, link: _Link) -> list[bytes]:
         """The link's queued packets as they leave: a cut downlink's filtered, signed with a key set."""
@@ -809,7 +908,13 @@ class Emulator:
         )
 
     def _queue(self, link: _Link, name: str, /, **values: Any) -> None:
-        link.outbox.append(self._frame(link, name, **values))
+        self._enqueue(link, self._frame(link, name, **values))
+
+    def _enqueue(self, link: _Link, packet: bytes) -> None:
+        """Queue one packet on ``link`` (sent at the next flush)."""
+        if not link.outbox:
+            self._dirty.append(link.index)
+        link.outbox.append(packet)
 
     def _reply(self, link: _Link, addr: tuple[str, int], name: str, /, **values: Any) -> None:
         """Send one message straight to ``addr`` (answers addressed to one client)."""
@@ -889,41 +994,68 @@ class Emulator:
     def _on_datagram(self, link: _Link, addr: tuple[str, int], data: bytes) -> None:
         checks = self._checks
         network = link.network
-        for msg in self.codec.parse(data, None if checks is None else checks[link.index]):
-            self.stats.packets_in += 1
-            if network is None:
-                self._on_message(link, addr, msg)
+        packets = self.codec.unpack_all(data, None if checks is None else checks[link.index])
+        self.stats.packets_in += len(packets)
+        fast = self._fast
+        for msgid, sysid, compid, values in packets:
+            entry = fast.get(msgid)
+            if entry is None:
+                msg = self.codec.inbound(msgid, sysid, compid, values)
+                if network is None:
+                    self._on_message(link, addr, msg)
+                    continue
+                # a shared port: to the vehicle the message names, or to every one
+                target = msg.fields.get("target_system", 0)
+                if not target:
+                    for lk in network:
+                        self._on_message(lk, addr, msg)
+                elif (i := self._sysid_to_vehicle.get(int(target))) is not None:
+                    self._on_message(network[i], addr, msg)
                 continue
-            # a shared port: to the vehicle the message names, or to every one
-            target = msg.fields.get("target_system", 0)
-            if not target:
+            where, handler = entry
+            if network is None:
+                self._on_values(link, addr, msgid, sysid, compid, values, handler)
+                continue
+            target = values[where] if where >= 0 else 0
+            if target:
+                if (i := self._sysid_to_vehicle.get(target)) is not None:
+                    self._on_values(network[i], addr, msgid, sysid, compid, values, handler)
+            elif msgid == 0:
+                self._on_network_heartbeat(network, addr, sysid, compid, values)
+            else:
                 for lk in network:
-                    self._on_message(lk, addr, msg)
-            elif (i := self._sysid_to_vehicle.get(int(target))) is not None:
-                self._on_message(network[i], addr, msg)
+                    self._on_values(lk, addr, msgid, sysid, compid, values, handler)
 
-    def _on_message(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
-        """One arriving message for vehicle ``link.vehicle``: a cut uplink passes only the lockstep clock;
-        other autopilots and senders outside ``allowed_client_sysids`` are ignored; then its handler."""
-        if link.cut_in and msg.msgid != _SWARM_STEP_ACK_ID:
-            self.stats.cut_in += 1
-            return
-        if msg.sysid in self._foreign_sysids:
-            return
-        if msg.msgid == 0 and msg.fields["autopilot"] != MAV_AUTOPILOT_INVALID and msg.fields["type"] != MAV_TYPE_GCS:
+    def _admit(self, link: _Link, addr: tuple[str, int], sysid: int, compid: int, autopilot_heartbeat: bool) -> bool:
+        """Whether a message from ``sysid:compid`` reaches a handler of ``link`` (its uplink not cut): other
+        autopilots and senders outside ``allowed_client_sysids`` are ignored; an admitted sender's address
+        becomes a peer. ``autopilot_heartbeat``: the message is an autopilot's HEARTBEAT."""
+        if sysid in self._foreign_sysids:
+            return False
+        if autopilot_heartbeat:
             # Another autopilot (e.g. a different simulator sending to our port, or one of our own vehicles
             # looped back): never a client of ours. A system id that has already been a client keeps its
             # standing: one forged HEARTBEAT with a ground station's id must not cut that station off (found
             # by fuzzing).
-            if msg.sysid not in self._client_sysids:
-                self._foreign_sysids.add(msg.sysid)
-            return
-        if msg.compid == 1 and msg.sysid in self._sysid_to_vehicle:
-            return  # an autopilot of this emulator heard back; not a client
+            if sysid not in self._client_sysids:
+                self._foreign_sysids.add(sysid)
+            return False
+        if compid == 1 and sysid in self._sysid_to_vehicle:
+            return False  # an autopilot of this emulator heard back; not a client
         allowed = self.config.allowed_client_sysids
-        if allowed is not None and msg.sysid not in allowed:
-            return
+        if allowed is not None and sysid not in allowed:
+            return False
         link.peers[addr] = time.monotonic()
+        return True
+
+    def _on_message(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        """One arriving message for vehicle ``link.vehicle``: a cut uplink passes only the lockstep clock;
+        then :meth:`_admit` and its handler."""
+        if link.cut_in and msg.msgid != _SWARM_STEP_ACK_ID:
+            self.stats.cut_in += 1
+            return
+        if not self._admit(link, addr, msg.sysid, msg.compid, False):
+            return
         handler = self._handlers.get(msg.msgid)
         if handler is None:
             return
@@ -934,6 +1066,31 @@ class Emulator:
             self.stats.handler_errors += 1
             _log.exception("vehicle %d: error handling %s from %d:%d", link.vehicle, msg.name, msg.sysid, msg.compid)
 
+    def _on_values(
+        self,
+        link: _Link,
+        addr: tuple[str, int],
+        msgid: int,
+        sysid: int,
+        compid: int,
+        values: tuple[Any, ...],
+        handler: Callable[[_Link, tuple[str, int], int, int, tuple[Any, ...]], None],
+    ) -> None:
+        """:meth:`_on_message` for a message of :attr:`_fast`, handled from its unpacked ``values``."""
+        if link.cut_in and msgid != _SWARM_STEP_ACK_ID:
+            self.stats.cut_in += 1
+            return
+        autopilot = msgid == 0 and values[_HB_AUTOPILOT] != MAV_AUTOPILOT_INVALID and values[_HB_TYPE] != MAV_TYPE_GCS
+        if not self._admit(link, addr, sysid, compid, autopilot):
+            return
+        self._client_sysids.add(sysid)
+        try:
+            handler(link, addr, sysid, compid, values)
+        except Exception:  # a malformed message must never stop the other vehicles
+            self.stats.handler_errors += 1
+            _log.exception("vehicle %d: error handling %s from %d:%d", link.vehicle, self.codec.spec(msgid).name,
+                           sysid, compid)
+
     def _targets_me(self, link: _Link, fields: dict[str, Any], component: bool = True) -> bool:
         """PX4's filter: target_system ∈ {own, 0} and target_component ∈ {1, 0}."""
         ts = fields.get("target_system", 0)
@@ -941,13 +1098,13 @@ class Emulator:
             return False
         return not component or fields.get("target_component", 0) in (0, 1)
 
-    def _on_heartbeat(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
-        # Refreshes the peer (done in _on_datagram); a ground station's also keeps the data link alive
+    def _on_heartbeat(self, link: _Link, addr: tuple[str, int], sysid: int, compid: int, v: tuple[Any, ...]) -> None:
+        # Refreshes the peer (done in _admit); a ground station's also keeps the data link alive
         # (PX4's GCS-connection check looks at HEARTBEATs of type GCS only, on any link).
-        if msg.fields["type"] != MAV_TYPE_GCS:
+        if v[_HB_TYPE] != MAV_TYPE_GCS:
             return
         i = link.vehicle
-        if self.ap[i] and msg.sysid != int(self.ap_params.get(i, "MAV_GCS_SYSID")):
+        if self.ap[i] and sysid != int(self.ap_params.get(i, "MAV_GCS_SYSID")):
             return  # ArduPilot's GCS failsafe watches only the ground station MAV_GCS_SYSID names
         if self._gcs_heard_us[i] < 0 or self._dll_latched[i]:
             self._dll_dirty = True  # a vehicle starts being watched: its deadline may be the earliest
@@ -955,6 +1112,48 @@ class Emulator:
         self._any_gcs = True
         if self._dll_latched[i]:
             self._dll_latched[i] = False
+            self._statustext(i, "Connection to ground control station regained", event=True)
+
+    def _on_network_heartbeat(
+        self, network: list[_Link], addr: tuple[str, int], sysid: int, compid: int, v: tuple[Any, ...]
+    ) -> None:
+        """A HEARTBEAT on a shared port (it names no target): every vehicle hears it, as every PX4 on a radio
+        network does, with the effect of :meth:`_on_values` and :meth:`_on_heartbeat` on each link in turn.
+
+        The sender's checks and its peer address are the same for every vehicle and are done once; a ground
+        station's heartbeat then keeps the data link of every vehicle whose uplink is not cut (ArduPilot: that
+        names it in MAV_GCS_SYSID) alive, in one array update. A ground station sends one per vehicle link and
+        second; the copies that repeat one at the same sim time change nothing and cost one comparison.
+        """
+        cut = self._api_cut_in
+        if cut:
+            self.stats.cut_in += cut  # as each cut vehicle's filter counts it
+            if cut >= len(network):
+                return
+        autopilot = v[_HB_AUTOPILOT] != MAV_AUTOPILOT_INVALID and v[_HB_TYPE] != MAV_TYPE_GCS
+        if not self._admit(network[0], addr, sysid, compid, autopilot):  # the network's links share the peers
+            return
+        self._client_sysids.add(sysid)
+        if v[_HB_TYPE] != MAV_TYPE_GCS:
+            return
+        key = (sysid, self._t_us, self._link_state, self.params.version)
+        if key == self._last_network_heartbeat:
+            return  # the same ground station at the same instant, nothing changed since: idempotent
+        self._last_network_heartbeat = key
+        hears = ~self._api_cut_mask
+        if self._any_ap:
+            gcs_id = self.ap_params.values[:, ap.AP_PARAM_INDEX["MAV_GCS_SYSID"]].astype(np.int64)
+            hears &= ~self.ap | (gcs_id == sysid)
+        idx = np.flatnonzero(hears)
+        if len(idx) == 0:
+            return
+        heard, latched = self._gcs_heard_us, self._dll_latched
+        if bool(((heard[idx] < 0) | latched[idx]).any()):
+            self._dll_dirty = True  # a vehicle starts being watched: its deadline may be the earliest
+        heard[idx] = self._t_us
+        self._any_gcs = True
+        for i in np.flatnonzero(latched & hears).tolist():
+            latched[i] = False
             self._statustext(i, "Connection to ground control station regained", event=True)
 
     def _on_ping(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
@@ -1067,43 +1266,60 @@ class Emulator:
 
     # ------------------------------------------------------------------ lockstep acks
 
-    def _on_swarm_step_ack(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
-        f = msg.fields
-        if not self._targets_me(link, f):
-            return
-        key = (link.vehicle, msg.sysid, msg.compid)
+    def _on_swarm_step_ack(
+        self, link: _Link, addr: tuple[str, int], sysid: int, compid: int, v: tuple[Any, ...]
+    ) -> None:
+        ts = v[_ACK_TARGET]
+        if (ts and ts != self._sysid_list[link.vehicle]) or v[_ACK_TARGET + 1] not in (0, 1):
+            return  # PX4's filter (_targets_me)
+        key = (link.vehicle, sysid, compid)
         client = self._clients.get(key)
+        step = v[_ACK_STEP]
         if client is None:
-            self._clients[key] = _Client(
-                link.vehicle, msg.sysid, msg.compid, int(f["step"]), time.monotonic()
-            )
+            self._clients[key] = _Client(link.vehicle, sysid, compid, step, time.monotonic())
+            if step < self._wait_k:
+                self._unacked += 1  # registered during a wait: waited for too
         else:
-            client.last_step = max(client.last_step, int(f["step"]))
+            if client.last_step < self._wait_k <= step:
+                self._unacked -= 1
+            client.last_step = max(client.last_step, step)
 
     def _lockstep_wait(self, k: int) -> None:
         """Block until every registered client acked step k; drop the ones silent for ack_timeout_s."""
         start = time.monotonic()
-        for client in self._clients.values():
-            client.waiting_since_wall = start
+        with self._lock:
+            for client in self._clients.values():
+                client.waiting_since_wall = start
+            self._wait_k = k
+            self._unacked = sum(1 for c in self._clients.values() if c.last_step < k)
         last_send = start
-        while True:
-            with self._lock:
-                pending = [c for c in self._clients.values() if c.last_step < k]
-                now = time.monotonic()
-                for c in pending:
-                    if now - c.waiting_since_wall >= self.config.ack_timeout_s:
-                        del self._clients[(c.vehicle, c.sysid, c.compid)]
-                        self.stats.dropped_clients += 1
-                        self._statustext(c.vehicle, f"Lockstep client {c.sysid}:{c.compid} dropped", 4)
-                pending = [c for c in self._clients.values() if c.last_step < k]
-                if not pending:
-                    self._flush()
-                    return
-                if now - last_send >= RESEND_STEP_S:
-                    last_send = now
-                    self._emit_swarm_step(np.array(sorted({c.vehicle for c in pending}), dtype=np.int64))
-            deadline = min(c.waiting_since_wall for c in pending) + self.config.ack_timeout_s
-            self._service_io(min(deadline, last_send + RESEND_STEP_S) - time.monotonic())
+        next_check = start  # the clients are walked (timeouts, resends) only from here on
+        timeout = self.config.ack_timeout_s
+        try:
+            while True:
+                with self._lock:
+                    now = time.monotonic()
+                    if self._unacked > 0 and now >= next_check:
+                        pending = [c for c in self._clients.values() if c.last_step < k]
+                        for c in pending:
+                            if now - c.waiting_since_wall >= timeout:
+                                del self._clients[(c.vehicle, c.sysid, c.compid)]
+                                self.stats.dropped_clients += 1
+                                self._statustext(c.vehicle, f"Lockstep client {c.sysid}:{c.compid} dropped", 4)
+                        pending = [c for c in self._clients.values() if c.last_step < k]
+                        self._unacked = len(pending)
+                        if pending:
+                            if now - last_send >= RESEND_STEP_S:
+                                last_send = now
+                                self._emit_swarm_step(np.array(sorted({c.vehicle for c in pending}), dtype=np.int64))
+                            deadline = min(c.waiting_since_wall for c in pending) + timeout
+                            next_check = min(deadline, last_send + RESEND_STEP_S)
+                    if self._unacked <= 0:
+                        self._flush()
+                        return
+                self._service_io(next_check - time.monotonic())
+        finally:
+            self._wait_k = -1
 
     def _heartbeat_keepalive(self, now: float) -> None:
         """While lockstep time stands still, keep 1 Hz heartbeats going so clients stay connected."""
@@ -1482,55 +1698,43 @@ class Emulator:
 
     # ------------------------------------------------------------------ offboard setpoints
 
-    def _on_set_position_target_local_ned(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
-        f = msg.fields
-        if not self._targets_me(link, f):
-            return
+    def _on_set_position_target_local_ned(
+        self, link: _Link, addr: tuple[str, int], sysid: int, compid: int, v: tuple[Any, ...]
+    ) -> None:
+        ts = v[_SP_TARGET]
+        if (ts and ts != self._sysid_list[link.vehicle]) or v[_SP_TARGET + 1] not in (0, 1):
+            return  # PX4's filter (_targets_me)
         i = link.vehicle
         if self.ap[i]:
-            self._ap_setpoint(i, f)
+            self._ap_setpoint(i, self.codec.fields(84, v))
             return
-        frame = int(f["coordinate_frame"])
+        frame = v[_SP_FRAME]
         if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED):
             self._reject_setpoint(i, "rejected_setpoint", "Offboard: coordinate frame unsupported")
             return
-        mask = int(f["type_mask"])
+        mask = v[_SP_MASK]
+        plan = _SP_PLANS.get(mask)
+        if plan is None:
+            plan = _SP_PLANS[mask] = _setpoint_plan(mask)
         # Plain floats until the end: a setpoint arrives every step per vehicle, and numpy on 3-vectors
-        # costs more than the checks themselves.
-        setpoint = [math.nan] * 9
-        for k, (key, bit) in enumerate(_SP_FIELDS):
-            if not mask & bit:
-                setpoint[k] = float(f[key])
-        yaw = math.nan if mask & TM_YAW else float(f["yaw"])
-        yaw_rate = math.nan if mask & TM_YAW_RATE else float(f["yaw_rate"])
-        used = [setpoint[k] for k, (_, bit) in enumerate(_SP_FIELDS) if not mask & bit]
-        if not mask & TM_YAW:
-            used.append(yaw)
-        if not mask & TM_YAW_RATE:
-            used.append(yaw_rate)
-        if not all(math.isfinite(x) for x in used):
-            self._reject_setpoint(i, "rejected_nonfinite", "Offboard: non-finite setpoint rejected")
-            return
-        for what, first, limit in (("position", 0, SP_MAX_POS), ("velocity", 3, SP_MAX_VEL),
-                                   ("acceleration", 6, SP_MAX_ACC)):
-            if any(abs(x) > limit for x in setpoint[first : first + 3] if x == x):
+        # costs more than the checks themselves. setpoint: the 9 axes, yaw and yaw rate, NaN where ignored.
+        setpoint = [math.nan] * 11
+        for k in plan.used:
+            x = v[k + 1]
+            if x - x != 0.0:  # NaN or infinite
+                self._reject_setpoint(i, "rejected_nonfinite", "Offboard: non-finite setpoint rejected")
+                return
+            setpoint[k] = x
+        for k, limit, what in plan.bounded:
+            if abs(setpoint[k]) > limit:
                 self._reject_setpoint(i, "rejected_absurd", f"Offboard: absurd {what} setpoint rejected")
                 return
-        if yaw_rate == yaw_rate and abs(yaw_rate) > SP_MAX_YAW_RATE:
-            self._reject_setpoint(i, "rejected_absurd", "Offboard: absurd yaw rate setpoint rejected")
+        if plan.refused is not None:
+            self._reject_setpoint(i, "rejected_setpoint", plan.refused)
             return
-        if mask & TM_FORCE and not all(mask & bit for _, bit in _SP_FIELDS[6:]):
-            self._reject_setpoint(i, "rejected_setpoint", "Offboard: force setpoint not supported")
-            return
-        if all(mask & bit for _, bit in _SP_FIELDS):
-            self._reject_setpoint(i, "rejected_setpoint", "Offboard: invalid setpoint (all ignored)")
-            return
+        yaw, yaw_rate = setpoint[9], setpoint[10]
         if frame == MAV_FRAME_LOCAL_NED:
-            self.sp_pos[i] = setpoint[0:3]
-            self.sp_vel[i] = setpoint[3:6]
-            self.sp_acc[i] = setpoint[6:9]
-            self.sp_yaw[i] = yaw
-            self.sp_yaw_rate[i] = yaw_rate
+            self._sp[i] = setpoint  # position, velocity, acceleration, yaw, yaw rate in one row
             self.sp_time_us[i] = self._t_us
             return
         pos, vel, acc = np.array(setpoint[0:3]), np.array(setpoint[3:6]), np.array(setpoint[6:9])
@@ -2144,6 +2348,7 @@ class Emulator:
         if not due.any():
             return  # silent, but on the ground: checked again next step
         self._dll_dirty = True
+        self._link_state += 1
         for i in np.nonzero(due)[0].tolist():
             self._dll_latched[i] = True
             action = px4.data_link_loss_action(int(prm.get(i, "NAV_DLL_ACT")))
@@ -2327,24 +2532,47 @@ class Emulator:
     # ================================================================== output
 
     def _update_min_due(self) -> None:
-        active = self._interval > 0
-        self._min_due = int(self._next_due[active].min()) if active.any() else 1 << 62
+        """Rebuild ``_due_at`` (the next due time of every active stream, _NEVER for the others) and the
+        earliest of them, after a change of the intervals."""
+        self._due_at = np.where(self._interval > 0, self._next_due, _NEVER)
+        self._min_due = int(self._due_at.min())
+        if not hasattr(self, "_due_buffers"):
+            size = self._due_at.size
+            self._due_buffers = (np.empty(size, dtype=np.int64), np.empty(size, dtype=np.int64))
 
     def _emit_due_streams(self, now: int) -> None:
         if now < self._min_due:
             return  # nothing is due before the earliest stream (one comparison on most ticks)
-        due = (self._next_due <= now) & (self._interval > 0)
-        if not due.any():
-            self._update_min_due()
+        if _due_streams is not None:
+            # The schedule in one compiled pass (a dozen array calls on a few elements cost more).
+            out_s, out_l = self._due_buffers
+            count, self._min_due = _due_streams(self._due_at, self._next_due, self._interval, now, out_s, out_l)
+            streams = out_s[:count].tolist()
+            start = 0
+            for k in range(1, count + 1):
+                if k == count or streams[k] != streams[start]:
+                    self._emit_stream(streams[start], out_l[start:k])
+                    start = k
             return
+        due_at = self._due_at
+        due = due_at <= now
         s_idx, l_idx = np.nonzero(due)
-        nxt = self._next_due[s_idx, l_idx] + self._interval[s_idx, l_idx]
+        if len(s_idx) == 0:  # pragma: no cover - _min_due is the earliest due time
+            self._min_due = int(due_at.min())
+            return
+        interval = self._interval[s_idx, l_idx]
+        nxt = due_at[s_idx, l_idx] + interval
         # Behind by more than one interval (rate above the tick rate, or a new interval): no burst.
-        nxt = np.where(nxt <= now, now + self._interval[s_idx, l_idx], nxt)
+        nxt = np.where(nxt <= now, now + interval, nxt)
         self._next_due[s_idx, l_idx] = nxt
-        self._update_min_due()
-        for s in np.unique(s_idx).tolist():
-            self._emit_stream(s, l_idx[s_idx == s])
+        due_at[s_idx, l_idx] = nxt
+        self._min_due = int(due_at.min())
+        # np.nonzero runs row by row: each stream's links are one slice of l_idx.
+        starts = np.flatnonzero(np.diff(s_idx)) + 1
+        bounds = [0, *starts.tolist(), len(s_idx)]
+        streams = s_idx[[0, *starts.tolist()]].tolist()
+        for s, a, b in zip(streams, bounds[:-1], bounds[1:], strict=True):
+            self._emit_stream(s, l_idx[a:b])
 
     def _emit_stream(self, s: int, links: np.ndarray, force: bool = False) -> None:
         """Encode stream s for the given link indices and queue the packets."""
@@ -2364,13 +2592,14 @@ class Emulator:
         elif s not in _PLAIN_STREAMS:
             self._ensure_derived()
         rows = self._encoders[s](vehicles)
-        seq = self._seq[links] & 0xFF
-        self._seq[links] += 1
-        packets = self.codec.frame_batch(self._stream_specs[s], rows, seq, self.sysids[vehicles], 1)
+        packets = self.codec.frame_counted(self._stream_specs[s], rows, self._seq, links, self.sysids[vehicles])
         is_hb = STREAM_NAMES[s] == "HEARTBEAT"
         now_wall = time.monotonic() if is_hb else 0.0
+        all_links, dirty = self._links, self._dirty
         for li, pkt in zip(links.tolist(), packets, strict=True):
-            link = self._links[li]
+            link = all_links[li]
+            if not link.outbox:
+                dirty.append(li)
             link.outbox.append(pkt)
             if is_hb:
                 link.last_heartbeat_wall = now_wall
@@ -2381,22 +2610,44 @@ class Emulator:
         rows = np.zeros(len(links), dtype=spec.dtype)
         rows["step"] = self._step
         rows["time_usec"] = self._t_us
-        seq = self._seq[links] & 0xFF
-        self._seq[links] += 1
-        packets = self.codec.frame_batch(spec, rows, seq, self.sysids[self._link_vehicle[links]], 1)
-        for li, pkt in zip(links.tolist(), packets, strict=True):
-            self._links[li].outbox.append(pkt)
+        packets = self.codec.frame_counted(spec, rows, self._seq, links, self.sysids[self._link_vehicle[links]])
+        self._enqueue_all(links.tolist(), packets)
+
+    def _enqueue_all(self, link_indices: list[int], packets: list[bytes]) -> None:
+        """Queue ``packets[r]`` on link ``link_indices[r]``, in row order."""
+        all_links, dirty = self._links, self._dirty
+        for li, pkt in zip(link_indices, packets, strict=True):
+            outbox = all_links[li].outbox
+            if not outbox:
+                dirty.append(li)
+            outbox.append(pkt)
 
     def _emit_sensors(self, frame: SwarmSensorFrame) -> None:
         if len(frame.ranges) != self.n:
             raise ValueError(f"sensor frame has {len(frame.ranges)} vehicles, emulator {self.n}")
         api = self._api_links
         t_us = self._t_us
-        sysids = self._sysid_list
         if self.config.uwb_set:
             self._emit_range_sets(frame.ranges)
+        elif isinstance(frame.ranges, RangeTable):
+            # One UWB_RANGE per range, vehicle by vehicle in slot order, built column by column.
+            table = frame.ranges
+            rows_i, slots = np.nonzero(table.ranges == table.ranges)
+            if len(rows_i):
+                spec = self.codec.spec("UWB_RANGE")
+                peers = table.peers[rows_i, slots]
+                out = np.zeros(len(rows_i), dtype=spec.dtype)
+                out["time_usec"] = t_us
+                out["peer_sysid"] = self.sysids[peers]
+                out["peer_node_id"] = peers
+                out["range"] = table.ranges[rows_i, slots]
+                out["range_std"] = table.std
+                out["rssi"] = 127  # INT8_MAX: unknown
+                out["flags"] = 1
+                self._queue_rows(spec, out, rows_i, api)
         else:
             # Rows are built as tuples in the payload's wire order (one array call, not one per column).
+            sysids = self._sysid_list
             spec = self.codec.spec("UWB_RANGE")
             fields = {"time_usec": t_us, "rssi": 127, "flags": 1}  # rssi INT8_MAX: unknown
             src: list[int] = []
@@ -2412,14 +2663,13 @@ class Emulator:
         valid = np.flatnonzero(np.asarray(frame.target_valid, dtype=bool))
         if len(valid):
             spec = self.codec.spec("TARGET_DETECTION")
-            rel = np.asarray(frame.target_ned, dtype=np.float64)[valid].tolist()
-            std = np.asarray(frame.target_std, dtype=np.float64)[valid].tolist()
-            fields = {"time_usec": t_us, "flags": 1}
-            rows = []
-            for (x, y, z), sd in zip(rel, std, strict=True):
-                fields["x"], fields["y"], fields["z"], fields["position_std"] = x, y, z, sd
-                rows.append(tuple(fields[name] for name in spec.dtype.names))  # type: ignore[union-attr]
-            self._queue_rows(spec, np.array(rows, dtype=spec.dtype), valid.astype(np.int64), api)
+            rel = np.asarray(frame.target_ned, dtype=np.float64)[valid]
+            out = np.zeros(len(valid), dtype=spec.dtype)
+            out["time_usec"] = t_us
+            out["x"], out["y"], out["z"] = rel[:, 0], rel[:, 1], rel[:, 2]
+            out["position_std"] = np.asarray(frame.target_std, dtype=np.float64)[valid]
+            out["flags"] = 1
+            self._queue_rows(spec, out, valid.astype(np.int64), api)
         if frame.proximity is not None:
             self._emit_obstacle_distance(frame.proximity, frame.proximity_reach)
 
@@ -2427,6 +2677,29 @@ class Emulator:
         """Each vehicle's ranges of this period as UWB_RANGE_SET, RANGE_SET_SIZE peers a message (the
         round's std: its first range's)."""
         spec = self.codec.spec("UWB_RANGE_SET")
+        if _range_set_rows is not None and isinstance(ranges, RangeTable):
+            # The arrays straight into the rows, in one compiled pass (no tuple per range).
+            table = ranges
+            n, slots = table.ranges.shape
+            most = n * -(-slots // RANGE_SET_SIZE)
+            vehicle = np.empty(most, dtype=np.int64)
+            count = np.empty(most, dtype=np.int64)
+            peer = np.zeros((most, RANGE_SET_SIZE), dtype=np.int64)
+            rng = np.full((most, RANGE_SET_SIZE), np.nan)
+            m = _range_set_rows(np.ascontiguousarray(table.ranges, dtype=np.float64),
+                                np.ascontiguousarray(table.peers, dtype=np.int64), self.sysids, RANGE_SET_SIZE,
+                                vehicle, count, peer, rng)
+            if m == 0:
+                return
+            out = np.zeros(m, dtype=spec.dtype)
+            out["time_usec"] = self._t_us
+            out["flags"] = 1
+            out["count"] = count[:m]
+            out["range_std"] = table.std
+            out["peer_sysid"] = peer[:m]
+            out["range"] = rng[:m]
+            self._queue_rows(spec, out, vehicle[:m], self._api_links)
+            return
         rows = []
         src = []
         for i, meas in enumerate(ranges):
@@ -2444,9 +2717,9 @@ class Emulator:
         for r, (_, part) in enumerate(rows):
             out["count"][r] = len(part)
             out["range_std"][r] = float(part[0][2])
-            for e, (peer, rng, _std) in enumerate(part):
-                out["peer_sysid"][r, e] = sysids[int(peer)]
-                out["range"][r, e] = float(rng)
+            for e, (peer_i, rng_m, _std) in enumerate(part):
+                out["peer_sysid"][r, e] = sysids[int(peer_i)]
+                out["range"][r, e] = float(rng_m)
         self._queue_rows(spec, out, np.array(src, dtype=np.int64), self._api_links)
 
     def _emit_obstacle_distance(self, vectors: np.ndarray, reach_m: float) -> None:
@@ -2467,25 +2740,19 @@ class Emulator:
         rows["time_usec"] = self._t_us
         rows["distances"] = obstacle_distances(vectors, max_cm)
         links = np.arange(self.n, dtype=np.int64)  # API links are 0..n-1
-        seq = self._seq[links] & 0xFF
-        self._seq[links] += 1
-        packets = self.codec.frame_batch(self.codec.spec(330), rows, seq, self.sysids, 1)
-        for link, pkt in zip(self._api_links, packets, strict=True):
-            link.outbox.append(pkt)
+        packets = self.codec.frame_counted(self.codec.spec(330), rows, self._seq, links, self.sysids)
+        self._enqueue_all(links.tolist(), packets)
 
     def _queue_rows(
         self, spec: MessageSpec, rows: np.ndarray, vehicles: np.ndarray, links: list[_Link]
     ) -> None:
         """Queue rows that may hold several messages per vehicle (sequence numbers in row order per link)."""
-        link_idx = [links[v].index for v in vehicles.tolist()]
-        counter = self._seq
-        seq = np.empty(len(link_idx), dtype=np.int64)
-        for r, li in enumerate(link_idx):
-            seq[r] = counter[li] & 0xFF
-            counter[li] += 1
-        packets = self.codec.frame_batch(spec, rows, seq, self.sysids[vehicles], 1)
-        for li, pkt in zip(link_idx, packets, strict=True):
-            self._links[li].outbox.append(pkt)
+        if links is self._api_links:
+            idx = vehicles.astype(np.int64, copy=False)  # the API links are 0..n-1
+        else:
+            idx = np.array([links[v].index for v in vehicles.tolist()], dtype=np.int64)
+        packets = self.codec.frame_counted(spec, rows, self._seq, idx, self.sysids[vehicles])
+        self._enqueue_all(idx.tolist(), packets)
 
     # ------------------------------------------------------------------ encoders (vehicles -> rows)
 

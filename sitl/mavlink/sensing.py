@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -79,11 +79,45 @@ def obstacle_distances(vectors: np.ndarray, max_distance_cm: int) -> np.ndarray:
     return out
 
 
+class RangeTable(Sequence[Sequence[RangeMeasurement]]):
+    """One period's UWB ranges of n vehicles as arrays, for :attr:`SwarmSensorFrame.ranges`.
+
+    ``peers`` (n, K) are vehicle indices, ``ranges`` (n, K) m the range to that peer (NaN: no range in
+    that slot), ``std`` m the standard deviation of every range. As a sequence it is what ``ranges``
+    holds: row i lists (peer, range, std) of the slots with a range, in slot order (built when first
+    read). The emulator encodes the arrays directly, without the per-range tuples.
+    """
+
+    def __init__(self, peers: np.ndarray, ranges: np.ndarray, std: float) -> None:
+        if peers.shape != ranges.shape or peers.ndim != 2:
+            raise ValueError(f"peers {peers.shape} and ranges {ranges.shape} must be the same (n, K)")
+        self.peers = peers
+        self.ranges = ranges
+        self.std = float(std)
+        self._rows: list[list[RangeMeasurement]] | None = None
+
+    def _built(self) -> list[list[RangeMeasurement]]:
+        if self._rows is None:
+            std = self.std
+            self._rows = [
+                [(j, r, std) for j, r in zip(peers, row, strict=True) if r == r]  # NaN: slot unused
+                for peers, row in zip(self.peers.tolist(), self.ranges.tolist(), strict=True)
+            ]
+        return self._rows
+
+    def __len__(self) -> int:
+        return int(self.ranges.shape[0])
+
+    def __getitem__(self, i: Any) -> Any:
+        return self._built()[i]
+
+
 @dataclass(frozen=True)
 class SwarmSensorFrame:
     """Measurements of one period for n vehicles.
 
-    ``ranges[i]`` lists vehicle i's UWB ranges as (peer index, range m, std m);
+    ``ranges[i]`` lists vehicle i's UWB ranges as (peer index, range m, std m) (a :class:`RangeTable`
+    holds them as arrays);
     ``target_ned[i]`` is the target's position relative to vehicle i (target minus vehicle, NED
     axes, m), sent only where ``target_valid[i]``; ``target_std[i]`` its per-axis standard deviation
     (m, NaN if unknown). ``proximity`` (n, M, 2), if given, holds vehicle i's sensed points as vectors

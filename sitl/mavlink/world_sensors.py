@@ -40,7 +40,7 @@ from sitl import sensors
 from sitl.faults import Faults, fault_rng
 from sitl.mavlink.config import ClockMode, EmulatorConfig, Geofence, PortLayout, VehicleProfile
 from sitl.mavlink.px4 import MODE_INDEX, MODES, Mode
-from sitl.mavlink.sensing import SwarmSensorFrame
+from sitl.mavlink.sensing import RangeTable, SwarmSensorFrame
 from sitl.target import Target
 from swarmctl.config.mission import Mission
 from swarmctl.config.vehicle import VehicleProfile as Airframe
@@ -140,7 +140,6 @@ class WorldSensors:
         obstacles = mission.world.obstacles
         self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 2)
         self._radii = np.array([o.radius for o in obstacles], dtype=float)
-        self._peers = [[int(j) for j in row] for row in self.nbr]
         self._target_std = np.full(self.n, mission.sensors.target_noise)
         self._no_velocity = np.full((self.n, 3), np.nan)
         self._emulator: _Vehicles | None = None
@@ -219,11 +218,7 @@ class WorldSensors:
         if k >= 0:
             # the camera vector points at the target (p_0 - p_i): a false one is off by the same bias
             rel = self.faults.detections(rel, t)
-        std = s.range_noise
-        ranges = [
-            [(j, r, std) for j, r in zip(peers, row, strict=True) if r == r]  # NaN: slot unused
-            for peers, row in zip(self._peers, d.tolist(), strict=True)
-        ]
+        ranges = RangeTable(self.nbr, d, s.range_noise)  # the slots with a range (not NaN), in slot order
         vel = emu.velocities() if emu is not None else self._no_velocity
         self._rows.append((step, k, p3, vel, p0, self.target.velocity.copy(), visible, mode, armed))
         reach = self.proximity_reach
