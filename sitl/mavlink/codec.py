@@ -31,6 +31,8 @@ SIGNATURE_LEN = 13
 SMALL_BATCH = 32  # rows up to which frame_batch frames message by message (faster than the array path)
 COMPILED_BATCH = 2  # rows from which frame_batch uses the compiled kernel when numba is there
 IFLAG_SIGNED = 0x01
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+"""MAVLink 2 header: magic, length, incompat and compat flags, seq, sysid, compid, msgid (low 16, high 8 bits)."""
 
 _NUMPY_TYPES = {
     "B": "u1",
@@ -133,6 +135,7 @@ class _Decoder(NamedTuple):
     length: int
     """Full payload length, bytes (a truncated payload is padded with zeros to it)."""
     unpack: Callable[[bytes], tuple[Any, ...]]
+    unpack_from: Callable[[bytes, int], tuple[Any, ...]]
     names: tuple[str, ...] | None
     """Field names in wire order when every field is a scalar number (the dict is built in one call);
     None: arrays or strings, decoded field by field."""
@@ -326,7 +329,8 @@ class Codec:
             spec = self.spec(msgid)
             simple = all(count == 1 and not is_str for _, count, is_str in spec.plan)
             names = tuple(name for name, _, _ in spec.plan) if simple else None
-            dec = _Decoder(spec, bytes((spec.crc_extra,)), spec.length, spec.unpacker.unpack, names)
+            dec = _Decoder(spec, bytes((spec.crc_extra,)), spec.length, spec.unpacker.unpack,
+                           spec.unpacker.unpack_from, names)
             self._decoders[msgid] = dec
         return dec
 
@@ -347,15 +351,16 @@ class Codec:
         crc = self._crc
         mavmap = self.dialect.mavlink_map
         decoders = self._decoders
+        head = _V2_HEADER.unpack_from
         while i < n:
             magic = data[i]
             if magic == MAGIC_V2:
                 if i + 12 > n:
                     self.truncated += 1
                     break
-                plen = data[i + 1]
+                _, plen, incompat, _, _, sysid, compid, msgid, msgid_hi = head(data, i)
                 end = i + HEADER_LEN + plen + 2
-                if data[i + 2] & IFLAG_SIGNED:
+                if incompat & IFLAG_SIGNED:
                     end += SIGNATURE_LEN
                 if end > n:
                     # A cut packet, or a stray magic byte whose "length" runs past the end: resynchronise
@@ -363,9 +368,7 @@ class Codec:
                     self.truncated += 1
                     i += 1
                     continue
-                msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-                sysid = data[i + 5]
-                compid = data[i + 6]
+                msgid |= msgid_hi << 16
                 body_start = i + HEADER_LEN
             elif magic == MAGIC_V1:
                 if i + 8 > n:
@@ -401,13 +404,12 @@ class Codec:
             if check is not None and not check(data, i, end, sysid, compid):
                 i = end
                 continue
-            body = data[body_start:crc_pos]
             length = dec.length
-            if plen < length:
-                body += bytes(length - plen)
-            elif plen > length:
-                body = body[:length]
-            out.append((msgid, sysid, compid, dec.unpack(body)))
+            if plen >= length:
+                values = dec.unpack_from(data, body_start)  # whole (longer: extension fields, ignored)
+            else:  # MAVLink 2 truncated the trailing zero bytes
+                values = dec.unpack(data[body_start:crc_pos] + bytes(length - plen))
+            out.append((msgid, sysid, compid, values))
             i = end
         return out
 

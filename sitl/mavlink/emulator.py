@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import selectors
 import socket
 import threading
@@ -48,7 +49,6 @@ from sitl.mavlink.sensing import (
     obstacle_distances,
 )
 from swarmctl.link import signing
-from swarmctl.link.transport import datagrams
 from swarmctl.mavlink import dialect as swarm_dialect
 
 _log = logging.getLogger(__name__)
@@ -115,6 +115,25 @@ _FAST_LAYOUT = (
     (_SWARM_STEP_ACK_ID, "target_component", _ACK_TARGET + 1),
     (0, "type", _HB_TYPE), (0, "autopilot", _HB_AUTOPILOT),
 )
+
+
+def _pack(packets: list[bytes], limit: int = MAX_DATAGRAM) -> list[bytes]:
+    """``packets`` joined into as few datagrams of at most ``limit`` bytes as their order allows (a longer
+    packet goes alone), as PX4 packs its UDP output."""
+    if sum(map(len, packets)) <= limit:
+        return [b"".join(packets)]
+    out: list[bytes] = []
+    chunk: list[bytes] = []
+    size = 0
+    for pkt in packets:
+        if chunk and size + len(pkt) > limit:
+            out.append(b"".join(chunk))
+            chunk, size = [], 0
+        chunk.append(pkt)
+        size += len(pkt)
+    if chunk:
+        out.append(b"".join(chunk))
+    return out
 
 
 class _SetpointPlan(NamedTuple):
@@ -243,6 +262,56 @@ class _Link:
     cut_out: bool = False  # link fault: nothing the vehicle sends here leaves (but the lockstep clock)
     network: list[_Link] | None = None
     """The links sharing this one's socket (PortLayout.shared), in vehicle order; None: its own socket."""
+
+
+class _Poller:
+    """The links whose socket has a datagram waiting: epoll where there is one (Linux), else ``selectors``.
+
+    epoll straight: the emulator waits in it several times per lockstep step, and the selectors wrapper
+    costs more than the system call.
+    """
+
+    def __init__(self) -> None:
+        self._epoll = select.epoll() if hasattr(select, "epoll") else None
+        self._selector = None if self._epoll is not None else selectors.DefaultSelector()
+        self._links: dict[int, _Link] = {}
+
+    def register(self, sock: socket.socket, link: _Link) -> None:
+        if self._epoll is not None:
+            self._epoll.register(sock.fileno(), select.EPOLLIN)
+            self._links[sock.fileno()] = link
+        else:  # pragma: no cover - not Linux
+            assert self._selector is not None
+            self._selector.register(sock, selectors.EVENT_READ, link)
+
+    def unregister(self, sock: socket.socket) -> None:
+        try:
+            if self._epoll is not None:
+                fd = sock.fileno()
+                self._epoll.unregister(fd)
+                self._links.pop(fd, None)
+            else:  # pragma: no cover - not Linux
+                assert self._selector is not None
+                self._selector.unregister(sock)
+        except (KeyError, ValueError, OSError):
+            pass
+
+    def close(self) -> None:
+        if self._epoll is not None:
+            self._epoll.close()
+        elif self._selector is not None:  # pragma: no cover - not Linux
+            self._selector.close()
+
+    def ready(self, timeout_s: float) -> list[_Link]:
+        """The links with something to read, waiting up to ``timeout_s`` (s; <= 0: not at all)."""
+        try:
+            if self._epoll is not None:
+                links = self._links
+                return [links[fd] for fd, _ in self._epoll.poll(max(0.0, timeout_s))]
+            assert self._selector is not None  # pragma: no cover - not Linux
+            return [key.data for key, _ in self._selector.select(max(0.0, timeout_s))]  # pragma: no cover
+        except OSError:  # pragma: no cover - interrupted
+            return []
 
 
 @dataclass
@@ -410,7 +479,7 @@ class Emulator:
 
         # Links and stream scheduler.
         self._links: list[_Link] = []
-        self._selector = selectors.DefaultSelector()
+        self._poller = _Poller()
         self._foreign_sysids: set[int] = set()
         """System ids whose first word was an autopilot's HEARTBEAT: everything they send is ignored."""
         self._client_sysids: set[int] = set()
@@ -745,12 +814,9 @@ class Emulator:
         for link in self._links:
             if link.network is not None and link is not link.network[0]:
                 continue  # a shared socket: closed with the network's first link
-            try:
-                self._selector.unregister(link.sock)
-            except (KeyError, ValueError):
-                pass
+            self._poller.unregister(link.sock)
             link.sock.close()
-        self._selector.close()
+        self._poller.close()
 
     def __enter__(self) -> Emulator:
         return self
@@ -793,25 +859,29 @@ class Emulator:
                     network = [link]
                     link.network = network
                 self._links.append(link)
-                self._selector.register(sock, selectors.EVENT_READ, link)
+                self._poller.register(sock, link)
 
     def _service_io(self, timeout_s: float) -> None:
         """Wait up to ``timeout_s`` for datagrams, handle them and flush queued output."""
-        try:
-            events = self._selector.select(max(0.0, timeout_s))
-        except OSError:  # pragma: no cover - interrupted
-            events = []
+        poller = self._poller
+        events = poller.ready(timeout_s)
         with self._lock:
-            for key, _ in events:
-                link: _Link = key.data
-                for _ in range(256):  # bounded so one flooded socket cannot starve the others
-                    try:
-                        data, addr = link.sock.recvfrom(65535)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError:  # e.g. ICMP port unreachable reported on some platforms
-                        break
-                    self._on_datagram(link, addr, data)
+            # A vehicle's own socket gives one datagram per round (in lockstep it holds one per step: a second
+            # read would only fail), a shared port is drained; the next round asks the selector again, without
+            # waiting. Bounded, so that a flooded socket cannot starve the others.
+            for _ in range(256):
+                if not events:
+                    break
+                for link in events:
+                    for _ in range(256 if link.network is not None else 1):
+                        try:
+                            data, addr = link.sock.recvfrom(65535)
+                        except (BlockingIOError, InterruptedError):
+                            break
+                        except OSError:  # e.g. ICMP port unreachable reported on some platforms
+                            break
+                        self._on_datagram(link, addr, data)
+                events = poller.ready(0.0)
             now = time.monotonic()
             if self.config.clock is ClockMode.LOCKSTEP:
                 self._heartbeat_keepalive(now)
@@ -853,6 +923,7 @@ class Emulator:
         self._dirty = []
         dirty.sort()
         links = self._links
+        stats = self.stats
         shared: list[bytes] = []
         network: _Link | None = None
         for li in dirty:
@@ -866,7 +937,27 @@ class Emulator:
             if network is not None:
                 self._flush_packets(network, shared)
                 network, shared = None, []
-            self._flush_packets(link, self._take_outbox(link))
+            if link.cut_out or self._signer is not None:
+                self._flush_packets(link, self._take_outbox(link))
+                continue
+            # _flush_packets(link, _take_outbox(link)) inlined: one datagram to one peer, 64 times a step.
+            packets = link.outbox
+            if not packets:
+                continue
+            link.outbox = []
+            stats.packets_out += len(packets)
+            packed = [b"".join(packets)] if sum(map(len, packets)) <= MAX_DATAGRAM else _pack(packets)
+            peers, remote = link.peers, link.remote
+            dests = list(peers) if remote is None or remote in peers else [*peers, remote]
+            send = link.sock.sendto
+            for addr in dests:
+                for dg in packed:
+                    try:
+                        send(dg, addr)
+                    except OSError:  # a full buffer (a lossy radio drops too), nobody listening: UDP
+                        continue
+                    stats.datagrams_out += 1
+                    stats.bytes_out += len(dg)
         if network is not None:
             self._flush_packets(network, shared)
 
@@ -885,7 +976,7 @@ class Emulator:
     def _flush_packets(self, link: _Link, packets: list[bytes]) -> None:
         if packets:
             self.stats.packets_out += len(packets)
-            packed = datagrams(packets, MAX_DATAGRAM)
+            packed = _pack(packets)
             for addr in self._destinations(link):
                 for dg in packed:
                     self._sendto(link, dg, addr)
@@ -1080,9 +1171,19 @@ class Emulator:
         if link.cut_in and msgid != _SWARM_STEP_ACK_ID:
             self.stats.cut_in += 1
             return
-        autopilot = msgid == 0 and values[_HB_AUTOPILOT] != MAV_AUTOPILOT_INVALID and values[_HB_TYPE] != MAV_TYPE_GCS
-        if not self._admit(link, addr, sysid, compid, autopilot):
+        # _admit, inlined: two messages per vehicle and step come this way.
+        if sysid in self._foreign_sysids:
             return
+        if msgid == 0 and values[_HB_AUTOPILOT] != MAV_AUTOPILOT_INVALID and values[_HB_TYPE] != MAV_TYPE_GCS:
+            if sysid not in self._client_sysids:
+                self._foreign_sysids.add(sysid)
+            return
+        if compid == 1 and sysid in self._sysid_to_vehicle:
+            return  # an autopilot of this emulator heard back; not a client
+        allowed = self.config.allowed_client_sysids
+        if allowed is not None and sysid not in allowed:
+            return
+        link.peers[addr] = time.monotonic()
         self._client_sysids.add(sysid)
         try:
             handler(link, addr, sysid, compid, values)

@@ -46,7 +46,14 @@ from swarmctl.config.mission import Mission
 from swarmctl.config.vehicle import VehicleProfile as Airframe
 from swarmctl.runtime.sim import seeds
 
+try:  # the per-period sensor models in compiled loops (numba), bit for bit numpy's; else numpy
+    from sitl.mavlink import sensing_kernel as _kernel
+except ImportError:  # pragma: no cover - numba is optional
+    _kernel = None  # type: ignore[assignment]
+
 FloatArray = NDArray[np.float64]
+_ALTITUDE_UP = np.array([1.0, 1.0, -1.0])
+"""World NED (z down) to World.position3's (x, y, altitude up): exact, a sign flip."""
 
 MODE_NAMES: tuple[str, ...] = (*(m.name for m in MODES), "UNKNOWN")
 """Names of the truth's ``mode`` codes: PX4 mode names (HOLD, LAND, OFFBOARD, ...) by index; the last,
@@ -142,6 +149,9 @@ class WorldSensors:
         self._radii = np.array([o.radius for o in obstacles], dtype=float)
         self._target_std = np.full(self.n, mission.sensors.target_noise)
         self._no_velocity = np.full((self.n, 3), np.nan)
+        # sitl.sensors.footprint_radius's factor, computed as it computes it (the compiled camera uses it).
+        self._tan_half_fov = float(np.tan(np.radians(0.5 * mission.sensors.camera_fov_deg)))
+        self._no_bypass = np.zeros((self.n, 0))
         self._emulator: _Vehicles | None = None
         self.start_step: int | None = None
         """Emulator step at which the mission clock started (None: not yet)."""
@@ -192,29 +202,40 @@ class WorldSensors:
         # One draw per step, shaped as World.sense's (its odometry columns stay unused: the
         # autopilot's odometry is the emulator's exact state).
         noise = rng.standard_normal((self.n, 4 + self._primary_slots))
-        p = np.asarray(positions_world, dtype=np.float64)
+        p = np.ascontiguousarray(positions_world, dtype=np.float64)
         xy = p[:, :2]
-        p3 = p.copy()
-        p3[:, 2] = -p[:, 2]  # altitude up, as World.position3 (only differences of it matter)
+        p3 = p * _ALTITUDE_UP  # altitude up, as World.position3 (only differences of it matter)
         alt = p3[:, 2]
-        range_noise = s.range_noise * noise[:, 4:]
+        extra = self._no_bypass
         if self._bypass_shape[1]:
             extra = (self._rng_bypass if k >= 0 else self._rng_idle).standard_normal(self._bypass_shape)
-            range_noise = np.hstack([range_noise, s.range_noise * extra])
-        d = sensors.ranges(p3, self.nbr, self.used, range_noise)
+        if _kernel is not None:
+            d = np.empty(self.nbr.shape)
+            _kernel.ranges(p3, self.nbr, self.used, noise, 4, extra, float(s.range_noise), d)
+        else:
+            range_noise = s.range_noise * noise[:, 4:]
+            if extra.shape[1]:
+                range_noise = np.concatenate((range_noise, s.range_noise * extra), axis=1)
+            d = sensors.ranges(p3, self.nbr, self.used, range_noise)
         if k >= 0:
             d = self.faults.ranges(d, t)
         if alive is not None:  # a lost vehicle neither ranges nor is ranged (as World.sense)
             d = np.where(alive[:, None] & alive[self.nbr], d, np.nan)
         p0 = self.target.position.copy()
-        visible = sensors.visible(
-            xy, alt, p0, s.camera_fov_deg, self._centers, self._radii, self.faults.occluded(t)
-        )
+        occluded = self.faults.occluded(t)
+        if _kernel is not None and not len(self._radii):  # no obstacle: the camera in one compiled pass
+            visible = np.empty(self.n, dtype=bool)
+            rel = np.empty((self.n, 3))
+            _kernel.camera(p, p0, self._tan_half_fov, noise, float(s.target_noise), visible, rel)
+            if occluded is not None:
+                visible &= ~occluded
+        else:
+            visible = sensors.visible(xy, alt, p0, s.camera_fov_deg, self._centers, self._radii, occluded)
+            rel = np.empty((self.n, 3))
+            rel[:, :2] = p0[None, :] - xy - s.target_noise * noise[:, 2:4]  # minus the headless q_i0 noise
+            rel[:, 2] = alt  # the target is on the ground, z = 0
         if alive is not None:
             visible = visible & alive
-        rel = np.empty((self.n, 3))
-        rel[:, :2] = p0[None, :] - xy - s.target_noise * noise[:, 2:4]  # minus the headless q_i0 noise
-        rel[:, 2] = alt  # the target is on the ground, z = 0
         if k >= 0:
             # the camera vector points at the target (p_0 - p_i): a false one is off by the same bias
             rel = self.faults.detections(rel, t)
@@ -223,7 +244,13 @@ class WorldSensors:
         self._rows.append((step, k, p3, vel, p0, self.target.velocity.copy(), visible, mode, armed))
         reach = self.proximity_reach
         # Exact and drawn from no generator (as World.sense); every vehicle, a lost one too, is still there.
-        prox = sensors.proximity(p3, reach) if reach is not None else None
+        prox = None
+        if reach is not None:
+            if _kernel is not None:
+                prox = np.empty((self.n, self.n, 2))
+                _kernel.proximity(p3, reach, prox)
+            else:
+                prox = sensors.proximity(p3, reach)
         return SwarmSensorFrame(
             ranges=ranges,
             target_ned=rel,
