@@ -53,25 +53,11 @@ def _crc16() -> Any:
         return lambda data: x25crc_slow(bytes(data)).crc
 
 
-class Frame:
-    """A decoded message: ``get_type()``, ``get_srcSystem()``, ``get_srcComponent()``, ``get_msgId()``,
-    ``get_seq()``, ``get_msgbuf()`` as in pymavlink; fields are attributes in the dialect's units
-    (arrays as tuples, char arrays as str)."""
+class Packet:
+    """pymavlink's accessors of a received message (the header fields and the raw packet), shared by
+    :class:`Frame` and :class:`~.intake.HotFrame`."""
 
-    __slots__ = ("__dict__", "_buf", "_comp", "_id", "_seq", "_sys", "_type")
-
-    def __init__(self, name: str, msgid: int, sysid: int, compid: int, seq: int, buf: bytes) -> None:
-        self._type, self._id, self._sys, self._comp, self._seq, self._buf = (
-            name,
-            msgid,
-            sysid,
-            compid,
-            seq,
-            buf,
-        )
-
-    def get_type(self) -> str:
-        return self._type
+    __slots__ = ("_buf", "_comp", "_id", "_seq", "_sys")
 
     def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
         return self._id
@@ -87,6 +73,27 @@ class Frame:
 
     def get_msgbuf(self) -> bytes:
         return self._buf
+
+
+class Frame(Packet):
+    """A decoded message: ``get_type()``, ``get_srcSystem()``, ``get_srcComponent()``, ``get_msgId()``,
+    ``get_seq()``, ``get_msgbuf()`` as in pymavlink; fields are attributes in the dialect's units
+    (arrays as tuples, char arrays as str)."""
+
+    __slots__ = ("__dict__", "_type")
+
+    def __init__(self, name: str, msgid: int, sysid: int, compid: int, seq: int, buf: bytes) -> None:
+        self._type, self._id, self._sys, self._comp, self._seq, self._buf = (
+            name,
+            msgid,
+            sysid,
+            compid,
+            seq,
+            buf,
+        )
+
+    def get_type(self) -> str:
+        return self._type
 
     def to_dict(self) -> dict[str, Any]:
         return {"mavpackettype": self._type, **self.__dict__}

@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .frames import Packet
+
 try:
     from numba import njit
 except ImportError:  # pragma: no cover - the fast extra is not installed
@@ -232,12 +234,12 @@ def tables(dialect: ModuleType) -> Tables:
     return Tables(dialect)
 
 
-class HotFrame:
+class HotFrame(Packet):
     """A hot message decoded by :func:`scan`: pymavlink's accessors, and its fields as attributes read
     from the row (integers as int, arrays as tuples). ``values`` is the row (a list of floats) for the
     telemetry's own handlers."""
 
-    __slots__ = ("_buf", "_comp", "_id", "_layout", "_seq", "_sys", "extra", "values")
+    __slots__ = ("_layout", "extra", "values")
 
     def __init__(self, layout: HotLayout, msgid: int, sysid: int, compid: int, seq: int, buf: bytes,
                  values: list[float], extra: Any = None) -> None:
@@ -269,21 +271,6 @@ class HotFrame:
 
     def get_type(self) -> str:
         return self._layout.name
-
-    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
-        return self._id
-
-    def get_srcSystem(self) -> int:  # noqa: N802
-        return self._sys
-
-    def get_srcComponent(self) -> int:  # noqa: N802
-        return self._comp
-
-    def get_seq(self) -> int:
-        return self._seq
-
-    def get_msgbuf(self) -> bytes:
-        return self._buf
 
     def to_dict(self) -> dict[str, Any]:
         return {"mavpackettype": self.get_type(), **{name: getattr(self, name) for name in self._layout.index}}
