@@ -68,11 +68,12 @@ def is_connected(adjacency: FloatArray) -> bool:
     return bool(seen.all())
 
 
-def diameter(adjacency: FloatArray) -> int:
+def diameter(adjacency: FloatArray, circulant: bool | None = None) -> int:
     """Longest shortest path (hops) of the graph of ``adjacency`` (n, n) > 0; n for a disconnected one.
 
     Breadth-first searches in C (scipy.sparse.csgraph); a circulant graph looks the same from every vertex,
-    so one search from vertex 0 is enough (missions take up to 4096 vehicles).
+    so one search from vertex 0 is enough (missions take up to 4096 vehicles). ``circulant``: known by the
+    caller (None: checked here).
     """
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import shortest_path
@@ -82,7 +83,7 @@ def diameter(adjacency: FloatArray) -> int:
     if n <= 1:
         return 0
     edges = csr_matrix(a > 0)
-    starts = [0] if is_circulant(a) else list(range(n))
+    starts = [0] if (is_circulant(a) if circulant is None else circulant) else list(range(n))
     longest = 0
     for k in range(0, len(starts), 256):  # 256 rows of hop counts at a time: bounded memory
         hops = shortest_path(edges, unweighted=True, indices=starts[k : k + 256])

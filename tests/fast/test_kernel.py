@@ -73,7 +73,8 @@ def test_the_parallel_kernel_is_the_serial_one():
         "track", duration=3,
         vehicles={"profile": "generic_quad", "count": n, "initial_positions": ring, "altitude": 15},
         topology={"kind": "circulant", "offsets": [1, 2], "weight": 0.2, "target_weight": 0.2},
-        formation={"radius": 30, "phase_step": 0.005, "phase_weight": 1 / 63})
+        formation={"radius": 30, "phase_step": 0.005, "phase_weight": 1 / 63,
+                       "phase_max_age": 1.6})  # diameter 16: the relay needs 16 steps
     assert kernel.update_kernel(p.batch) is kernel._update_parallel
     s = agent.init(p, seed)
     for _ in range(lm.mission.steps):
