@@ -724,7 +724,7 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     if errors:
         return errors, warnings
 
-    a = adj = m.adjacency()
+    a = m.adjacency()
     if not graph.is_symmetric(a):
         errors.append(("topology.adjacency", "must be symmetric (Assumption 1: an undirected graph)"))
     elif np.any(np.diag(a) != 0):
@@ -786,7 +786,7 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
         # A phase crosses the graph one hop per message (each hop latency_steps late): the farthest vehicle's
         # is diameter x (1 + latency) steps old, plus the rounds of a chunked mesh table. Older than
         # phase_max_age, it leaves the sum, and the agents' rules use different n (docs/large-swarms.md).
-        hops = graph.diameter(adj, circulant=True if t.kind in ("ring", "circulant", "complete") else None)
+        hops = graph.diameter(m.adjacency(), circulant=True if t.kind in ("ring", "circulant", "complete") else None)
         chunks = m.comms.mesh.phase_chunks_per_step
         refresh = 0 if chunks is None else -(-n // (16 * chunks)) - 1
         oldest = hops * (1 + m.comms.latency_steps) + refresh

@@ -288,11 +288,6 @@ class CrazyflieLink:
         self._ground = dialect.MAVLink(None, srcSystem=GROUND_SYSID, srcComponent=GROUND_COMPID)
         self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
         self._feed: MavlinkLink | None = open_link(feed, sysid=sysid) if feed is not None else None
-        if self._feed is not None:
-            # The feed's messages are restamped and re-sent as this link's own (_pump, _restamp): the
-            # compiled intake's HotFrames broke that flight (formation 2.7 m in the lab test), cause not
-            # found yet, so the feed keeps the Python parser.
-            self._feed.use_compiled_intake(False)
         clock = self.settings.feed_clock or ("vehicle" if uri.startswith("udp://") else "arrival")
         self._feed_arrival = clock == "arrival"
         self._v = _Vehicle()

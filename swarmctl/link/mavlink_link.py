@@ -249,11 +249,6 @@ class MavlinkLink:
                                        values[at : at + row_len[kind]], extra))
         return out, kept
 
-    def use_compiled_intake(self, on: bool) -> None:
-        """Take clean datagrams through the compiled intake (the default when numba is installed) or not."""
-        self._scanner = intake.Scanner(intake.tables(self._dialect)) if on and intake.AVAILABLE and self._datagrams \
-            else None
-
     @property
     def garbage(self) -> dict[str, int]:
         """What the datagram parser skipped: candidates with a bad CRC, unknown ids or flags, cut short."""
