@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import struct
 from dataclasses import dataclass
 from types import ModuleType
@@ -35,10 +34,8 @@ try:
 except ImportError:  # pragma: no cover - the fast extra is not installed
     njit = None
 
-AVAILABLE = njit is not None and os.environ.get("SWARMCTL_COMPILED_INTAKE", "0") == "1"
-"""Whether links use the compiled intake: numba importable and ``SWARMCTL_COMPILED_INTAKE=1``. Opt-in for
-now: with it on, the Crazyflie lab flight (tests/runtime/test_fly_crazyflie.py) misses its bounds, and
-the cause is not found yet."""
+AVAILABLE = njit is not None
+"""Whether the compiled intake can run (numba importable)."""
 
 HOT = ("LOCAL_POSITION_NED", "UWB_RANGE_SET", "TARGET_DETECTION", "OBSTACLE_DISTANCE", "SWARM_STEP")
 """The messages decoded in the compiled pass, in kind order (kind k is HOT[k])."""

@@ -15,7 +15,7 @@ from swarmctl.link.mavlink_link import MavlinkLink
 from swarmctl.link.telemetry import VehicleTelemetry
 from swarmctl.link.transport import MemoryTransport
 
-pytestmark = pytest.mark.skipif(intake.njit is None, reason="the compiled intake needs numba (swarmctl[fast])")
+pytestmark = pytest.mark.skipif(not intake.AVAILABLE, reason="the compiled intake needs numba (swarmctl[fast])")
 
 SYSID = 7
 
@@ -64,7 +64,8 @@ def _drained(datagrams: list[bytes], compiled: bool) -> tuple[list[Any], Mavlink
     """Every datagram through a real link's drain (its compiled intake on or off), one drain each."""
     ours, theirs = MemoryTransport.pair()
     link = MavlinkLink(ours, sysid=SYSID)
-    link._scanner = intake.Scanner(intake.tables(swarm_mavlink.load())) if compiled else None  # opt-in
+    if not compiled:
+        link._scanner = None
     out = []
     for data in datagrams:
         theirs.write(data)
