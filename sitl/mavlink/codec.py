@@ -103,13 +103,8 @@ def _spec_from_class(cls: Any) -> MessageSpec:
 
 def _cut(raw: bytes, ends: np.ndarray) -> list[bytes]:
     """The packets of a kernel's buffer: ``raw[ends[r-1]:ends[r]]``."""
-    packets: list[bytes] = []
-    append = packets.append
-    start = 0
-    for end in ends.tolist():
-        append(raw[start:end])
-        start = end
-    return packets
+    stops = ends.tolist()
+    return [raw[a:b] for a, b in zip([0, *stops[:-1]], stops, strict=True)]
 
 
 def _as_int64(x: Any, m: int) -> np.ndarray:

@@ -53,11 +53,14 @@ from swarmctl.mavlink import dialect as swarm_dialect
 
 _log = logging.getLogger(__name__)
 
-try:  # UWB_RANGE_SET rows from a RangeTable, and the stream schedule, in one compiled pass each (numba)
+try:  # UWB_RANGE_SET rows from a RangeTable, the stream schedule and the framing of what a tick sends, in
+    # one compiled pass each (numba)
     from sitl.mavlink.codec_kernel import due_streams as _due_streams
+    from sitl.mavlink.codec_kernel import frame_staged as _frame_staged
+    from sitl.mavlink.codec_kernel import pack_bounds as _pack_bounds
     from sitl.mavlink.codec_kernel import range_set_rows as _range_set_rows
 except ImportError:  # pragma: no cover - numba is optional
-    _range_set_rows = _due_streams = None
+    _range_set_rows = _due_streams = _frame_staged = _pack_bounds = None
 try:  # the compiled guard of the state machine and quiet-tick batches (numba); else tick by tick in numpy
     from sitl.mavlink.physics_kernel import quiet_tick as _quiet_tick
     from sitl.mavlink.physics_kernel import quiet_ticks as _quiet_ticks
@@ -79,6 +82,13 @@ PARAM_BURST = 5  # PARAM_VALUEs per 20 ms while answering PARAM_REQUEST_LIST
 MAX_LOGGED_SENDERS = 256  # distinct (vehicle, reason, sender) signing rejections logged; later ones only counted
 STATUSTEXT_REPEAT_S = 1.0  # identical STATUSTEXTs of one vehicle are not repeated faster than this
 RESEND_STEP_S = 0.5  # wall s between repeated SWARM_STEP while waiting for acks (UDP may drop one)
+# Lockstep acks that trickle in over a burst longer than this (wall s, the previous step's) are waited for
+# once, for at most COALESCE_MAX_S, rather than one wake-up per datagram, when at least COALESCE_MIN_ACKS
+# are still missing after the first (fewer cost fewer wake-ups than the pause).
+COALESCE_MIN_S = 0.0003
+COALESCE_MIN_ACKS = 8
+COALESCE_MAX_S = 0.003
+COALESCE_SHRINK = 0.8  # the burst's guess after a pause that was long enough
 # Battery model: a 4S LiPo whose voltage follows the remaining charge linearly between PX4's default
 # BAT_V_EMPTY and BAT_V_CHARGED per cell (16.2 V full, as reported before the battery was modelled).
 BAT_CELLS = 4
@@ -248,6 +258,41 @@ class VehicleState:
     behaviour it selects."""
 
 
+class _Blob:
+    """Consecutive packets of one link, framed together (:meth:`Emulator._commit`): a span of the commit's
+    buffer, sent as it is when the link's datagram has room, cut into its packets otherwise (and for a cut
+    downlink); a shared port sends the spans of all its vehicles as they lie in the buffer."""
+
+    __slots__ = ("count", "ends", "first", "raw", "start", "stop")
+
+    def __init__(self, raw: bytes, start: int, stop: int, ends: np.ndarray, first: int, count: int) -> None:
+        self.raw, self.start, self.stop = raw, start, stop
+        self.ends, self.first, self.count = ends, first, count
+        """``count`` packets, ending at ``ends[first:first + count]`` (offsets in ``raw``)."""
+
+    @property
+    def data(self) -> bytes:
+        return self.raw[self.start : self.stop]
+
+    def packets(self) -> list[bytes]:
+        stops = self.ends[self.first : self.first + self.count].tolist()
+        raw = self.raw
+        return [raw[a:b] for a, b in zip([self.start, *stops[:-1]], stops, strict=True)]
+
+
+def _expand(entries: list[Any]) -> list[bytes]:
+    """An outbox's packets, blobs cut into theirs."""
+    if not any(type(e) is _Blob for e in entries):
+        return entries
+    out: list[bytes] = []
+    for e in entries:
+        if type(e) is _Blob:
+            out += e.packets()
+        else:
+            out.append(e)
+    return out
+
+
 @dataclass
 class _Link:
     index: int
@@ -256,7 +301,8 @@ class _Link:
     sock: socket.socket
     remote: tuple[str, int] | None
     peers: dict[tuple[str, int], float] = field(default_factory=dict)
-    outbox: list[bytes] = field(default_factory=list)
+    outbox: list[Any] = field(default_factory=list)
+    """Queued packets (bytes) and blobs of packets (_Blob), in the order they were queued."""
     last_heartbeat_wall: float = 0.0
     cut_in: bool = False  # link fault: nothing arriving here reaches the vehicle (but the lockstep clock)
     cut_out: bool = False  # link fault: nothing the vehicle sends here leaves (but the lockstep clock)
@@ -459,6 +505,8 @@ class Emulator:
         self._dll_latched = np.zeros(n, dtype=bool)  # action applied; cleared by the next GCS HEARTBEAT
         self._api_cut_mask = np.zeros(n, dtype=bool)  # vehicles whose uplink is cut (cut_link), and their number:
         self._api_cut_in = 0
+        self._api_cut_down = np.zeros(n, dtype=bool)  # vehicles whose downlink is cut, and their number
+        self._api_cut_out = 0
         self._link_state = 0  # counts cuts and data-link latches: what a repeated network heartbeat depends on
         self._last_network_heartbeat: tuple[int, int, int, int] | None = None
         # No vehicle can lose its GCS before this sim time: a lower bound (heartbeats only move the true
@@ -490,7 +538,13 @@ class Emulator:
         self._unacked = 0
         """While waiting: registered clients that have not acknowledged ``_wait_k`` (kept by the ack handler,
         so a wake-up for one datagram checks one counter, not every client)."""
+        self._first_ack_wall: float | None = None
+        """Wall time the first ack of the step waited for arrived (None: none yet)."""
+        self._ack_burst_s = 0.0
+        """Wall s from the first to the last ack of the previous lockstep step."""
         self._dirty: list[int] = []
+        self._staged: list[tuple[MessageSpec, np.ndarray, np.ndarray, np.ndarray]] = []
+        """Payload rows queued by :meth:`_stage`, framed together by :meth:`_commit`."""
         """Indices of the links whose outbox went from empty to non-empty since the last flush: a flush (every
         service loop and tick) visits these only, not every link."""
         self._param_jobs: list[_ParamListJob] = []
@@ -513,6 +567,12 @@ class Emulator:
         if config.signing_key is not None:
             self._checks = [self._signature_check(lk, config.signing_key) for lk in self._links]
         self._api_links = [lk for lk in self._links if lk.kind == API]
+        self._api_index = np.arange(n, dtype=np.int64)  # the API links are links 0..n-1
+        self._step_rows = np.zeros(n, dtype=self.codec.spec("SWARM_STEP").dtype)
+        self._range_set_buffers: dict[int, tuple[np.ndarray, ...]] = {}
+        # frame_staged's per-link outputs (start, end, first packet, links used); first has one more entry.
+        self._commit_buffers = (np.empty(n_links, dtype=np.int64), np.empty(n_links, dtype=np.int64),
+                                np.empty(n_links + 1, dtype=np.int64), np.empty(n_links, dtype=np.int64))
         self._sysid_list = [int(x) for x in self.sysids]
         self._link_vehicle = np.array([lk.vehicle for lk in self._links], dtype=np.int64)
         self._link_kind = np.array([lk.kind for lk in self._links], dtype=np.int64)
@@ -700,6 +760,8 @@ class Emulator:
                 link.cut_in, link.cut_out = bool(up), bool(down)
             self._api_cut_mask[i] = bool(up)
             self._api_cut_in = int(self._api_cut_mask.sum())
+            self._api_cut_down[i] = bool(down)
+            self._api_cut_out = int(self._api_cut_down.sum())
             self._link_state += 1
 
     def restore_link(self, i: int) -> None:
@@ -776,10 +838,13 @@ class Emulator:
         """
         if self.config.clock is not ClockMode.LOCKSTEP:
             raise RuntimeError("advance() is for ClockMode.LOCKSTEP")
-        ticks = dt / self.physics_dt
-        n_ticks = int(round(ticks))
-        if n_ticks < 0 or abs(ticks - n_ticks) > 1e-6 * max(1.0, ticks):
-            raise ValueError(f"dt must be a non-negative multiple of the physics tick {self.physics_dt} s")
+        if dt == self.config.step_period_s:
+            n_ticks = self.substeps  # step(): one period
+        else:
+            ticks = dt / self.physics_dt
+            n_ticks = int(round(ticks))
+            if n_ticks < 0 or abs(ticks - n_ticks) > 1e-6 * max(1.0, ticks):
+                raise ValueError(f"dt must be a non-negative multiple of the physics tick {self.physics_dt} s")
         remaining = n_ticks
         while remaining > 0:
             self._service_io(0.0)
@@ -883,9 +948,10 @@ class Emulator:
                         self._on_datagram(link, addr, data)
                 events = poller.ready(0.0)
             now = time.monotonic()
-            if self.config.clock is ClockMode.LOCKSTEP:
+            if now >= self._next_keepalive_wall and self.config.clock is ClockMode.LOCKSTEP:
                 self._heartbeat_keepalive(now)
-            self._service_param_jobs(now)
+            if self._param_jobs:
+                self._service_param_jobs(now)
             if now - self._last_peer_sweep > 1.0:
                 self._last_peer_sweep = now
                 for link in self._links:
@@ -917,6 +983,8 @@ class Emulator:
         Only the links queued on since the last flush are visited, in link order (the order the packets of
         a shared port are packed in); a flush with nothing queued costs one test.
         """
+        if self._staged:
+            self._commit()
         dirty = self._dirty
         if not dirty:
             return
@@ -924,19 +992,17 @@ class Emulator:
         dirty.sort()
         links = self._links
         stats = self.stats
-        shared: list[bytes] = []
-        network: _Link | None = None
+        shared: list[_Link] = []
         for li in dirty:
             link = links[li]
             if link.network is not None:
-                # The shared API network is links 0..n-1: its packets are collected in vehicle order and sent
-                # before any per-vehicle (GCS) link, as when every link was visited in order.
-                network = link.network[0]
-                shared += self._take_outbox(link)
+                # The shared API network is links 0..n-1: its packets are sent in vehicle order, before any
+                # per-vehicle (GCS) link, as when every link was visited in order.
+                shared.append(link)
                 continue
-            if network is not None:
-                self._flush_packets(network, shared)
-                network, shared = None, []
+            if shared:
+                self._flush_network(shared)
+                shared = []
             if link.cut_out or self._signer is not None:
                 self._flush_packets(link, self._take_outbox(link))
                 continue
@@ -945,8 +1011,14 @@ class Emulator:
             if not packets:
                 continue
             link.outbox = []
-            stats.packets_out += len(packets)
-            packed = [b"".join(packets)] if sum(map(len, packets)) <= MAX_DATAGRAM else _pack(packets)
+            if len(packets) == 1 and type(packets[0]) is _Blob:  # what a step queues: one blob
+                blob = packets[0]
+                stats.packets_out += blob.count
+                packed = [blob.data] if blob.stop - blob.start <= MAX_DATAGRAM else _pack(blob.packets())
+            else:
+                packets = _expand(packets)
+                stats.packets_out += len(packets)
+                packed = [b"".join(packets)] if sum(map(len, packets)) <= MAX_DATAGRAM else _pack(packets)
             peers, remote = link.peers, link.remote
             dests = list(peers) if remote is None or remote in peers else [*peers, remote]
             send = link.sock.sendto
@@ -958,8 +1030,38 @@ class Emulator:
                         continue
                     stats.datagrams_out += 1
                     stats.bytes_out += len(dg)
-        if network is not None:
-            self._flush_packets(network, shared)
+        if shared:
+            self._flush_network(shared)
+
+    def _flush_network(self, members: list[_Link]) -> None:
+        """Flush the links of a shared port that have packets (in vehicle order): every vehicle's packets
+        together, in as few datagrams as their order allows."""
+        boxes = [lk.outbox for lk in members]
+        if (self._signer is None and not self._api_cut_out and _pack_bounds is not None
+                and all(len(box) == 1 and type(box[0]) is _Blob for box in boxes)):
+            blobs = [box[0] for box in boxes]
+            raw = blobs[0].raw
+            if all(b.raw is raw for b in blobs):
+                # One commit's packets of every vehicle, in vehicle order: one span of its buffer. Datagram
+                # boundaries from the packets' ends, as _pack would join them; each datagram one slice.
+                for lk in members:
+                    lk.outbox = []
+                first, last = blobs[0], blobs[-1]
+                lo, hi = first.first, last.first + last.count
+                bounds = np.empty(hi - lo + 1, dtype=np.int64)
+                count = _pack_bounds(first.ends, lo, hi, first.start, MAX_DATAGRAM, bounds)
+                cuts = bounds[: count + 1].tolist()
+                self.stats.packets_out += hi - lo
+                link = members[0].network[0]  # type: ignore[index]
+                packed = [raw[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+                for addr in self._destinations(link):
+                    for dg in packed:
+                        self._sendto(link, dg, addr)
+                return
+        packets: list[bytes] = []
+        for lk in members:
+            packets += self._take_outbox(lk)
+        self._flush_packets(members[0].network[0], packets)  # type: ignore[index]
 
     def _take_outbox(self, link: _Link) -> list[bytes]:
         """The link's queued packets as they leave: a cut downlink's filtered, signed with a key set."""
@@ -967,6 +1069,7 @@ class Emulator:
         if not packets:
             return packets
         link.outbox = []
+        packets = _expand(packets)
         if link.cut_out:
             packets = self._cut_packets(packets)
         if packets and self._signer is not None:
@@ -988,6 +1091,8 @@ class Emulator:
         return kept
 
     def _next_seq(self, link: int) -> int:
+        if self._staged:
+            self._commit()  # the staged packets were queued first: they get the earlier numbers
         seq = int(self._seq[link]) & 0xFF
         self._seq[link] += 1
         return seq
@@ -1383,6 +1488,8 @@ class Emulator:
         else:
             if client.last_step < self._wait_k <= step:
                 self._unacked -= 1
+                if self._first_ack_wall is None:
+                    self._first_ack_wall = time.monotonic()
             client.last_step = max(client.last_step, step)
 
     def _lockstep_wait(self, k: int) -> None:
@@ -1393,9 +1500,12 @@ class Emulator:
                 client.waiting_since_wall = start
             self._wait_k = k
             self._unacked = sum(1 for c in self._clients.values() if c.last_step < k)
+            self._first_ack_wall = None
         last_send = start
         next_check = start  # the clients are walked (timeouts, resends) only from here on
         timeout = self.config.ack_timeout_s
+        coalesced = False  # paused once for the burst of acks
+        waited = False  # and still had to wait after the pause
         try:
             while True:
                 with self._lock:
@@ -1416,8 +1526,30 @@ class Emulator:
                             deadline = min(c.waiting_since_wall for c in pending) + timeout
                             next_check = min(deadline, last_send + RESEND_STEP_S)
                     if self._unacked <= 0:
+                        if coalesced and not waited:
+                            # Everything was in when the pause ended: the burst was shorter than the guess
+                            # (by how much is unknown); guess shorter next time.
+                            self._ack_burst_s *= COALESCE_SHRINK
+                        elif self._first_ack_wall is not None:
+                            # Woken by each datagram (or by the last ones, after the pause): the burst as it was.
+                            self._ack_burst_s = time.monotonic() - self._first_ack_wall
                         self._flush()
                         return
+                    first = self._first_ack_wall
+                    if coalesced:
+                        waited = True
+                if (not coalesced and first is not None and self._ack_burst_s >= COALESCE_MIN_S
+                        and self._unacked >= COALESCE_MIN_ACKS):
+                    # The step's acks are arriving, one client datagram after another: instead of waking for
+                    # each (a wake-up costs more than a datagram here), pause for about the burst's length,
+                    # then take in everything that came.
+                    coalesced = True
+                    wake = min(first + min(self._ack_burst_s, COALESCE_MAX_S), next_check)
+                    delay = wake - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    self._service_io(0.0)
+                    continue
                 self._service_io(next_check - time.monotonic())
         finally:
             self._wait_k = -1
@@ -2335,7 +2467,7 @@ class Emulator:
             if self.sensors is not None:
                 self._emit_sensors(self.sensors.sense(self._step, self.phys.p + self.spawn))
             if self.config.clock is ClockMode.LOCKSTEP:
-                self._emit_swarm_step(np.arange(self.n, dtype=np.int64))  # API links are 0..n-1
+                self._emit_swarm_step(self._api_index)
         self._flush()
         return boundary
 
@@ -2652,7 +2784,7 @@ class Emulator:
             start = 0
             for k in range(1, count + 1):
                 if k == count or streams[k] != streams[start]:
-                    self._emit_stream(streams[start], out_l[start:k])
+                    self._emit_stream(streams[start], out_l[start:k].copy())  # staged: not the reused buffer
                     start = k
             return
         due_at = self._due_at
@@ -2693,26 +2825,66 @@ class Emulator:
         elif s not in _PLAIN_STREAMS:
             self._ensure_derived()
         rows = self._encoders[s](vehicles)
-        packets = self.codec.frame_counted(self._stream_specs[s], rows, self._seq, links, self.sysids[vehicles])
-        is_hb = STREAM_NAMES[s] == "HEARTBEAT"
-        now_wall = time.monotonic() if is_hb else 0.0
-        all_links, dirty = self._links, self._dirty
-        for li, pkt in zip(links.tolist(), packets, strict=True):
-            link = all_links[li]
-            if not link.outbox:
-                dirty.append(li)
-            link.outbox.append(pkt)
-            if is_hb:
-                link.last_heartbeat_wall = now_wall
+        self._stage(self._stream_specs[s], rows, links, self.sysids[vehicles])
+        if STREAM_NAMES[s] == "HEARTBEAT":
+            now_wall = time.monotonic()
+            for li in links.tolist():
+                self._links[li].last_heartbeat_wall = now_wall
 
     def _emit_swarm_step(self, links: np.ndarray) -> None:
         """Queue SWARM_STEP(current step) on the given links."""
         spec = self.codec.spec("SWARM_STEP")
-        rows = np.zeros(len(links), dtype=spec.dtype)
+        every = links is self._api_index  # the step's own, on every API link (a resend names fewer)
+        rows = self._step_rows if every else np.zeros(len(links), dtype=spec.dtype)
         rows["step"] = self._step
         rows["time_usec"] = self._t_us
-        packets = self.codec.frame_counted(spec, rows, self._seq, links, self.sysids[self._link_vehicle[links]])
-        self._enqueue_all(links.tolist(), packets)
+        sysids = self.sysids if every else self.sysids[self._link_vehicle[links]]
+        self._stage(spec, rows, links, sysids)
+
+    def _stage(self, spec: MessageSpec, rows: np.ndarray, links: np.ndarray, sysids: np.ndarray) -> None:
+        """Queue payload ``rows`` (one packet each, row r on link ``links[r]`` from ``sysids[r]``, compid 1);
+        they are framed with everything else staged at the next :meth:`_commit` (a flush, or before any
+        packet framed on its own, which must come after them). ``rows`` must stay untouched until then."""
+        if _frame_staged is None or self._signer is not None:  # framed now, packet by packet
+            packets = self.codec.frame_counted(spec, rows, self._seq, links, sysids)
+            self._enqueue_all(links.tolist(), packets)
+            return
+        self._staged.append((spec, rows, links, sysids))
+
+    def _commit(self) -> None:
+        """Frame the staged rows in one compiled pass (codec_kernel.frame_staged): sequence numbers in the order
+        they were staged, and each link's new packets as one blob on its outbox."""
+        staged, self._staged = self._staged, []
+        jobs = np.empty((len(staged), 5), dtype=np.int64)
+        bodies = []
+        offset = 0
+        for j, (spec, rows, _, _) in enumerate(staged):
+            m, plen = rows.shape[0], spec.length
+            bodies.append(np.ascontiguousarray(rows).view(np.uint8).reshape(m * plen))
+            jobs[j] = (offset, m, plen, spec.msgid, spec.crc_extra)
+            offset += m * plen
+        if len(staged) == 1:
+            flat, links, sysids = bodies[0], staged[0][2], staged[0][3]
+        else:
+            flat = np.concatenate(bodies)
+            links = np.concatenate([job[2] for job in staged])
+            sysids = np.concatenate([job[3] for job in staged])
+        n_rows = links.shape[0]
+        out = np.empty(offset + n_rows * 12, dtype=np.uint8)
+        ends = np.empty(n_rows, dtype=np.int64)
+        start, end, first, used = self._commit_buffers
+        total, n_used = _frame_staged(flat, jobs, links.astype(np.int64, copy=False),
+                                      sysids.astype(np.int64, copy=False), self._seq, 1, out, start, end, ends,
+                                      first, used)
+        raw = out[:total].tobytes()
+        who = used[:n_used]
+        all_links, dirty = self._links, self._dirty
+        for li, a, b, f, c in zip(who.tolist(), start[who].tolist(), end[who].tolist(), first[who].tolist(),
+                                  (first[who + 1] - first[who]).tolist(), strict=True):
+            outbox = all_links[li].outbox
+            if not outbox:
+                dirty.append(li)
+            outbox.append(_Blob(raw, a, b, ends, f, c))
 
     def _enqueue_all(self, link_indices: list[int], packets: list[bytes]) -> None:
         """Queue ``packets[r]`` on link ``link_indices[r]``, in row order."""
@@ -2783,10 +2955,12 @@ class Emulator:
             table = ranges
             n, slots = table.ranges.shape
             most = n * -(-slots // RANGE_SET_SIZE)
-            vehicle = np.empty(most, dtype=np.int64)
-            count = np.empty(most, dtype=np.int64)
-            peer = np.zeros((most, RANGE_SET_SIZE), dtype=np.int64)
-            rng = np.full((most, RANGE_SET_SIZE), np.nan)
+            buffers = self._range_set_buffers.get(most)
+            if buffers is None:  # reused step after step: the kernel writes every entry of the rows it fills
+                buffers = self._range_set_buffers[most] = (
+                    np.empty(most, dtype=np.int64), np.empty(most, dtype=np.int64),
+                    np.empty((most, RANGE_SET_SIZE), dtype=np.int64), np.empty((most, RANGE_SET_SIZE)))
+            vehicle, count, peer, rng = buffers
             m = _range_set_rows(np.ascontiguousarray(table.ranges, dtype=np.float64),
                                 np.ascontiguousarray(table.peers, dtype=np.int64), self.sysids, RANGE_SET_SIZE,
                                 vehicle, count, peer, rng)
@@ -2841,8 +3015,7 @@ class Emulator:
         rows["time_usec"] = self._t_us
         rows["distances"] = obstacle_distances(vectors, max_cm)
         links = np.arange(self.n, dtype=np.int64)  # API links are 0..n-1
-        packets = self.codec.frame_counted(self.codec.spec(330), rows, self._seq, links, self.sysids)
-        self._enqueue_all(links.tolist(), packets)
+        self._stage(self.codec.spec(330), rows, links, self.sysids)
 
     def _queue_rows(
         self, spec: MessageSpec, rows: np.ndarray, vehicles: np.ndarray, links: list[_Link]
@@ -2852,8 +3025,7 @@ class Emulator:
             idx = vehicles.astype(np.int64, copy=False)  # the API links are 0..n-1
         else:
             idx = np.array([links[v].index for v in vehicles.tolist()], dtype=np.int64)
-        packets = self.codec.frame_counted(spec, rows, self._seq, idx, self.sysids[vehicles])
-        self._enqueue_all(idx.tolist(), packets)
+        self._stage(spec, rows, idx, self.sysids[vehicles])
 
     # ------------------------------------------------------------------ encoders (vehicles -> rows)
 
@@ -2920,10 +3092,12 @@ class Emulator:
 
     def _enc_local_position_ned(self, v: np.ndarray) -> np.ndarray:
         r = self._rows("LOCAL_POSITION_NED", len(v))
-        p, vel = self.phys.p[v], self.phys.v[v]
+        # time_boot_ms (u4), then x, y, z, vx, vy, vz (f4): the floats as two block copies of a float32 view
+        # (the same float64 -> float32 rounding as field by field; this stream runs every step).
+        f = r.view(np.float32).reshape(len(v), 7)
+        f[:, 1:4] = self.phys.p[v]
+        f[:, 4:7] = self.phys.v[v]
         r["time_boot_ms"] = self._time_boot_ms()
-        r["x"], r["y"], r["z"] = p[:, 0], p[:, 1], p[:, 2]
-        r["vx"], r["vy"], r["vz"] = vel[:, 0], vel[:, 1], vel[:, 2]
         return r
 
     def _heading_cdeg(self, v: np.ndarray) -> np.ndarray:

@@ -27,6 +27,11 @@ import numpy as np
 
 from sitl import sensors
 
+try:  # compiled loops for the sparse proximity points (numba); else numpy
+    from sitl.mavlink import sensing_kernel as _kernel
+except ImportError:  # pragma: no cover - numba is optional
+    _kernel = None  # type: ignore[assignment]
+
 RangeMeasurement = tuple[int, float, float]
 """(peer vehicle index, range m, range standard deviation m)."""
 
@@ -68,14 +73,29 @@ def obstacle_distances(vectors: np.ndarray, max_distance_cm: int) -> np.ndarray:
         if best:
             out.reshape(-1)[list(best)] = list(best.values())
         return out
-    north, east = vectors[..., 0], vectors[..., 1]
-    rows, cols = np.nonzero(np.isfinite(north) & np.isfinite(east))
-    if len(rows) == 0:
-        return out
-    x, y = north[rows, cols], east[rows, cols]
+    if _kernel is not None:
+        # The sparse points and the per-sector minimum in compiled loops; the distances and bearings of the
+        # points stay numpy's (its hypot and arctan2), so the numbers are the same.
+        rows = np.empty(n * m, dtype=np.int64)
+        north = np.empty(n * m)
+        east = np.empty(n * m)
+        cols = np.empty(n * m, dtype=np.int64)
+        count = _kernel.finite_points(np.ascontiguousarray(vectors, dtype=np.float64), rows, cols, north, east)
+        if count == 0:
+            return out
+        rows, x, y = rows[:count], north[:count], east[:count]
+    else:
+        north, east = vectors[..., 0], vectors[..., 1]
+        rows, cols = np.nonzero(np.isfinite(north) & np.isfinite(east))
+        if len(rows) == 0:
+            return out
+        x, y = north[rows, cols], east[rows, cols]
     cm = np.minimum(np.rint(np.hypot(x, y) * 100.0), max_distance_cm).astype(np.uint16)
     sector = np.floor(np.degrees(np.arctan2(y, x)) / SECTOR_DEG + 0.5).astype(np.int64) % OBSTACLE_SECTORS
-    np.minimum.at(out.reshape(-1), rows * OBSTACLE_SECTORS + sector, cm)
+    if _kernel is not None:
+        _kernel.scatter_min(out.reshape(-1), rows * OBSTACLE_SECTORS + sector, cm)
+    else:
+        np.minimum.at(out.reshape(-1), rows * OBSTACLE_SECTORS + sector, cm)
     return out
 
 

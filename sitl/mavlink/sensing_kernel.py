@@ -87,3 +87,34 @@ def proximity(p3: np.ndarray, reach: float, out: np.ndarray) -> None:  # pragma:
             else:
                 out[i, j, 0] = np.nan
                 out[i, j, 1] = np.nan
+
+
+@njit(cache=True)
+def finite_points(
+    vectors: np.ndarray, rows: np.ndarray, cols: np.ndarray, north: np.ndarray, east: np.ndarray
+) -> int:  # pragma: no cover - compiled
+    """The sensed points of ``vectors`` (n, M, 2) whose north and east are both finite, row by row, as
+    ``np.nonzero`` orders them: their vehicle ``rows``, point ``cols`` and coordinates (each output at least
+    n * M long); returns how many."""
+    n, m, _ = vectors.shape
+    k = 0
+    for i in range(n):
+        for j in range(m):
+            x = vectors[i, j, 0]
+            y = vectors[i, j, 1]
+            if x - x == 0.0 and y - y == 0.0:  # finite (NaN and inf give NaN)
+                rows[k] = i
+                cols[k] = j
+                north[k] = x
+                east[k] = y
+                k += 1
+    return k
+
+
+@njit(cache=True)
+def scatter_min(out: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:  # pragma: no cover - compiled
+    """``np.minimum.at(out, index, values)`` for a flat integer ``out``."""
+    for k in range(index.shape[0]):
+        i = index[k]
+        if values[k] < out[i]:
+            out[i] = values[k]

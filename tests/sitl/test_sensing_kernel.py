@@ -92,3 +92,20 @@ def test_world_sensors_frames_are_the_same_with_the_kernels(
     for got, want in zip(compiled, reference, strict=True):
         for a, b in zip(got, want, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_obstacle_distances_are_numpys(rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch) -> None:
+    from sitl.mavlink import sensing
+
+    cases = []
+    for _ in range(200):
+        n, m = int(rng.integers(1, 30)), int(rng.integers(2, 30))
+        v = rng.normal(size=(n, m, 2)) * rng.choice([0.01, 1.0, 5.0, 1e3])
+        v[rng.random((n, m)) < 0.5] = np.nan
+        v[rng.random((n, m, 2)) < 0.05] = np.inf
+        v[rng.random((n, m)) < 0.05] = 0.0  # straight above or below
+        cases.append((v, int(rng.integers(1, 2000))))
+    compiled = [sensing.obstacle_distances(v, cm) for v, cm in cases]
+    monkeypatch.setattr(sensing, "_kernel", None)
+    for (v, cm), got in zip(cases, compiled, strict=True):
+        np.testing.assert_array_equal(got, sensing.obstacle_distances(v, cm))
