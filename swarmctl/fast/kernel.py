@@ -3,7 +3,9 @@ stage modules, for speed when the batch is small. Every block names the core fun
 
 from __future__ import annotations
 
+import functools
 import math
+import types
 from typing import Any
 
 import numpy as np
@@ -207,6 +209,151 @@ def prepare(p: AgentParams, s: AgentState, m: Measurements) -> tuple[AgentState,
     return state, AgentMessage(data, p.n_total)
 
 
+# pattern.advance's coupling function f(x) = sum_{l=1..L} K_l / l sin(l x), as a table.
+# With every phase known, each of n agents sums f over n phases, and f has L = n harmonics: O(n^3) terms
+# a step, 16.7 million at n = 256 (15 ms). From TABLE_FROM on, f is read from a piecewise polynomial
+# instead: O(1) per pair. f is odd and 2 pi periodic, so the table covers [0, pi]: M = ceil(pi L /
+# _TAB_WIDTH) pieces of width h = pi / M, each the degree-9 polynomial through f at its 10 Chebyshev
+# points (exact values). The interpolation error is below max|f^(10)| (h/4)^10 / (2^9 10!) ~ 5e-14 for
+# the default gains (tests/fast/test_kernel.py measures it).
+TABLE_FROM = 6
+"""Gains of at least this degree (the default rule: this many phases known) are evaluated from a
+table, below it by the exact sum; the choice depends on the gains alone, never on what ran before.
+Measured per agent with c phases known: c = 4, 105 ns from the table against 99 ns summed; c = 6,
+121 against 170; c = 16, 201 against 566. So n = 4 missions keep their exact sums."""
+_TAB_NC = 10  # coefficients per piece (degree 9)
+_TAB_WIDTH = 1.0  # L h: the piece width times the degree
+_RND = 6755399441055744.0  # 1.5 * 2**52: (x + _RND) - _RND is x rounded to an integer, for |x| < 2**51
+# 2 pi in two parts (Cody-Waite): k * _TWO_PI_HI is exact for |k| < 2**20, so x - 2 pi k keeps its
+# digits near the multiples of 2 pi, where f' = sum K_l cos(l x) is largest (L - 2).
+_TWO_PI_HI = math.ldexp(math.floor(math.ldexp(_TWO_PI, 30)), -30)
+_TWO_PI_LO = (_TWO_PI - _TWO_PI_HI) + 2.4492935982947064e-16  # + (2 pi - float(2 pi))
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _pieces(degree):  # pragma: no cover - compiled
+    """Number of table pieces over [0, pi] for gains of degree ``degree``: pi L / _TAB_WIDTH, and at
+    least 51, that of L = 16 (for small L the bound's constant is larger: 1e-13 at L = 4 with 13 pieces,
+    3e-15 with 51)."""
+    return int(math.ceil(math.pi * max(degree, 16) / _TAB_WIDTH))
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _build_table(gains, out):  # pragma: no cover - compiled
+    """Fill ``out`` (M * 10,) with the table of f for gains K_1..K_L (L,): piece i covers
+    [i h, (i + 1) h] rad and holds the monomial coefficients c_0..c_9 of f((i + 1/2 + t/2) h), t in
+    [-1, 1]. A pure function of ``gains``."""
+    deg = gains.shape[0]
+    m_n = _pieces(deg)
+    h = math.pi / m_n
+    nq = m_n * _TAB_NC
+    # f at every piece's Chebyshev points, all in SIMD lanes, by Reinsch's form of Clenshaw's sum
+    # (Clenshaw's own loses ~L^2 eps near x = 0 and pi: 7e-13 at L = 256; this one ~1e-15):
+    # u_l = b_l + 2 cos(x) u_{l+1} - u_{l+2}, f = u_1 sin x, carried as u and d = u_l -+ u_{l+1}.
+    x = np.empty(nq)
+    mu = np.empty(nq)
+    sg = np.empty(nq)
+    u = np.zeros(nq)
+    d = np.zeros(nq)
+    for i in range(m_n):
+        for q in range(_TAB_NC):
+            x[i * _TAB_NC + q] = (i + 0.5 + 0.5 * math.cos(math.pi * (q + 0.5) / _TAB_NC)) * h
+    for q in range(nq):
+        if x[q] <= 0.5 * math.pi:
+            s = math.sin(0.5 * x[q])
+            mu[q], sg[q] = -4.0 * s * s, 1.0  # 2 cos x - 2
+        else:
+            c = math.cos(0.5 * x[q])
+            mu[q], sg[q] = 4.0 * c * c, -1.0  # 2 cos x + 2
+    for h_ in range(deg, 0, -1):
+        bl = gains[h_ - 1] / h_
+        for q in range(nq):
+            dq = bl + mu[q] * u[q] + sg[q] * d[q]
+            u[q] = sg[q] * u[q] + dq
+            d[q] = dq
+    # Chebyshev coefficients of each piece (the discrete cosine transform of its values), then the
+    # monomial ones: 10 multiply-adds per evaluation instead of Clenshaw's 20.
+    dct = np.empty((_TAB_NC, _TAB_NC))
+    for m in range(_TAB_NC):
+        for q in range(_TAB_NC):
+            dct[m, q] = math.cos(math.pi * m * (q + 0.5) / _TAB_NC) * ((1.0 if m == 0 else 2.0) / _TAB_NC)
+    cheb = np.zeros((_TAB_NC, _TAB_NC))  # T_m(t) = sum_j cheb[m, j] t^j
+    cheb[0, 0] = 1.0
+    cheb[1, 1] = 1.0
+    for m in range(2, _TAB_NC):
+        for j in range(_TAB_NC):
+            cheb[m, j] = (2.0 * cheb[m - 1, j - 1] if j > 0 else 0.0) - cheb[m - 2, j]
+    a = np.empty(_TAB_NC)
+    for i in range(m_n):
+        for m in range(_TAB_NC):
+            acc = 0.0
+            for q in range(_TAB_NC):
+                r = i * _TAB_NC + q
+                acc += dct[m, q] * (u[r] * math.sin(x[r]))
+            a[m] = acc
+        for j in range(_TAB_NC):
+            acc = 0.0
+            for m in range(_TAB_NC):
+                acc += a[m] * cheb[m, j]
+            out[i * _TAB_NC + j] = acc
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _table_sum(tab, dx, w, m, t_s, i_s):  # pragma: no cover - compiled
+    """sum_q w[q] f(dx[q]) over the first ``m`` pairs (phase differences dx in rad) from the table
+    ``tab`` (M * 10,) of :func:`_build_table`. ``w`` (>= m,) is overwritten (w times the sign of f);
+    ``t_s``, ``i_s`` (>= m,) are scratch."""
+    m_n = tab.shape[0] // _TAB_NC
+    inv = m_n / math.pi
+    top = m_n - 1.0
+    # First the piece and its local t for every pair (no carried dependency, no branch), then the
+    # polynomials: in two loops the processor overlaps more pairs than in one.
+    for q in range(m):
+        x = dx[q]
+        k = (x * (1.0 / _TWO_PI) + _RND) - _RND
+        r = (x - k * _TWO_PI_HI) - k * _TWO_PI_LO  # in [-pi, pi]: f(x) = sign(r) f(|r|)
+        v = abs(r) * inv
+        fi = ((v - 0.5) + _RND) - _RND  # floor(v), or v itself at a piece's edge
+        fi = fi if fi < top else top  # |r| a rounding above pi, or NaN (which then stays NaN)
+        t_s[q] = 2.0 * (v - fi) - 1.0
+        i_s[q] = fi
+        w[q] = w[q] * math.copysign(1.0, r)
+    coup = 0.0
+    for q in range(m):
+        o = int(i_s[q]) * _TAB_NC
+        t = t_s[q]
+        t2 = t * t
+        t4 = t2 * t2
+        # Estrin's scheme: a dependency chain of 4 multiply-adds instead of Horner's 9
+        p0 = (tab[o] + tab[o + 1] * t) + (tab[o + 2] + tab[o + 3] * t) * t2
+        p1 = (tab[o + 4] + tab[o + 5] * t) + (tab[o + 6] + tab[o + 7] * t) * t2
+        p2 = tab[o + 8] + tab[o + 9] * t
+        coup += w[q] * (p0 + (p1 + p2 * t4) * t4)
+    return coup
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _ensure_tables(keys, coupling, has_coupling, tab, start, built):  # pragma: no cover - compiled
+    """Build the tables the agents' ``keys`` (B,) need and do not have yet (see :func:`coupling_tables`)."""
+    n = start.shape[0] - 3
+    for b in range(keys.shape[0]):
+        key = int(keys[b])
+        lo, hi = start[key], start[key + 1]
+        if hi == lo or built[key]:
+            continue
+        if has_coupling:
+            deg = 0
+            for h in range(n):
+                if coupling[h] != 0.0:
+                    deg = h + 1
+            gains = coupling[:deg].copy()
+        else:
+            gains = np.ones(key)  # the default rule for ``key`` phases known (key >= TABLE_FROM > 2)
+            gains[key - 1] = -1.0
+        _build_table(gains, tab[lo:hi])
+        built[key] = True
+
+
 @njit(cache=_CACHE, error_model="numpy")
 def _sat(ux, uy, bound):  # pragma: no cover - compiled
     norm = math.hypot(ux, uy)
@@ -215,113 +362,33 @@ def _sat(ux, uy, bound):  # pragma: no cover - compiled
 
 
 @njit(cache=_CACHE, error_model="numpy")
-def _update(
-    k,
-    inbox,
-    p_hat,
-    gamma,
-    d_prev,
-    edge_step,
-    hist,
-    x_bar,
-    cov_bar,
-    u_prev,
-    target,
-    valid,
-    delta,
-    ranges,
-    ind_var,
-    phase_theta,
-    phase_stamp,
-    theta,
-    prox,
-    prox_prev,
-    has_prox,
-    has_prev,
-    initialised,
-    t,
-    dth,
-    used,
-    nbr_w,
-    target_w,
-    max_age,
-    dz2,
-    has_dz2,
-    beta,
-    gamma_max,
-    rl_gate,
-    has_rl_gate,
-    std_r,
-    gain_u,
-    std_q,
-    std_d,
-    eps,
-    adaptive,
-    phase_w,
-    phase_max_age,
-    coupling,
-    has_coupling,
-    radius,
-    kp,
-    kv,
-    u_trac_max,
-    gate,
-    has_gate,
-    col_on,
-    priority,
-    k1,
-    k2,
-    d_safe,
-    u_safe,
-    max_accel,
-    max_speed,
-    lead,
-    yield_d,
-    primary,
-    through,
-    has_through,
-    cgate,
-    has_cgate,
-    fgate,
-    has_fgate,
+def _known(stamp, k, max_age):  # pragma: no cover - compiled
+    """agent.update: whether a phase of ``stamp`` (-1: never heard) is in the sum at step k."""
+    return stamp >= 0 and k - stamp <= max_age
+
+
+PARALLEL_FROM = 1 << 20
+"""Batches of at least this many agents take :data:`_update_parallel`: none that this project flies.
+On the project's 2-core machine, shared with other jobs, the parallel kernel lost at every size: its
+barrier waits for a thread that another job holds (n = 64: 26-143x real time against 246-260x
+serial; n = 256: 8-11x against 17-20x). On a machine with idle cores, lower it: no number changes."""
+_BLOCKS = 1
+"""Blocks of agents in :func:`_update`: one (the calls cost ~2 µs each). :data:`_update_parallel`
+has 16, which its threads share."""
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _hear(
+    b0, b1, k, inbox, phase_theta, phase_stamp, used, max_age, primary, through, has_through, phase_max_age,
+    has_coupling, fresh_all, usable_all, age_all, pt_out, ps_out, keys,
 ):  # pragma: no cover - compiled
-    b_n, d_n = used.shape
+    """agent.update for agents b0..b1-1, first part: the usable slots (into fresh_all, usable_all,
+    age_all, (B, D)), the merged phase table (into pt_out, ps_out, (B, N)) and the key of the table of
+    f that each agent's gains use (into keys, (B,); see :func:`coupling_tables`)."""
+    d_n = used.shape[1]
     n = phase_theta.shape[1]
-    p_new = np.empty_like(p_hat)
-    p_cur = np.empty_like(p_hat)
-    g_new = np.empty_like(gamma)
-    dprev_new = np.empty_like(d_prev)
-    step_new = np.empty_like(edge_step)
-    hb = hist.copy()
-    h_n = hb.shape[1]
-    slot_k = int(k % h_n)
-    d_plane = np.empty_like(ranges)
-    x_hat = np.empty_like(x_bar)
-    cov = np.empty_like(cov_bar)
-    iv_out = ind_var.copy()
-    theta_next = np.empty_like(theta)
-    pt_out = np.empty_like(phase_theta)
-    ps_out = np.empty_like(phase_stamp)
-    accel = np.empty((b_n, 2))
-    velocity = np.empty((b_n, 2))
-    u_tr = np.empty((b_n, 2))
-    step = (complex(math.cos(dth), math.sin(dth)) - 1.0) / t
-    for b in prange(b_n):
-        # Scratch per agent (the agents may run on several threads). Masks are float 0/1 here: a dtype
-        # argument inside a compiled function is unpickled on every call.
-        qv = np.zeros(d_n)
-        usable = np.zeros(d_n)
-        fresh = np.zeros(d_n)
-        dkf = np.zeros(d_n)
-        age = np.zeros(d_n)
-        qa = np.zeros((d_n, 2))
-        prec = np.zeros(d_n)
-        ta = np.zeros((d_n, 4))
-        vj = np.zeros((d_n, 2))
-        known = np.zeros(n)
-        others = np.zeros(n)
-        gains = np.zeros(n)
-        pw, s_prev, s_cur, c2, acc = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    for b in range(b0, b1):
+        fresh, usable, age = fresh_all[b], usable_all[b], age_all[b]
         # agent.update: ages and usable slots
         for d in range(d_n):
             st = inbox[b, d, STAMP]
@@ -338,6 +405,113 @@ def _update(
                         gone = True
                 ok_d = gone
             usable[d] = 1.0 if ok_d else 0.0
+        # agent.update: merge the relayed phase tables
+        count = 0
+        for j in range(n):
+            best_s, best_t = -1.0, 0.0
+            for d in range(d_n):
+                # both loads and a select, no branch: which neighbour is freshest is not predictable
+                sd = inbox[b, d, HEADER + n + j] if usable[d] > 0.5 else -1.0
+                td = inbox[b, d, HEADER + j]
+                take = sd > best_s
+                best_t = td if take else best_t
+                best_s = sd if take else best_s
+            own_s = phase_stamp[b, j]
+            pt_out[b, j] = best_t if best_s > own_s else phase_theta[b, j]
+            ps_out[b, j] = max(best_s, own_s)
+            if _known(ps_out[b, j], k, phase_max_age):
+                count += 1
+        keys[b] = n + 1 if has_coupling else count
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _advance(
+    b0, b1, k, theta, pt_out, ps_out, phase_w, phase_max_age, dth, t, coupling, has_coupling, keys, tab,
+    tab_start, tab_built, theta_next, pending, scratch_n,
+):  # pragma: no cover - compiled
+    """pattern.advance for agents b0..b1-1 over the phases merged by :func:`_hear` (each h steps old
+    moved on by h dth), into theta_next. An agent whose gains need a table that is not built yet is left
+    out (pending[b] = 1, else 0): :func:`_update` builds the table and comes back. Scratch (6, N)."""
+    n = pt_out.shape[1]
+    gains, pw, s_prev = scratch_n[0], scratch_n[1], scratch_n[2]
+    s_cur, c2, acc = scratch_n[3], scratch_n[4], scratch_n[5]
+    for b in range(b0, b1):
+        key = int(keys[b])
+        if tab_start[key + 1] > tab_start[key] and not tab_built[key]:
+            pending[b] = 1.0
+            continue
+        pending[b] = 0.0
+        scratch_n[:, :] = 0.0  # as fresh as np.zeros
+        m = 0
+        for j in range(n):
+            kn = _known(ps_out[b, j], k, phase_max_age)
+            w = phase_w[b, j] * (1.0 if kn else 0.0)
+            if w != 0.0:
+                pw[m] = w
+                acc[m] = theta[b] - (pt_out[b, j] + (k - ps_out[b, j]) * dth)
+                m += 1
+        if tab_start[key + 1] > tab_start[key]:
+            coup = _table_sum(tab[tab_start[key]:tab_start[key + 1]], acc, pw, m, s_prev, s_cur)
+        else:
+            count = key  # the default rule's gains for ``count`` phases known
+            for h in range(n):
+                if has_coupling:
+                    gains[h] = coupling[h]
+                else:
+                    hh = h + 1
+                    gains[h] = 1.0 if hh < count else ((-1.0 if count > 2 else 0.0) if hh == count else 0.0)
+            # sin(l x) by the recurrence sin((l+1)x) = 2 cos(x) sin(lx) - sin((l-1)x): one sin per pair.
+            # Harmonics outside, phases inside: the inner loop has no carried dependency, so it runs in
+            # SIMD lanes; each pair still sums its harmonics in the same order.
+            for q in range(m):
+                dth_q = acc[q]
+                s_prev[q] = 0.0
+                s_cur[q] = math.sin(dth_q)
+                c2[q] = 2.0 * math.cos(dth_q)
+                acc[q] = 0.0
+            last = 0
+            for h in range(n):
+                if gains[h] != 0.0:
+                    last = h + 1
+            for h in range(last):
+                g = gains[h] / (h + 1)
+                for q in range(m):
+                    acc[q] += g * s_cur[q]
+                    nxt = c2[q] * s_cur[q] - s_prev[q]
+                    s_prev[q] = s_cur[q]
+                    s_cur[q] = nxt
+            coup = 0.0
+            for q in range(m):
+                coup += pw[q] * acc[q]
+        theta_next[b] = (theta[b] + dth + t * coup) % _TWO_PI
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _act(
+    b0, b1, k, inbox, p_hat, gamma, d_prev, edge_step, x_bar, cov_bar, u_prev, target, valid, delta, ranges,
+    theta, prox, prox_prev, has_prox, has_prev, initialised, t, dth, used, nbr_w, target_w, dz2, has_dz2, beta,
+    gamma_max, rl_gate, has_rl_gate, std_r, gain_u, std_q, std_d, eps, adaptive, radius, kp, kv, u_trac_max,
+    gate, has_gate, col_on, priority, k1, k2, d_safe, u_safe, max_accel, max_speed, lead, yield_d, cgate,
+    has_cgate, fgate, has_fgate, p_new, p_cur, g_new, dprev_new, step_new, hb, d_plane, x_hat, cov, iv_out,
+    accel, velocity, u_tr, fresh_all, usable_all, age_all, scratch_d, scratch_d8, scratch_19,
+):  # pragma: no cover - compiled
+    """agent.update for agents b0..b1-1, second part: the RLSE, the DKF and the controller, written
+    into the output arrays (see :func:`_update`). The scratch arrays, (3, D), (D, 8) and (19,), are the
+    caller's: in a function that allocates (and so may raise) numba keeps the reference counts of its
+    ~80 array arguments, 2.5 µs a call."""
+    d_n = used.shape[1]
+    h_n = hb.shape[1]
+    slot_k = int(k % h_n)
+    step = (complex(math.cos(dth), math.sin(dth)) - 1.0) / t
+    qv, dkf, prec = scratch_d[0], scratch_d[1], scratch_d[2]
+    qa, ta, vj = scratch_d8[:, 0:2], scratch_d8[:, 2:6], scratch_d8[:, 6:8]
+    diff, k0, kk1, c = scratch_19[0:4], scratch_19[4:7], scratch_19[7:10], scratch_19[10:19].reshape((3, 3))
+    for b in range(b0, b1):
+        fresh, usable, age = fresh_all[b], usable_all[b], age_all[b]
+        # the scratch as fresh as np.zeros for each agent
+        scratch_d[:, :] = 0.0
+        scratch_d8[:, :] = 0.0
+        diff[:] = 0.0
         have_di = math.isfinite(delta[b, 0] + delta[b, 1])
         di0 = delta[b, 0] if have_di else t * x_bar[b, 4]
         di1 = delta[b, 1] if have_di else t * x_bar[b, 5]
@@ -447,7 +621,6 @@ def _update(
         lam_q = w_own
         q0 = (target[b, 0] if valid[b] else 0.0) * w_own
         q1 = (target[b, 1] if valid[b] else 0.0) * w_own
-        diff = np.zeros(4)
         n_dkf = 0
         for d in range(d_n):
             w = prec[d] * qv[d]
@@ -466,13 +639,10 @@ def _update(
         m10 = lam_d * t * p02
         m11 = lam_d * t * t * p22 + 1.0
         det = m00 * m11 - m01 * m10
-        k0 = np.empty(3)
-        kk1 = np.empty(3)
         for i in range(3):
             ph0, ph1 = cov_bar[b, i, 0], t * cov_bar[b, i, 2]
             k0[i] = (ph0 * m11 - ph1 * m10) * (lam_q / det)
             kk1[i] = (ph1 * m00 - ph0 * m01) * (lam_d / det)
-        c = np.empty((3, 3))
         for i in range(3):
             for j in range(3):
                 c[i, j] = cov_bar[b, i, j] - k0[i] * cov_bar[b, 0, j] - kk1[i] * (t * cov_bar[b, 2, j])
@@ -489,61 +659,6 @@ def _update(
             x_hat[b, 2 * i + 1] = x_bar[b, 2 * i + 1] + (k0[i] * r01 + kk1[i] * r11)
         for i in range(4):
             x_hat[b, i] += eps * (diff[i] - n_dkf * x_bar[b, i])
-        # agent.update: merge the relayed phase tables; pattern.advance
-        count = 0
-        for j in range(n):
-            best_s, best_t = -1.0, 0.0
-            for d in range(d_n):
-                sd = inbox[b, d, HEADER + n + j] if usable[d] > 0.5 else -1.0
-                if sd > best_s:
-                    best_s, best_t = sd, inbox[b, d, HEADER + j]
-            own_s = phase_stamp[b, j]
-            if best_s > own_s:
-                pt_out[b, j] = best_t
-            else:
-                pt_out[b, j] = phase_theta[b, j]
-            ps_out[b, j] = max(best_s, own_s)
-            pa = k - ps_out[b, j]
-            kn = ps_out[b, j] >= 0 and pa <= phase_max_age
-            known[j] = 1.0 if kn else 0.0
-            others[j] = pt_out[b, j] + pa * dth if kn else 0.0
-            if kn:
-                count += 1
-        for h in range(n):
-            if has_coupling:
-                gains[h] = coupling[h]
-            else:
-                hh = h + 1
-                gains[h] = 1.0 if hh < count else ((-1.0 if count > 2 else 0.0) if hh == count else 0.0)
-        # sin(l x) by the recurrence sin((l+1)x) = 2 cos(x) sin(lx) - sin((l-1)x): one sin per pair.
-        # Harmonics outside, phases inside: the inner loop has no carried dependency, so it runs in
-        # SIMD lanes (4x faster at n = 256); each pair still sums its harmonics in the same order.
-        m = 0
-        for j in range(n):
-            w = phase_w[b, j] * known[j]
-            if w != 0.0:
-                dth_j = theta[b] - others[j]
-                pw[m] = w
-                s_prev[m] = 0.0
-                s_cur[m] = math.sin(dth_j)
-                c2[m] = 2.0 * math.cos(dth_j)
-                acc[m] = 0.0
-                m += 1
-        last = 0
-        for h in range(n):
-            if gains[h] != 0.0:
-                last = h + 1
-        for h in range(last):
-            g = gains[h] / (h + 1)
-            for q in range(m):
-                acc[q] += g * s_cur[q]
-                nxt = c2[q] * s_cur[q] - s_prev[q]
-                s_prev[q] = s_cur[q]
-                s_cur[q] = nxt
-        coup = 0.0
-        for q in range(m):
-            coup += pw[q] * acc[q]
-        theta_next[b] = (theta[b] + dth + t * coup) % _TWO_PI
         # pattern.desired and controller.tracking_term
         zi = radius * complex(math.cos(theta[b]), math.sin(theta[b]))
         vi_s = zi * step
@@ -584,14 +699,17 @@ def _update(
         s0, s1 = _sat(ut0, ut1, u_trac_max)
         a0, a1 = s0 + ui_s.real, s1 + ui_s.imag
         if col_on and has_prox:
-            m_n = prox.shape[1]
-            if priority:
-                # controller.yield_to
-                for mm in range(m_n):
-                    rx, ry = prox[b, mm, 0], prox[b, mm, 1]
-                    dist = math.hypot(rx, ry)
-                    if not (math.isfinite(dist) and dist > 0.0):
-                        continue
+            # controller.yield_to and controller.collision_term in one pass over the proximity readings
+            # (the first changes a0, a1 and the second sums c0, c1, each in the order of the readings)
+            c0, c1 = 0.0, 0.0
+            for mm in range(prox.shape[1]):
+                rx, ry = prox[b, mm, 0], prox[b, mm, 1]
+                if math.isnan(rx) or math.isnan(ry):
+                    continue  # out of reach (what both tests below skip: n^2 of them at n = 256)
+                dist = math.hypot(rx, ry)
+                if not (math.isfinite(dist) and dist > 0.0):
+                    continue
+                if priority:
                     ex, ey = rx / dist, ry / dist
                     closing = 0.0
                     if has_prev:
@@ -602,12 +720,7 @@ def _update(
                         cut = max(0.0, (a0 * ex + a1 * ey) + closing / t)
                         a0 -= cut * ex
                         a1 -= cut * ey
-            # controller.collision_term
-            c0, c1 = 0.0, 0.0
-            for mm in range(m_n):
-                rx, ry = prox[b, mm, 0], prox[b, mm, 1]
-                dist = math.hypot(rx, ry)
-                if math.isfinite(dist) and 0.0 < dist <= d_safe:
+                if dist <= d_safe:
                     mag = k1 * math.exp(-(dist * dist) / k2)
                     c0 -= mag * rx / dist
                     c1 -= mag * ry / dist
@@ -617,6 +730,140 @@ def _update(
         accel[b, 0], accel[b, 1] = a0, a1
         v0_, v1_ = _sat(x_hat[b, 4] + lead * a0, x_hat[b, 5] + lead * a1, max_speed)
         velocity[b, 0], velocity[b, 1] = v0_, v1_
+
+
+@njit(cache=_CACHE, error_model="numpy")
+def _update(
+    k,
+    inbox,
+    p_hat,
+    gamma,
+    d_prev,
+    edge_step,
+    hist,
+    x_bar,
+    cov_bar,
+    u_prev,
+    target,
+    valid,
+    delta,
+    ranges,
+    ind_var,
+    phase_theta,
+    phase_stamp,
+    theta,
+    prox,
+    prox_prev,
+    has_prox,
+    has_prev,
+    initialised,
+    t,
+    dth,
+    used,
+    nbr_w,
+    target_w,
+    max_age,
+    dz2,
+    has_dz2,
+    beta,
+    gamma_max,
+    rl_gate,
+    has_rl_gate,
+    std_r,
+    gain_u,
+    std_q,
+    std_d,
+    eps,
+    adaptive,
+    phase_w,
+    phase_max_age,
+    coupling,
+    has_coupling,
+    radius,
+    kp,
+    kv,
+    u_trac_max,
+    gate,
+    has_gate,
+    col_on,
+    priority,
+    k1,
+    k2,
+    d_safe,
+    u_safe,
+    max_accel,
+    max_speed,
+    lead,
+    yield_d,
+    primary,
+    through,
+    has_through,
+    cgate,
+    has_cgate,
+    fgate,
+    has_fgate,
+    tables,
+):  # pragma: no cover - compiled
+    """:func:`swarmctl.core.agent.update` for a batch: the per-step arguments of :func:`update`, then
+    :func:`update_constants`. Per agent :func:`_hear`, :func:`_act` and :func:`_advance`; then the
+    oscillator of the agents whose table of f was missing, once it is built."""
+    b_n, d_n = used.shape
+    n = phase_theta.shape[1]
+    p_new = np.empty_like(p_hat)
+    p_cur = np.empty_like(p_hat)
+    g_new = np.empty_like(gamma)
+    dprev_new = np.empty_like(d_prev)
+    step_new = np.empty_like(edge_step)
+    hb = hist.copy()
+    d_plane = np.empty_like(ranges)
+    x_hat = np.empty_like(x_bar)
+    cov = np.empty_like(cov_bar)
+    iv_out = ind_var.copy()
+    theta_next = np.empty_like(theta)
+    pt_out = np.empty_like(phase_theta)
+    ps_out = np.empty_like(phase_stamp)
+    accel = np.empty((b_n, 2))
+    velocity = np.empty((b_n, 2))
+    u_tr = np.empty((b_n, 2))
+    # Masks are float 0/1 here: a dtype argument inside a compiled function is unpickled on every call.
+    # np.empty: _hear writes every entry (np.zeros would be one more parallel region).
+    fresh_all = np.empty((b_n, d_n))
+    usable_all = np.empty((b_n, d_n))
+    age_all = np.empty((b_n, d_n))
+    keys = np.empty(b_n)
+    tab, tab_start, tab_built = tables
+    pending = np.empty(b_n)
+    # The agents' code is compiled once, in _hear, _act and _advance: in _update_parallel the loop's body
+    # is just these calls (compiled in seconds, not in a minute), and it is the one parallel region of
+    # a step. The blocks (_BLOCKS) change no number.
+    calls = min(b_n, _BLOCKS)
+    # the calls' scratch, one block each (four allocations a step)
+    scratch_n = np.empty((calls, 6, n))
+    scratch_d = np.empty((calls, 3, d_n))
+    scratch_d8 = np.empty((calls, d_n, 8))
+    scratch_19 = np.empty((calls, 19))
+    for c in prange(calls):
+        i, j = np.int64(c) * b_n // calls, (np.int64(c) + 1) * b_n // calls  # prange counts in uint64
+        _hear(i, j, k, inbox, phase_theta, phase_stamp, used, max_age, primary, through, has_through,
+              phase_max_age, has_coupling, fresh_all, usable_all, age_all, pt_out, ps_out, keys)
+        _act(
+            i, j, k, inbox, p_hat, gamma, d_prev, edge_step, x_bar, cov_bar, u_prev, target, valid, delta,
+            ranges, theta, prox, prox_prev, has_prox, has_prev, initialised, t, dth, used, nbr_w, target_w, dz2,
+            has_dz2, beta, gamma_max, rl_gate, has_rl_gate, std_r, gain_u, std_q, std_d, eps, adaptive, radius,
+            kp, kv, u_trac_max, gate, has_gate, col_on, priority, k1, k2, d_safe, u_safe, max_accel, max_speed,
+            lead, yield_d, cgate, has_cgate, fgate, has_fgate, p_new, p_cur, g_new, dprev_new, step_new, hb,
+            d_plane, x_hat, cov, iv_out, accel, velocity, u_tr, fresh_all, usable_all, age_all, scratch_d[c],
+            scratch_d8[c], scratch_19[c],
+        )
+        _advance(i, j, k, theta, pt_out, ps_out, phase_w, phase_max_age, dth, t, coupling, has_coupling, keys, tab,
+                 tab_start, tab_built, theta_next, pending, scratch_n[c])
+    # An agent whose table was missing: built here, serially (no agent reads a table while it is
+    # written), and the agent's oscillator then. A few steps of a run.
+    for b in range(b_n):
+        if pending[b] > 0.5:
+            _ensure_tables(keys[b:b + 1], coupling, has_coupling, tab, tab_start, tab_built)
+            _advance(b, b + 1, k, theta, pt_out, ps_out, phase_w, phase_max_age, dth, t, coupling, has_coupling,
+                     keys, tab, tab_start, tab_built, theta_next, pending, scratch_n[0])
     return (p_new, g_new, dprev_new, x_hat, cov, iv_out, theta_next, pt_out, ps_out, accel, velocity, u_tr,
             p_cur, step_new, hb)
 
@@ -628,11 +875,21 @@ _EMPTY_B2 = np.zeros((1, 1), dtype=np.bool_)
 _EMPTY_B3 = np.zeros((1, 1, 1), dtype=np.bool_)
 
 
-_update_parallel = njit(cache=_CACHE, error_model="numpy", parallel=True)(_update.py_func)
+def _twin(f: Any, name: str, **constants: Any) -> Any:
+    """A copy of the compiled ``f``'s Python function under another name, with some module constants
+    replaced. numba's cache file is named after the function's qualified name and its key ignores the
+    compile options: ``_update`` with parallel=True under its own name loaded whichever of the two
+    kernels had been compiled first."""
+    py = f.py_func
+    twin = types.FunctionType(py.__code__, {**py.__globals__, **constants}, name, py.__defaults__, py.__closure__)
+    twin.__qualname__ = name
+    return twin
+
+
+_update_parallel = njit(cache=_CACHE, error_model="numpy", parallel=True)(
+    _twin(_update, "_update_parallel", _BLOCKS=16))
 """_update with its agents spread over the machine's cores: for large batches, where one step of the
 swarm takes milliseconds (the agents share nothing within a step, so the numbers are the same)."""
-PARALLEL_FROM = 48
-"""Batches of at least this many agents take :data:`_update_parallel`."""
 
 
 def update_kernel(batch: int) -> Any:
@@ -640,8 +897,38 @@ def update_kernel(batch: int) -> Any:
     return _update_parallel if batch >= PARALLEL_FROM else _update
 
 
+CouplingTables = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""(coefficients (S,) float, start (N + 3,) int, built (N + 2,) bool): the tables of f for a swarm of N.
+Table ``key`` is ``coefficients[start[key]:start[key + 1]]``, valid once ``built[key]``; key c <= N is
+the default rule with c phases known, key N + 1 the mission's fixed coupling. A key with an empty
+range is evaluated by the exact sum."""
+
+
+def coupling_tables(n_total: int, coupling: np.ndarray | None) -> CouplingTables:
+    """The (lazily filled) tables of f for a swarm of ``n_total`` with the fixed gains ``coupling``
+    (n_total,) or the default rule (None). One per process and argument: the tables are pure functions
+    of the gains, so sharing them between runs changes no number."""
+    return _coupling_tables(n_total, None if coupling is None else np.asarray(coupling, dtype=float).tobytes())
+
+
+@functools.lru_cache(maxsize=8)
+def _coupling_tables(n_total: int, coupling: bytes | None) -> CouplingTables:
+    sizes = np.zeros(n_total + 2, dtype=np.int64)
+    if coupling is None:
+        for c in range(TABLE_FROM, n_total + 1):
+            sizes[c] = _pieces(c) * _TAB_NC
+    else:
+        nonzero = np.flatnonzero(np.frombuffer(coupling, dtype=float))
+        degree = int(nonzero[-1]) + 1 if nonzero.size else 0
+        if degree >= TABLE_FROM:
+            sizes[n_total + 1] = _pieces(degree) * _TAB_NC
+    start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    # np.zeros: the pages of tables never built are never touched (8 MB in all at n = 256)
+    return np.zeros(int(start[-1])), start, np.zeros(n_total + 2, dtype=np.bool_)
+
+
 def update_constants(p: AgentParams) -> tuple[Any, ...]:
-    """The arguments of the compiled update that stay the same from step to step (its last 45)."""
+    """The arguments of the compiled update that stay the same from step to step (its last 46)."""
     col = p.collision
     return (
         p.period_s,
@@ -689,6 +976,7 @@ def update_constants(p: AgentParams) -> tuple[Any, ...]:
         p.consensus_gate is not None,
         p.formation_gate or 0.0,
         p.formation_gate is not None,
+        coupling_tables(p.n_total, p.coupling),
     )
 
 

@@ -168,9 +168,12 @@ def _deliver(data, inbox, nbr, used, ok):  # pragma: no cover - compiled
     return sent, delivered, bad, stale
 
 
+_update_kernel = kernel._update
+
+
 @njit(cache=_CACHE, error_model="numpy")
-def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, prepare_c, n_total, parallel,
-         update_c, rec):
+def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, prepare_c, n_total, update_c,
+         rec):
     # pragma: no cover - compiled
     """Steps k0..k1-1 of run_headless's loop (SwarmAgents.step, then World.step). Returns the new
     state, inbox and refusal counts, the bus counts, and the step that tripped the separation guard
@@ -212,8 +215,9 @@ def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, pr
         # agent.update (and AgentState.updated)
         args = (float(k), inbox, p_hat, gamma, d_prev, rlse_stamp, hist, x_bar, cov_bar, u_prev, target, valid, delta,
                 ranges, ind_var, phase_theta, phase_stamp, theta, prox, prox_prev, has_prox, has_prox, initialised)
-        # kernel.update_kernel: one call site per kernel (a function argument would not be cached)
-        out = kernel._update_parallel(*args, *update_c) if parallel else kernel._update(*args, *update_c)
+        # kernel.update_kernel: _update here, _update_parallel in _run_parallel (a function argument would
+        # not be cached; and a loop that never takes the parallel kernel does not compile it)
+        out = _update_kernel(*args, *update_c)
         (p_hat, gamma, d_prev, x, cov, ind_var, theta, phase_theta, phase_stamp, accel, velocity, u_trac, p_ij,
          rlse_stamp, hist) = out
         u_prev = accel
@@ -234,6 +238,11 @@ def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, pr
     state = (x, cov, u_prev, initialised, theta, pending, phase_theta, phase_stamp, seq, p_hat, gamma, d_prev,
              rlse_stamp, hist, ind_var, prox_prev, x_bar, cov_bar, p_ij)
     return state, inbox, refused, counts, stopped
+
+
+_run_parallel = njit(cache=_CACHE, error_model="numpy")(
+    kernel._twin(_run, "_run_parallel", _update_kernel=kernel._update_parallel))
+"""_run with the agents' update of kernel._update_parallel (for batches from kernel.PARALLEL_FROM)."""
 
 
 def run(agents: SwarmAgents, world: World, k0: int, k1: int, limit: float | None) -> int | None:
@@ -274,10 +283,11 @@ def run(agents: SwarmAgents, world: World, k0: int, k1: int, limit: float | None
     a = rec.arrays
     rec_t = (a["p"], a["v"], a["alt"], a["p0"], a["v0"], a["x_hat"], a["p_hat"], a["theta"], a["accel"], a["vel_sp"],
              a["u_trac"], a["visible"], a["alive"])
-    out, inbox, refused, counts, stopped = _run(
+    steps_fn = _run_parallel if kernel.update_kernel(p.batch) is kernel._update_parallel else _run
+    out, inbox, refused, counts, stopped = steps_fn(
         k0, k1, float(limit or 0.0), w, (dr.sense, dr.bypass, dr.accel, dr.target_p, dr.target_v, occluded),
         sensing, state, bus.inbox.data.copy(), refused, bool(p.screen), prepare_c, p.n_total,
-        p.batch >= kernel.PARALLEL_FROM, kernel.update_constants(p), rec_t)
+        kernel.update_constants(p), rec_t)
     done = (stopped + 1 if stopped >= 0 else k1) - k0
     (x, cov, u_prev, initialised, theta, pending, pt, ps, seq, p_hat, gamma, d_prev, rlse_stamp, hist, ind_var,
      prox, x_bar, cov_bar, p_ij) = out

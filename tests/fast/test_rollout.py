@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from swarmctl.fast import rollout
+from swarmctl.fast import kernel, rollout
 from swarmctl.runtime import sim
 from swarmctl.runtime.sim import run_headless
 from tests.conftest import mission
@@ -48,6 +48,8 @@ def test_the_compiled_loop_is_the_python_loop(case, monkeypatch):
     for key in ("errors", "messages", "min_separation_m", "phase_spread_error_rad", "occluded_steps"):
         assert fast.metrics[key] == slow.metrics[key], key
     assert fast.events == slow.events
+    if case == "circulant":  # 7 vehicles: the agents' oscillator reads the tables of f (kernel.TABLE_FROM)
+        assert kernel.coupling_tables(7, None)[2][kernel.TABLE_FROM:].any()
     if case == "stopped":
         assert fast.events[-1]["event"] == "emergency_stop"
         assert len(fast.arrays["p"]) < 600
@@ -59,3 +61,16 @@ def test_faults_that_draw_during_the_run_take_the_python_loop():
     outliers = mission("track", faults=[{"kind": "uwb_outliers", "probability": 0.05, "bias": 2.0}])
     assert not any(rollout.eligible(lm, "compiled") for lm in (lossy, late, outliers))
     assert not rollout.eligible(mission("track"), "numpy")
+
+
+def test_the_parallel_compiled_loop_is_the_serial_one(monkeypatch):
+    """With the parallel kernel (kernel.PARALLEL_FROM lowered), both loops give the serial run's numbers."""
+    name, overrides = CASES["circulant"]
+    serial = run_headless(mission(name, duration=60, **overrides), engine="compiled")
+    monkeypatch.setattr(kernel, "PARALLEL_FROM", 1)
+    fast, slow = _both(name, overrides, monkeypatch)
+    for key in serial.arrays:
+        if key == "wall":
+            continue
+        np.testing.assert_array_equal(fast.arrays[key], serial.arrays[key], err_msg=key)
+        np.testing.assert_array_equal(slow.arrays[key], serial.arrays[key], err_msg=key)
