@@ -161,8 +161,15 @@ def test_takeoff_and_offboard_through_mavsdk_keep_its_own_setpoints_off_the_wire
         time.sleep(0.12)
         r.tick([sp.velocity_setpoint((0.5, 0.0), -2.0, 0, VEHICLE)])
     assert r.link.mavsdk_stats["setpoints_dropped"] >= 3
-    r.link.flush()
-    mavsdk = _sent_by(r.tlog, mb.MAVSDK_COMPID)
+    # As a ground station MAVSDK starts its 1 Hz HEARTBEAT once it has discovered the vehicle, on its own
+    # timer thread: CI once saw none by this point, so wait up to 2.5 s for one.
+    deadline = time.monotonic() + 2.5
+    while True:
+        r.link.flush()
+        mavsdk = _sent_by(r.tlog, mb.MAVSDK_COMPID)
+        if "HEARTBEAT" in mavsdk or time.monotonic() > deadline:
+            break
+        r.pump(0.05)
     assert "SET_POSITION_TARGET_LOCAL_NED" not in mavsdk
     assert mavsdk["COMMAND_LONG 400"] == mavsdk["COMMAND_LONG 22"] == mavsdk["COMMAND_LONG 176"] == 1
     assert mavsdk["PARAM_SET"] == 1 and mavsdk["HEARTBEAT"] >= 1
