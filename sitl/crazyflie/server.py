@@ -184,6 +184,9 @@ class CrazyflieSwarm:
         attach = getattr(sensors, "attach", None)
         if callable(attach):
             attach(self)
+        warm_up = getattr(sensors, "warm_up", None)
+        if callable(warm_up):
+            warm_up()  # compiled sensor models loaded before the first period, not in it
 
     # ------------------------------------------------------------------ public API
 

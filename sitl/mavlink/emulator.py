@@ -630,6 +630,9 @@ class Emulator:
         attach = getattr(sensors, "attach", None)
         if callable(attach):
             attach(self)  # a provider that models the world may read modes and velocities (never sent)
+        warm_up = getattr(sensors, "warm_up", None)
+        if callable(warm_up):
+            warm_up()  # compiled sensor models loaded before the first period, not in it
 
     # ================================================================== public API
 

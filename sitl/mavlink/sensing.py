@@ -181,7 +181,8 @@ class SwarmSensorProvider(Protocol):
     """Anything with a ``sense`` method; plugged into :class:`sitl.mavlink.Emulator`.
 
     A provider that also has an ``attach(emulator)`` method is handed the emulator at construction
-    (e.g. :class:`sitl.mavlink.world_sensors.WorldSensors` reads the vehicles' modes and velocities).
+    (e.g. :class:`sitl.mavlink.world_sensors.WorldSensors` reads the vehicles' modes and velocities);
+    one with a ``warm_up()`` method is then asked to load what it compiles (before the first tick).
     """
 
     def sense(self, step: int, positions_world: np.ndarray) -> SwarmSensorFrame: ...

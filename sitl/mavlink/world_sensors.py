@@ -29,6 +29,7 @@ on its own failsafes, ``low_battery`` sets its battery (:meth:`Emulator.set_batt
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 from typing import Any, Protocol
@@ -40,7 +41,7 @@ from sitl import sensors
 from sitl.faults import Faults, fault_rng
 from sitl.mavlink.config import ClockMode, EmulatorConfig, Geofence, PortLayout, VehicleProfile
 from sitl.mavlink.px4 import MODE_INDEX, MODES, Mode
-from sitl.mavlink.sensing import RangeTable, SwarmSensorFrame
+from sitl.mavlink.sensing import RangeTable, SwarmSensorFrame, obstacle_distances
 from sitl.target import Target
 from swarmctl.config.mission import Mission
 from swarmctl.config.vehicle import VehicleProfile as Airframe
@@ -163,6 +164,16 @@ class WorldSensors:
     def attach(self, emulator: _Vehicles) -> None:
         """Read modes and velocities from ``emulator``; without it the mission starts at the first period."""
         self._emulator = emulator
+
+    def warm_up(self) -> None:
+        """Sense one frame with a copy of this provider (this one, its generators and its emulator are left
+        alone): the compiled sensor models load, or compile on a cold numba cache (seconds), before a
+        real-time vehicle has a rate to keep."""
+        twin = copy.deepcopy(self, {id(self._emulator): None})
+        spread = np.column_stack([np.arange(self.n, dtype=float), np.zeros(self.n), np.full(self.n, -1.0)])
+        frame = twin.sense(0, spread)
+        if frame.proximity is not None:
+            obstacle_distances(frame.proximity, max(1, int(frame.proximity_reach * 100.0)))
 
     def _apply_faults(self, emu: _Vehicles, t: float) -> None:
         """Bring the emulator's link cuts and batteries to the mission's schedule at mission time ``t``."""

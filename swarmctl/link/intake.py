@@ -230,8 +230,12 @@ _scan_compiled = njit(cache=True, nogil=True)(_scan) if njit is not None else No
 
 @functools.lru_cache(maxsize=4)
 def tables(dialect: ModuleType) -> Tables:
-    """The tables of a dialect module (built once)."""
-    return Tables(dialect)
+    """The tables of a dialect module (built once), with the scan compiled: a link is built before its
+    traffic, while a cold numba cache's 3-5 s compile cannot cost a real-time flight its setpoints."""
+    t = Tables(dialect)
+    if _scan_compiled is not None:
+        Scanner(t).scan(b"\0")
+    return t
 
 
 class HotFrame(Packet):

@@ -102,9 +102,15 @@ class SwarmAgents:
         return "numpy" if self.impl is agent_module else "compiled"
 
     def warm_up(self, meas: Measurements) -> None:
-        """One throw-away step (prepare and update are pure): loads a compiled engine before timing starts."""
-        warm, _ = self.impl.prepare(self.params, self.state, meas)
-        self.impl.update(self.params, warm, meas, self.bus.inbox)
+        """One throw-away step through every compiled stage of :meth:`step` (screen, prepare, the bus's
+        check, update: all pure): loads or compiles a compiled engine before the wall clock matters."""
+        p, impl = self.params, self.impl
+        refused = None if self.refused is None else self.refused.copy()
+        screened, _ = impl.screen(p, self.state, meas, refused)
+        warm, msg = impl.prepare(p, self.state, screened)
+        impl.plausible(msg)
+        impl.update(p, warm, screened, self.bus.inbox)
+        mx.min_separation(np.zeros((1, 2, 3)))  # the live errors' separations (compiled with the engine)
 
     def step(self, meas: Measurements, alive: np.ndarray | None = None, **truth: Any) -> Command:
         """Run step k for every agent (prepare, bus, update) and record it with ``truth`` (recorder names).
