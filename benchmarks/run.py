@@ -115,10 +115,10 @@ def lockstep(sizes: list[int], repeat: int, tmp: Path, headless_rows: list[dict[
             best["headless_over_lockstep"] = (None if h is None
                                               else round(h["realtime_factor"] / best["realtime_factor"], 1))
             rows.append(best)
+            ratio = "" if h is None else f"; headless is {best['headless_over_lockstep']}x faster"
             print(f"lockstep n={n:4d} ({best['ports']:>11})  {best['realtime_factor']:7.1f}x  swarmctl "
                   f"{best['swarmctl_ms_per_step']} ms/step, emulator {best['emulator_ms_per_step']} ms/step, "
-                  f"{best['packets_per_s']:.0f} packets/s ({best['packets_per_step']}/step); headless is "
-                  f"{best['headless_over_lockstep']}x faster", flush=True)
+                  f"{best['packets_per_s']:.0f} packets/s ({best['packets_per_step']}/step){ratio}", flush=True)
     return rows
 
 
@@ -235,16 +235,21 @@ def main() -> int:
     if args.quick:
         args.headless_sizes, args.lockstep_sizes, args.realtime_sizes = [4, 16], [4], [16]
         args.realtime_seconds = 10.0
-    doc: dict[str, Any] = {"machine": {
+    # A run of some sections keeps the others' figures from the file (each section records its machine).
+    doc: dict[str, Any] = json.loads(args.json.read_text()) if args.json.exists() else {}
+    machine = {
         "cpu": _cpu_name(), "cores": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
         "date": time.strftime("%Y-%m-%d"),
-    }}
+    }
+    doc["machine"] = machine
+    doc.setdefault("machines", {}).update({section: machine for section in args.only})
     with tempfile.TemporaryDirectory() as t:
         tmp = Path(t)
         if "headless" in args.only:
             doc["headless"] = headless(args.headless_sizes, repeat, tmp)
         if "lockstep" in args.only:
-            doc["lockstep"] = lockstep(args.lockstep_sizes, repeat, tmp, doc.get("headless", []), 60.0)
+            same_run = doc["headless"] if "headless" in args.only else []  # ratios within one run only
+            doc["lockstep"] = lockstep(args.lockstep_sizes, repeat, tmp, same_run, 60.0)
         if "realtime" in args.only:
             doc["realtime"] = realtime(args.realtime_sizes, tmp, args.realtime_seconds)
         if "dashboard" in args.only:
