@@ -93,7 +93,8 @@ def headless(sizes: list[int], repeat: int, tmp: Path) -> list[dict[str, Any]]:
         }
         rows.append(row)
         print(f"headless n={n:4d}  {row['realtime_factor']:9.1f}x  {row['us_per_agent_step']:8.2f} us/agent/step  "
-              f"(Python loop {row['python_loop_realtime_factor']}x, numpy agents {row['numpy_realtime_factor']}x)",
+              f"(Python loop {row['python_loop_realtime_factor']}x, numpy agents "
+              f"{'not run above n = 64' if numpy_wall is None else str(row['numpy_realtime_factor']) + 'x'})",
               flush=True)
     return rows
 
