@@ -95,7 +95,14 @@ def diameter(adjacency: FloatArray, circulant: bool | None = None) -> int:
 
 def is_circulant(adjacency: FloatArray) -> bool:
     """True if every row is the previous row shifted right by one."""
-    return all(np.allclose(np.roll(adjacency[0], i), adjacency[i]) for i in range(adjacency.shape[0]))
+    a = np.asarray(adjacency)
+    n = a.shape[0]
+    cols = np.arange(n)
+    for start in range(0, n, 256):  # row i should be np.roll(a[0], i): a[0][(j - i) % n]; 256 rows at a time
+        rows = np.arange(start, min(start + 256, n))
+        if not np.allclose(a[0][(cols[None, :] - rows[:, None]) % n], a[rows]):
+            return False
+    return True
 
 
 def is_uniform(adjacency: FloatArray) -> bool:
