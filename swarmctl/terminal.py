@@ -146,5 +146,7 @@ def fly_display(name: str, st: Any) -> Any:
         return Text(f"{name} {_bar(frac, 16)} {st.step + 1}/{st.steps}  t {st.flight_s:.1f} s  "
                     f"{_fmt(st.realtime_factor, '.1f', 'x')}  ETA {_fmt(st.eta_s, '.0f', ' s')}  "
                     f"est. |e_t| {_fmt(st.tracking_est_m, '.2f', ' m')}  offboard {st.offboard}/{len(st.modes)}")
+    if not st.modes:  # before the links (loading the compiled code)
+        return Text(f"{name}: {st.phase}")
     head = Text(f"{name}: {st.phase}  t = {st.flight_s:6.1f} s  [{modes}]")
     return Group(head, vehicle_table(st.vehicles)) if st.vehicles else head

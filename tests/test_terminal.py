@@ -8,7 +8,7 @@ import sys
 
 from rich.console import Console
 
-from swarmctl.runtime.fly import FlyStatus, VehicleRow
+from swarmctl.runtime.fly import LOADING_PHASE, FlyStatus, VehicleRow
 from swarmctl.terminal import fly_display
 from tests.conftest import MISSIONS
 
@@ -31,6 +31,11 @@ def test_preflight_table_then_the_formation_progress_line() -> None:
     line = _render(fly_display("track", st)).strip()
     assert "300/3000" in line and "61.5x" in line and "ETA 4 s" in line and "0.12 m" in line
     assert line.endswith("offboard 4/4")
+
+
+def test_before_the_links_the_line_is_the_phase_alone() -> None:
+    st = FlyStatus(LOADING_PHASE, 0.0, -1, 3000, math.nan, math.nan, ())
+    assert _render(fly_display("track", st)).strip() == f"track: {LOADING_PHASE}"
 
 
 def test_piped_output_is_plain_and_a_run_without_dashboard_never_loads_rerun(tmp_path) -> None:

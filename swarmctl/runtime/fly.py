@@ -150,6 +150,8 @@ class FlyResult(RunResult):
 
 
 Progress = Callable[[FlyStatus], None]
+LOADING_PHASE = "loading the compiled agents (the first run after an install compiles them: about 30 s)"
+"""The phase shown before the links open, while numba loads (or, once per install, compiles) the agents."""
 
 
 class _Loop:
@@ -880,6 +882,8 @@ def run_fly(
     out = RunOutput(loaded, agents, run_dir, overrides, dashboard or DashboardOptions(), clock.wall, mavlink=True,
                     realtime=realtime)
     # A compiled engine loads in the first call: do it now, not in the first formation step.
+    if progress is not None and agents.engine_name == "compiled":  # numba compiles once, then caches
+        progress(FlyStatus(LOADING_PHASE, 0.0, -1, m.steps, math.nan, math.nan, ()))
     agents.warm_up(idle_measurements(agents.params, m.controller.collision is not None))
     child: EmulatorProcess | None = None
     wall_start = clock.now()

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from swarmctl.runtime.fly import LOADING_PHASE
 from tests.conftest import MISSIONS, ROOT
 
 pytest.importorskip("numba")
@@ -57,8 +58,10 @@ def watch(self, name, vehicle=None, **extra):
     return event(self, name, vehicle, **extra)
 
 flight.Flight.event = watch
-r = run_fly(load_mission(sys.argv[1]), Path(sys.argv[2]))
+phases = []
+r = run_fly(load_mission(sys.argv[1]), Path(sys.argv[2]), progress=lambda st: phases.append(st.phase))
 print(json.dumps({"error": str(r.error) if r.error else None, "steps": r.metrics["flight"]["formation_steps"],
+                  "first_phase": phases[0],
                   "loaded": sum(seen["start"].values()), "in_flight": gained(seen["start"], seen["end"])}))
 '''
 
@@ -93,6 +96,7 @@ def test_the_ground_compiles_nothing_in_flight(name: str, tmp_path: Path) -> Non
     out = _run(_FLY, str(MISSIONS / f"{name}.yaml"), str(tmp_path / "run"))
     assert out["error"] is None and out["steps"] > 0, out
     assert out["loaded"] > 0  # the compiled engine and the intake were loaded before the formation
+    assert out["first_phase"] == LOADING_PHASE  # and the wait for them was announced
     assert out["in_flight"] == {}, out
 
 
