@@ -49,6 +49,8 @@ from sitl.mavlink.sensing import (
     obstacle_distances,
 )
 from swarmctl.link import signing
+from swarmctl.link.transport import MAX_DATAGRAM  # also under MAVSDK's receive buffer
+from swarmctl.link.transport import datagrams as _pack
 from swarmctl.mavlink import dialect as swarm_dialect
 
 _log = logging.getLogger(__name__)
@@ -72,7 +74,6 @@ _LAND = MODE_INDEX[Mode.LAND]
 EARTH_RADIUS = 6378137.0  # m, WGS84 equatorial radius (tangent-plane approximation)
 API, GCS = 0, 1
 RANGE_SET_SIZE = 20  # peers per UWB_RANGE_SET (the dialect's array length)
-MAX_DATAGRAM = 1400  # bytes; keeps datagrams under a typical MTU and MAVSDK's receive buffer
 PEER_TIMEOUT_S = 10.0  # wall s after which a silent peer address stops receiving telemetry
 LAND_DETECT_S = 0.5  # sim s of ground contact before "landed"
 TAKEOFF_DETECT_M = 0.1  # m above ground before "airborne"
@@ -125,25 +126,6 @@ _FAST_LAYOUT = (
     (_SWARM_STEP_ACK_ID, "target_component", _ACK_TARGET + 1),
     (0, "type", _HB_TYPE), (0, "autopilot", _HB_AUTOPILOT),
 )
-
-
-def _pack(packets: list[bytes], limit: int = MAX_DATAGRAM) -> list[bytes]:
-    """``packets`` joined into as few datagrams of at most ``limit`` bytes as their order allows (a longer
-    packet goes alone), as PX4 packs its UDP output."""
-    if sum(map(len, packets)) <= limit:
-        return [b"".join(packets)]
-    out: list[bytes] = []
-    chunk: list[bytes] = []
-    size = 0
-    for pkt in packets:
-        if chunk and size + len(pkt) > limit:
-            out.append(b"".join(chunk))
-            chunk, size = [], 0
-        chunk.append(pkt)
-        size += len(pkt)
-    if chunk:
-        out.append(b"".join(chunk))
-    return out
 
 
 class _SetpointPlan(NamedTuple):
@@ -1021,7 +1003,7 @@ class Emulator:
             else:
                 packets = _expand(packets)
                 stats.packets_out += len(packets)
-                packed = [b"".join(packets)] if sum(map(len, packets)) <= MAX_DATAGRAM else _pack(packets)
+                packed = _pack(packets)
             peers, remote = link.peers, link.remote
             dests = list(peers) if remote is None or remote in peers else [*peers, remote]
             send = link.sock.sendto

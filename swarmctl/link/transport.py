@@ -40,7 +40,9 @@ class Transport(Protocol):
 
 def datagrams(packets: list[bytes], limit: int = MAX_DATAGRAM) -> list[bytes]:
     """``packets`` joined into as few datagrams of at most ``limit`` bytes as their order allows (a
-    longer packet goes alone)."""
+    longer packet goes alone), as PX4 packs its UDP output (the emulator packs with it too)."""
+    if sum(map(len, packets)) <= limit:
+        return [b"".join(packets)] if packets else []
     out: list[bytes] = []
     chunk: list[bytes] = []
     size = 0

@@ -97,7 +97,7 @@ def test_staged_batches_frame_each_links_packets_together_in_queued_order() -> N
 
 def test_pack_bounds_joins_packets_as_pack_does() -> None:
     from sitl.mavlink.codec_kernel import pack_bounds
-    from sitl.mavlink.emulator import _pack
+    from swarmctl.link.transport import datagrams as _pack
 
     rng = np.random.default_rng(11)
     for _ in range(300):
