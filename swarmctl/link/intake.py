@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import history
 from .frames import Packet
 
 try:
@@ -37,8 +38,8 @@ except ImportError:  # pragma: no cover - the fast extra is not installed
 AVAILABLE = njit is not None
 """Whether the compiled intake can run (numba importable)."""
 
-HOT = ("LOCAL_POSITION_NED", "UWB_RANGE_SET", "TARGET_DETECTION", "OBSTACLE_DISTANCE", "SWARM_STEP")
-"""The messages decoded in the compiled pass, in kind order (kind k is HOT[k])."""
+HOT = history.HOT
+"""The messages decoded in the compiled pass, in kind order (kind k is HOT[k]): the history's hot messages."""
 OBSTACLE = HOT.index("OBSTACLE_DISTANCE")
 ELEMENTS = 72
 """OBSTACLE_DISTANCE.distances."""
@@ -96,6 +97,13 @@ class Tables:
         assert (ob["time_usec"][0], ob["distances"][0], ob["min_distance"][0], ob["max_distance"][0],
                 ob["increment"][0], ob["increment_f"][0], ob["angle_offset"][0], ob["frame"][0]) == (
             _OB_TIME, _OB_DIST, _OB_MIN, _OB_MAX, _OB_INC, _OB_INC_F, _OB_OFFSET, _OB_FRAME)
+        uwb, tgt, lpn, step = (self.layouts[HOT.index(m)].index for m in
+                               ("UWB_RANGE_SET", "TARGET_DETECTION", "LOCAL_POSITION_NED", "SWARM_STEP"))
+        assert (uwb["time_usec"][0], uwb["range"][0], uwb["range_std"][0], uwb["count"][0], uwb["peer_sysid"][0],
+                uwb["flags"][0], uwb["range"][1]) == (0, 1, _UWB_STD, _UWB_COUNT, _UWB_PEERS, _UWB_FLAGS, history.PEERS)
+        assert [tgt[k][0] for k in ("time_usec", "x", "y", "z", "position_std", "flags")] == list(range(6))
+        assert [lpn[k][0] for k in ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz")] == list(range(7))
+        assert (step["time_usec"][0], step["step"][0]) == (0, 1)
         nf = max(len(f) for f, _ in specs)
         self.width = width
         """Values of the widest hot message."""
@@ -227,6 +235,64 @@ def _scan(data, ids, fields, kinds, rows, vals, pts):  # pragma: no cover - comp
 
 _scan_compiled = njit(cache=True, nogil=True)(_scan) if njit is not None else None
 
+TAKEN = -2
+"""A row's kind once :func:`_scan_into` put its message into the history."""
+# Hot fields by their index in a row (wire order; Tables checks them).
+_UWB_STD, _UWB_COUNT, _UWB_PEERS, _UWB_FLAGS = 21, 22, 23, 43
+_LPN, _UWB, _TGT, _STEP = 0, 1, 2, 4
+
+
+def _scan_into(data, ids, fields, kinds, rows, vals, pts, f, row, own):  # pragma: no cover - compiled
+    """:func:`_scan`, then the hot messages of system ``own`` straight into row ``row`` of a history array
+    ``f`` (:mod:`.history`; counted, implausible ones dropped and counted as the telemetry does): their rows'
+    kind becomes TAKEN. The last row gets (values used, frames of other systems, other frames of ``own``,
+    bytes of ``own``'s frames). Returns the number of frames, -1 when the datagram is not clean MAVLink 2."""
+    k = _scan_compiled(data, ids, fields, kinds, rows, vals, pts)
+    if k < 0:
+        return k
+    foreign = 0
+    left = 0
+    nbytes = 0
+    for j in range(k):
+        if rows[j, 4] != own:
+            foreign += 1
+            continue
+        nbytes += rows[j, 1] - rows[j, 0]
+        hk = rows[j, 7]
+        if hk < 0:
+            left += 1
+            continue
+        o = rows[j, 9]
+        if hk == _LPN:
+            got = history.put_position(f, row, vals[o] * 1000.0, vals[o + 1], vals[o + 2], vals[o + 3], vals[o + 4],
+                                       vals[o + 5], vals[o + 6])
+        elif hk == _UWB:
+            got = history.put_ranges(f, row, vals[o], vals[o + _UWB_PEERS : o + _UWB_PEERS + 20], vals[o + 1 : o + 21],
+                                     np.int64(vals[o + _UWB_COUNT]), vals[o + _UWB_STD],
+                                     (np.int64(vals[o + _UWB_FLAGS]) & 1) != 0)
+        elif hk == _TGT:
+            got = history.put_target(f, row, vals[o], vals[o + 1], vals[o + 2], vals[o + 3], vals[o + 4],
+                                     (np.int64(vals[o + 5]) & 1) != 0)
+        elif hk == OBSTACLE:
+            if rows[j, 8] == 1:
+                got = history.put_proximity(f, row, vals[o + _OB_TIME], pts[j], 0.01 * vals[o + _OB_MAX])
+            else:
+                got = history.REJECTED
+        else:
+            got = history.put_step(f, row, vals[o + 1], vals[o])
+        if got == history.REJECTED:
+            f[row, history.REJECT + hk] += 1.0
+            f[row, history.WARN] = 1.0
+        f[row, history.COUNT + hk] += 1.0
+        f[row, history.FRESH] += 1.0
+        rows[j, 7] = TAKEN
+    last = rows.shape[0] - 1
+    rows[last, 1], rows[last, 2], rows[last, 3] = foreign, left, nbytes
+    return k
+
+
+_scan_into_compiled = njit(cache=True, nogil=True)(_scan_into) if njit is not None else None
+
 
 @functools.lru_cache(maxsize=4)
 def tables(dialect: ModuleType) -> Tables:
@@ -235,6 +301,7 @@ def tables(dialect: ModuleType) -> Tables:
     t = Tables(dialect)
     if _scan_compiled is not None:
         Scanner(t).scan(b"\0")
+        Scanner(t).scan_into(b"\0", 1, history.History(1).f, 0)
     return t
 
 
@@ -292,19 +359,47 @@ class Scanner:
         self._rows = np.empty((0, 10), np.int64)
         self._vals = np.empty(0)
         self._pts = np.empty((0, ELEMENTS, 2))
+        self._k = 0
+
+    def _fit(self, size: int) -> None:
+        cap = size // 12 + 2  # + the row that holds the number of values
+        if cap > self._rows.shape[0]:
+            self._rows = np.empty((cap, 10), np.int64)
+            self._vals = np.empty(cap * self.tables.width)
+            self._pts = np.empty((cap, ELEMENTS, 2))
 
     def scan(self, data: bytes) -> tuple[list[list[int]], list[float], NDArray[np.float64]] | None:
         """A clean datagram's frames: rows and the hot fields (one list; a frame's start at its row's
         last column) as lists, OBSTACLE_DISTANCE vectors (frames, 72, 2) (the scanner's buffer: copy what
         you keep); see :func:`_scan`. None when it needs the resynchronising parser."""
         assert _scan_compiled is not None
-        cap = len(data) // 12 + 2  # + the row that holds the number of values
-        if cap > self._rows.shape[0]:
-            self._rows = np.empty((cap, 10), np.int64)
-            self._vals = np.empty(cap * self.tables.width)
-            self._pts = np.empty((cap, ELEMENTS, 2))
+        self._fit(len(data))
         t = self.tables
         k = _scan_compiled(np.frombuffer(data, np.uint8), t.ids, t.fields, t.kinds, self._rows, self._vals, self._pts)
         if k < 0:
             return None
         return self._rows[:k].tolist(), self._vals[: self._rows[-1, 0]].tolist(), self._pts
+
+    def scan_into(self, data: bytes, own: int, f: NDArray[np.float64], row: int) -> tuple[int, int, int, int] | None:
+        """A clean datagram, its hot messages of system ``own`` put into row ``row`` of the history ``f``
+        (:func:`_scan_into`): (frames, frames of other systems, other frames of ``own``, bytes of ``own``'s
+        frames); :attr:`rows` and :attr:`values` then give the frames. None when it needs the resynchronising parser."""
+        assert _scan_into_compiled is not None
+        self._fit(len(data))
+        t = self.tables
+        k = _scan_into_compiled(np.frombuffer(data, np.uint8), t.ids, t.fields, t.kinds, self._rows, self._vals,
+                                self._pts, f, row, own)
+        if k < 0:
+            return None
+        _, foreign, left, nbytes = self._rows[-1, :4].tolist()
+        self._k = k
+        return k, foreign, left, nbytes
+
+    def frames(self, values: bool = True) -> tuple[list[list[int]], list[float], NDArray[np.float64]]:
+        """The last :meth:`scan_into`'s frames as :meth:`scan` gives them (TAKEN rows included; ``values``:
+        with the hot fields, else an empty list)."""
+        return self._rows[: self._k].tolist(), self._vals[: self._rows[-1, 0]].tolist() if values else [], self._pts
+
+    def bounds(self) -> list[list[int]]:
+        """The last :meth:`scan_into`'s frames: [start, end] in the datagram."""
+        return self._rows[: self._k, :2].tolist()

@@ -93,6 +93,8 @@ class MavlinkLink:
         """{msgid: CRC extra}, made when a packet encoded elsewhere must be signed."""
         self._scanner = intake.Scanner(intake.tables(self._dialect)) if intake.AVAILABLE and self._datagrams else None
         """The compiled intake (None: the Python path only)."""
+        self._hot_row: tuple[Any, int] | None = None
+        """(history array, row) of :meth:`route_hot`."""
 
     def set_signing(self, signing: SigningConfig) -> None:
         """Sign from now on, and verify (``signing.require``: require) signatures of what arrives."""
@@ -168,12 +170,7 @@ class MavlinkLink:
                 if tails and sender in tails:
                     msgs = None
                 elif fast is not None:
-                    got = self._scanned(fast, data)
-                    if got is not None:  # the vehicle's messages, checked and counted
-                        msgs, kept = got
-                        if kept:
-                            out.extend(msgs)
-                            self._count_in(kept, sender)
+                    if self._into(fast, data, sender, out):  # the vehicle's messages, checked and counted
                         continue
                     msgs = None
                 else:
@@ -215,26 +212,48 @@ class MavlinkLink:
         if self._tlog is not None:
             self._tlog.write_many(kept)
 
-    def _scanned(self, scanner: intake.Scanner, data: bytes) -> tuple[list[Any], list[bytes]] | None:
-        """A clean datagram by the compiled intake: the vehicle's messages (hot ones as HotFrames) and
-        their packets (other systems' are counted as foreign); None when it needs the resynchronising
-        parser. Needs the vehicle's sysid."""
-        got = scanner.scan(data)
-        if got is None:
-            return None
+    def route_hot(self, telemetry: Any) -> None:
+        """Let the compiled intake put the hot messages (:data:`.intake.HOT`) of clean datagrams straight into
+        ``telemetry``'s history (:class:`~.telemetry.VehicleTelemetry`) instead of returning them: its
+        ``ingest`` must then follow every drain, with or without messages."""
+        self._hot_row = (telemetry.history.f, telemetry.row)
+
+    def _into(self, scanner: intake.Scanner, data: bytes, sender: Any, out: list[Any]) -> bool:
+        """A clean datagram by the compiled intake: the vehicle's messages into ``out`` (hot ones as
+        HotFrames, or into the history of :meth:`route_hot`) and counted, other systems' counted as
+        foreign; False when it needs the resynchronising parser. Needs the vehicle's sysid."""
+        own = self.sysid
+        assert own is not None
+        if self._hot_row is None:
+            got = scanner.scan(data)
+            if got is None:
+                return False
+        else:
+            summary = scanner.scan_into(data, own, *self._hot_row)
+            if summary is None:
+                return False
+            k, foreign, left, nbytes = summary
+            if not (foreign or left):  # every message went into the history
+                self.stats.packets_in += k
+                self.stats.bytes_in += nbytes
+                self.transport.accept_from(sender)
+                if self._tlog is not None:
+                    self._tlog.write_many([data[a:b] for a, b in scanner.bounds()])
+                return True
+            got = scanner.frames(values=False)  # the hot ones are in the history
         rows, values, pts = got
-        out: list[Any] = []
         kept: list[bytes] = []
         layouts = scanner.tables.layouts
         frames = self._frames
         row_len = scanner.tables.row_len
-        own = self.sysid
         for k, (start, end, msgid, plen, sysid, compid, seq, kind, good, at) in enumerate(rows):
             if sysid != own:
                 self.stats.foreign += 1
                 continue
             packet = data[start:end]
             kept.append(packet)
+            if kind == intake.TAKEN:
+                continue
             if kind < 0:
                 layout = frames._layout(msgid)
                 assert layout is not None  # the scan knows only the dialect's ids
@@ -247,7 +266,9 @@ class MavlinkLink:
                 extra.flags.writeable = False
             out.append(intake.HotFrame(layouts[kind], msgid, sysid, compid, seq, packet,
                                        values[at : at + row_len[kind]], extra))
-        return out, kept
+        if kept:
+            self._count_in(kept, sender)
+        return True
 
     @property
     def garbage(self) -> dict[str, int]:

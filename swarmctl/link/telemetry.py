@@ -10,14 +10,14 @@ message type is reported once, and a handler that fails is logged without stoppi
 from __future__ import annotations
 
 import logging
-from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import decode as dec
+from . import history as hist
 from .autopilot import PX4, Autopilot
 from .intake import HotFrame
 
@@ -55,8 +55,6 @@ IGNORED = frozenset(
 )
 """Message types the flight does not use (PX4 streams them by default); dropped silently."""
 
-HISTORY = 64
-"""Samples kept per history: several seconds at the rates the flight asks for."""
 MAX_ACKS = 256
 """Unconsumed COMMAND_ACKs kept (the oldest go first): a flood of ACKs must not grow memory without bound."""
 
@@ -72,12 +70,20 @@ class VehicleTelemetry:
         (sysid, compid) of this process: COMMAND_ACKs addressed elsewhere are not ours.
     autopilot
         The vehicle's autopilot (:mod:`.autopilot`): how its modes are named and its parameters encoded.
+    history, row
+        Where the sample histories live (:mod:`.history`): row ``row`` of a swarm's ``history``, so the
+        formation step samples every vehicle in one call and the compiled intake writes into it straight
+        from the datagrams; None: a history of its own.
     """
 
-    def __init__(self, name: str, own_ids: tuple[int, int], autopilot: Autopilot = PX4) -> None:
+    def __init__(self, name: str, own_ids: tuple[int, int], autopilot: Autopilot = PX4,
+                 history: hist.History | None = None, row: int = 0) -> None:
         self.name = name
         self.own_ids = own_ids
         self.autopilot = autopilot
+        self.history = history if history is not None else hist.History(1)
+        self.row = row
+        self._f = self.history.f
         self.heartbeat: dec.Heartbeat | None = None
         self.heartbeat_wall = -1.0
         self.last_wall = -1.0
@@ -86,15 +92,12 @@ class VehicleTelemetry:
         self.sys_status: dec.SysStatus | None = None
         self.home: dec.HomePosition | None = None
         self.battery: dec.BatteryStatus | None = None
-        self.step: dec.SwarmStep | None = None
-        """Latest lockstep tick heard."""
-        self.step_repeats = 0
-        """SWARM_STEPs heard again for the latest step (the emulator repeats it while an ack is missing)."""
-        self.positions: deque[dec.PositionSample] = deque(maxlen=HISTORY)
-        self.ranges: deque[dec.RangeSet] = deque(maxlen=HISTORY * 8)
+        self.positions = hist.Ring(self._f, row, hist.POS)
+        """PositionSamples, oldest first."""
+        self.ranges = hist.Ring(self._f, row, hist.RNG)
         """UWB ranging rounds (UWB_RANGE_SET; a UWB_RANGE is a round of one), oldest first."""
-        self.detections: deque[dec.TargetSample] = deque(maxlen=HISTORY)
-        self.proximity: deque[dec.ProximitySample] = deque(maxlen=HISTORY)
+        self.detections = hist.Ring(self._f, row, hist.DET)
+        self.proximity = hist.Ring(self._f, row, hist.PRX)
         """OBSTACLE_DISTANCE readings in north-aligned frames, oldest first."""
         self.acks: list[dec.CommandAck] = []
         """Unconsumed COMMAND_ACKs addressed to this process."""
@@ -104,9 +107,8 @@ class VehicleTelemetry:
         """min(wall - vehicle time) over timestamped messages, µs: maps vehicle time to wall time."""
         self.params: dict[str, float] = {}
         """Parameters the vehicle reported (PARAM_VALUE), by name, decoded."""
-        self.counts: dict[str, int] = {}
-        self.rejected: dict[str, int] = {}
-        """Messages dropped per type because a field was non-finite or impossible (corrupt or hostile)."""
+        self._counts: dict[str, int] = {}
+        self._rejected: dict[str, int] = {}
         self._warned: set[str] = set()
         self._wall = 0.0
         self._handlers: dict[str, Callable[[Any], None]] = {
@@ -135,16 +137,50 @@ class VehicleTelemetry:
             "SWARM_STEP": self._hot_swarm_step,
         }
 
+    # ------------------------------------------------------------------ state kept in the history
+
+    @property
+    def step(self) -> dec.SwarmStep | None:
+        """Latest lockstep tick heard."""
+        f, r = self._f, self.row
+        step = f[r, hist.STEP]
+        return None if step < 0 else dec.SwarmStep(int(step), int(f[r, hist.STEP_T]))
+
+    @property
+    def step_repeats(self) -> int:
+        """SWARM_STEPs heard again for the latest step (the emulator repeats it while an ack is missing)."""
+        return int(self._f[self.row, hist.REPEATS])
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages taken per type (a copy)."""
+        out = dict(self._counts)
+        for k, n in enumerate(self._f[self.row, hist.COUNT : hist.COUNT + len(hist.HOT)].tolist()):
+            if n:
+                out[hist.HOT[k]] = out.get(hist.HOT[k], 0) + int(n)
+        return out
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Messages dropped per type because a field was non-finite or impossible (corrupt or hostile), a copy."""
+        out = dict(self._rejected)
+        for k, n in enumerate(self._f[self.row, hist.REJECT : hist.REJECT + len(hist.HOT)].tolist()):
+            if n:
+                out[hist.HOT[k]] = out.get(hist.HOT[k], 0) + int(n)
+        return out
+
     # ------------------------------------------------------------------ intake
 
     def ingest(self, msgs: Iterable[Any], wall_s: float) -> None:
-        """Apply messages that arrived at wall time ``wall_s`` (s)."""
+        """Apply messages that arrived at wall time ``wall_s`` (s), and what the compiled intake put into the
+        history since the last call (call it after every drain, with or without messages)."""
         self._wall = wall_s
         handlers, hot = self._handlers, self._hot
+        counts = self._counts
         for msg in msgs:
             kind = msg.get_type()
             self.last_wall = wall_s
-            self.counts[kind] = self.counts.get(kind, 0) + 1
+            counts[kind] = counts.get(kind, 0) + 1
             handler = hot[kind] if type(msg) is HotFrame else handlers.get(kind)
             if handler is None:
                 if kind not in IGNORED and kind not in self._warned:
@@ -157,81 +193,83 @@ class VehicleTelemetry:
                 if kind not in self._warned:
                     self._warned.add(kind)
                     _log.exception("%s: cannot handle %s", self.name, kind)
-
-    def _stamp(self, t_us: int) -> None:
-        offset = self._wall * 1e6 - t_us
-        if self.clock_offset_us is None or offset < self.clock_offset_us:
-            self.clock_offset_us = offset
+        f, r = self._f, self.row
+        if f[r, hist.FRESH]:
+            f[r, hist.FRESH] = 0.0
+            self.last_wall = wall_s
+            if f[r, hist.WARN]:
+                f[r, hist.WARN] = 0.0
+                for k in np.flatnonzero(f[r, hist.REJECT : hist.REJECT + len(hist.HOT)]).tolist():
+                    self._warn_rejected(hist.HOT[k])
+        newest = f[r, hist.NEWEST]
+        if newest >= 0:
+            f[r, hist.NEWEST] = -1.0
+            offset = wall_s * 1e6 - newest
+            if self.clock_offset_us is None or offset < self.clock_offset_us:
+                self.clock_offset_us = offset
 
     def _on_heartbeat(self, msg: Any) -> None:
         self.heartbeat = dec.decode_heartbeat(msg, self.autopilot.mode_name)
         self.heartbeat_wall = self._wall
 
-    def _add_position(self, sample: dec.PositionSample) -> None:
-        if self.positions and sample.t_us <= self.positions[-1].t_us:
-            if sample.t_us == self.positions[-1].t_us:
-                return  # the same instant twice (e.g. ODOMETRY and LOCAL_POSITION_NED)
-            self.positions.clear()  # the vehicle's clock went back: it rebooted
-        self.positions.append(sample)
-        self._stamp(sample.t_us)
-
     def _reject(self, kind: str) -> None:
         """Count a dropped message; log the first one of each type (a flood must not flood the log)."""
-        n = self.rejected.get(kind, 0)
-        self.rejected[kind] = n + 1
-        if n == 0:
+        self._rejected[kind] = self._rejected.get(kind, 0) + 1
+        self._warn_rejected(kind)
+
+    def _warn_rejected(self, kind: str) -> None:
+        key = "rejected " + kind
+        if key not in self._warned:
+            self._warned.add(key)
             _log.warning("%s: dropped a %s with non-finite or impossible values; further ones are counted",
                          self.name, kind)
 
-    # NaN/inf or absurd samples are dropped here, before any history: one of them would poison the
-    # interpolation (position_at), the estimators and the controller downstream.
+    # NaN/inf or absurd samples are dropped (history.put_*), before any history: one of them would poison
+    # the interpolation (position_at), the estimators and the controller downstream.
+    def _position(self, kind: str, t_us: int, ned: Sequence[float], vel: Sequence[float]) -> None:
+        if hist.put_position(self._f, self.row, float(t_us), *map(float, ned), *map(float, vel)) == hist.REJECTED:
+            self._reject(kind)
+
     def _on_local_position(self, msg: Any) -> None:
-        self._local_position(dec.decode_local_position(msg))
+        self._position("LOCAL_POSITION_NED", int(msg.time_boot_ms) * 1000, (msg.x, msg.y, msg.z),
+                       (msg.vx, msg.vy, msg.vz))
 
     def _hot_local_position(self, msg: HotFrame) -> None:
         v = msg.values  # time_boot_ms, x, y, z, vx, vy, vz
-        self._local_position(dec.PositionSample(int(v[0]) * 1000, (v[1], v[2], v[3]), (v[4], v[5], v[6])))
-
-    def _local_position(self, sample: dec.PositionSample) -> None:
-        if dec.plausible_state(sample.ned, sample.vel):
-            self._add_position(sample)
-        else:
-            self._reject("LOCAL_POSITION_NED")
+        self._position("LOCAL_POSITION_NED", int(v[0]) * 1000, v[1:4], v[4:7])
 
     def _on_odometry(self, msg: Any) -> None:
         sample = dec.decode_odometry(msg)
-        if sample is None:
-            return
-        if dec.plausible_state(sample.ned, sample.vel):
-            self._add_position(sample)
-        else:
-            self._reject("ODOMETRY")
+        if sample is not None:
+            self._position("ODOMETRY", sample.t_us, sample.ned, sample.vel)
+
+    def _ranges(self, kind: str, rs: dec.RangeSet) -> None:
+        if hist.put_ranges(self._f, self.row, float(rs.t_us), np.array(rs.peers, float), np.array(rs.ranges, float),
+                           len(rs.ranges), float(rs.std_m), bool(rs.valid)) == hist.REJECTED:
+            self._reject(kind)
 
     def _on_uwb_range(self, msg: Any) -> None:
         sample = dec.decode_uwb_range(msg)
-        if not 0.0 <= sample.range_m <= dec.MAX_POSITION_M:  # NaN, inf, negative: not a range
+        if sample.range_m != sample.range_m:  # a NaN is not a range (in a round it is a peer not measured)
             self._reject("UWB_RANGE")
             return
-        self.ranges.append(dec.RangeSet(sample.t_us, (sample.peer_sysid,), (sample.range_m,), sample.std_m,
-                                        sample.valid))
-        self._stamp(sample.t_us)
+        self._ranges("UWB_RANGE", dec.RangeSet(sample.t_us, (sample.peer_sysid,), (sample.range_m,), sample.std_m,
+                                               sample.valid))
 
     def _on_uwb_range_set(self, msg: Any) -> None:
-        self._uwb_range_set(dec.decode_uwb_range_set(msg))
+        self._ranges("UWB_RANGE_SET", dec.decode_uwb_range_set(msg))
 
     def _hot_uwb_range_set(self, msg: HotFrame) -> None:
         v = msg.values  # time_usec, range[20], range_std, count, peer_sysid[20], flags
         count = min(int(v[22]), 20)
-        self._uwb_range_set(dec.RangeSet(int(v[0]), tuple(int(p) for p in v[23 : 23 + count]), tuple(v[1 : 1 + count]),
-                                         v[21], bool(int(v[43]) & dec.UWB_VALID)))
+        self._ranges("UWB_RANGE_SET", dec.RangeSet(int(v[0]), tuple(int(p) for p in v[23 : 23 + count]),
+                                                   tuple(v[1 : 1 + count]), v[21], bool(int(v[43]) & dec.UWB_VALID)))
 
-    def _uwb_range_set(self, rs: dec.RangeSet) -> None:
-        top = dec.MAX_POSITION_M
-        if not all(r != r or 0.0 <= r <= top for r in rs.ranges):  # inf, negative or absurd: the round is
-            self._reject("UWB_RANGE_SET")  # suspect (a NaN is a peer not measured)
-            return
-        self.ranges.append(rs)
-        self._stamp(rs.t_us)
+    def _target(self, sample: dec.TargetSample) -> None:
+        x, y, z = sample.ned
+        if hist.put_target(self._f, self.row, float(sample.t_us), float(x), float(y), float(z), float(sample.std_m),
+                           bool(sample.valid)) == hist.REJECTED:
+            self._reject("TARGET_DETECTION")
 
     def _on_target(self, msg: Any) -> None:
         self._target(dec.decode_target_detection(msg))
@@ -239,14 +277,6 @@ class VehicleTelemetry:
     def _hot_target(self, msg: HotFrame) -> None:
         v = msg.values  # time_usec, x, y, z, position_std, flags
         self._target(dec.target_sample(int(v[0]), (v[1], v[2], v[3]), v[4], int(v[5])))
-
-    def _target(self, sample: dec.TargetSample) -> None:
-        p = dec.MAX_POSITION_M
-        if not all(-p <= c <= p for c in sample.ned):
-            self._reject("TARGET_DETECTION")
-            return
-        self.detections.append(sample)
-        self._stamp(sample.t_us)
 
     def _on_obstacle_distance(self, msg: Any) -> None:
         self._obstacle_distance(dec.decode_obstacle_distance(msg))
@@ -260,8 +290,8 @@ class VehicleTelemetry:
         if sample is None:  # a body frame (no attitude here) or impossible content
             self._reject("OBSTACLE_DISTANCE")
             return
-        self.proximity.append(sample)
-        self._stamp(sample.t_us)
+        hist.put_proximity(self._f, self.row, float(sample.t_us), np.array(sample.points, float),  # a writable copy
+                           float(sample.max_range_m))
 
     def _on_extended_state(self, msg: Any) -> None:
         self.landed_state = dec.LANDED_STATES.get(int(msg.landed_state), "UNDEFINED")
@@ -297,17 +327,11 @@ class VehicleTelemetry:
             self.params[name] = self.autopilot.param_from_wire(float(msg.param_value), int(msg.param_type))
 
     def _on_swarm_step(self, msg: Any) -> None:
-        self._swarm_step(dec.decode_swarm_step(msg))
+        hist.put_step(self._f, self.row, float(int(msg.step)), float(int(msg.time_usec)))
 
     def _hot_swarm_step(self, msg: HotFrame) -> None:
         v = msg.values  # time_usec, step
-        self._swarm_step(dec.SwarmStep(int(v[1]), int(v[0])))
-
-    def _swarm_step(self, step: dec.SwarmStep) -> None:
-        if self.step is None or step.step > self.step.step:
-            self.step = step
-        elif step.step == self.step.step:
-            self.step_repeats += 1
+        hist.put_step(self._f, self.row, float(v[1]), float(v[0]))
 
     # ------------------------------------------------------------------ queries
 
@@ -329,64 +353,26 @@ class VehicleTelemetry:
     def position_at(self, t_us: int, max_extrapolation_us: int = 250_000) -> dec.PositionSample | None:
         """Position and velocity at vehicle time ``t_us``: interpolated between the two samples around it,
         or extrapolated with the last velocity up to ``max_extrapolation_us``; None if not known."""
-        hist = self.positions
-        if not hist or t_us < hist[0].t_us:
+        out = np.empty(6)
+        if not hist.position_at(self._f, self.row, float(t_us), float(max_extrapolation_us), out):
             return None
-        last = hist[-1]
-        if t_us >= last.t_us:
-            dt = t_us - last.t_us
-            if dt == 0:
-                return last
-            if dt > max_extrapolation_us:
-                return None
-            h = dt * 1e-6
-            return dec.PositionSample(
-                t_us,
-                (last.ned[0] + h * last.vel[0], last.ned[1] + h * last.vel[1], last.ned[2] + h * last.vel[2]),
-                last.vel,
-            )
-        for k in range(len(hist) - 1, 0, -1):
-            a, b = hist[k - 1], hist[k]
-            if a.t_us <= t_us <= b.t_us:
-                if t_us == b.t_us:
-                    return b
-                w = (t_us - a.t_us) / (b.t_us - a.t_us)
-                ned = tuple(pa + w * (pb - pa) for pa, pb in zip(a.ned, b.ned, strict=True))
-                vel = tuple(va + w * (vb - va) for va, vb in zip(a.vel, b.vel, strict=True))
-                return dec.PositionSample(t_us, ned, vel)  # type: ignore[arg-type]
-        return hist[0] if hist[0].t_us == t_us else None
+        x, y, z, vx, vy, vz = out.tolist()
+        return dec.PositionSample(t_us, (x, y, z), (vx, vy, vz))
 
     def ranges_at(self, t_us: int, period_us: int) -> dict[int, dec.RangeSample]:
         """Per peer sysid, the newest valid range taken in (t_us - period_us, t_us]."""
-        out: dict[int, dec.RangeSample] = {}
-        lo = t_us - period_us
-        for rs in reversed(self.ranges):
-            if rs.t_us <= lo:
-                break
-            if rs.t_us <= t_us and rs.valid:
-                for peer, r in zip(rs.peers, rs.ranges, strict=True):
-                    if r == r and peer not in out:  # NaN: not measured
-                        out[peer] = dec.RangeSample(rs.t_us, peer, r, rs.std_m, True)
-        return out
+        out = np.empty((hist.PEERS * hist.LENGTHS[hist.RNG], 4))
+        k = hist.ranges_at(self._f, self.row, float(t_us), float(period_us), out)
+        return {int(p): dec.RangeSample(int(t), int(p), r, std, True) for p, r, t, std in out[:k].tolist()}
 
     def detection_at(self, t_us: int, period_us: int) -> dec.TargetSample | None:
         """The newest valid detection taken in (t_us - period_us, t_us] (younger than one period)."""
-        lo = t_us - period_us
-        for d in reversed(self.detections):
-            if d.t_us <= lo:
-                return None
-            if d.t_us <= t_us and d.valid:
-                return d
-        return None
+        c = hist.newest_at(self._f, self.row, hist.DET, float(t_us), float(period_us), True)
+        return None if c < 0 else hist.target_sample(self._f[self.row], c)
 
     def proximity_at(self, t_us: int, period_us: int) -> NDArray[np.float64] | None:
         """The points (72, 2) of the newest proximity reading taken in (t_us - period_us, t_us]: vectors
         from the vehicle to the obstacle of each OBSTACLE_DISTANCE element, NED north/east, m, NaN rows
         where none (:class:`~.decode.ProximitySample`; read-only); None if no reading is that young."""
-        lo = t_us - period_us
-        for p in reversed(self.proximity):
-            if p.t_us <= lo:
-                return None
-            if p.t_us <= t_us:
-                return p.points
-        return None
+        c = hist.newest_at(self._f, self.row, hist.PRX, float(t_us), float(period_us), False)
+        return None if c < 0 else hist.proximity_sample(self._f[self.row], c).points

@@ -45,6 +45,7 @@ from ..core import graph
 from ..core.agent import AgentParams
 from ..core.messages import SENDER, STAMP, AgentMessage, Inbox, empty_messages, plausible
 from ..errors import ConfigError, LinkTimeout, SwarmctlError
+from ..link import history
 from ..link.autopilot import for_profile
 from ..link.base import GROUND_COMPID, GROUND_SYSID
 from ..link.mavlink_link import MavlinkLink, open_link
@@ -461,6 +462,7 @@ def run_agent(
     # A compiled engine loads in its first call (seconds): now, not in formation step 0, where the
     # emulator would drop a client that long silent.
     agents.warm_up(idle_measurements(agents.params, m.controller.collision is not None))
+    history.warm_up()  # the measurements' sampling (Formation.measurements)
     v: VehicleIO | None = None
     try:
         link = open_link(url, sysid=settings.sysid if settings.sysid is not None else (vehicle if sitl else None),

@@ -46,12 +46,12 @@ from ..core.agent import AgentParams, Measurements
 from ..dashboard import DashboardOptions
 from ..errors import ConfigError, LinkError, LinkTimeout, SwarmctlError
 from ..link import commands as cmds
-from ..link import mavsdk_backend
+from ..link import history, mavsdk_backend
 from ..link.autopilot import PX4, Autopilot, for_profile
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
 from ..link.crazyflie import open_fleet
 from ..link.decode import local_offset_m
-from ..link.mavlink_link import open_link
+from ..link.mavlink_link import MavlinkLink, open_link
 from ..link.network import NetworkTransport
 from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
@@ -177,14 +177,21 @@ class _Loop:
         self.ticks = 0
         self.tick_wall: list[float] = []
         """Wall time spent in each tick's own work (ingest to send), s."""
+        shared = {id(v.tel.history) for v in vehicles}
+        self._history = vehicles[0].tel.history.f if len(shared) == 1 and vehicles else None
+        self._rows = [v.tel.row for v in vehicles]
+
+    def steps(self) -> list[int]:
+        """The latest SWARM_STEP each vehicle's link heard (-1: none)."""
+        if self._history is not None:  # one read for the swarm (this runs in the lockstep's spin)
+            return self._history[self._rows, history.STEP].astype(np.int64).tolist()
+        return [-1 if v.tel.step is None else v.tel.step.step for v in self.vehicles]
 
     def ingest(self) -> None:
         """Drain every link into its telemetry."""
         now = self.clock.now()
         for v in self.vehicles:
-            msgs = v.link.drain()
-            if msgs:
-                v.tel.ingest(msgs, now)
+            v.tel.ingest(v.link.drain(), now)  # also when empty: the intake may have filled the history
 
     def poll(self, timeout_s: float) -> None:
         """Wait up to ``timeout_s`` for data, then drain the links that have some (one system call)."""
@@ -196,9 +203,7 @@ class _Loop:
             now = self.clock.now()
             for key, _ in events:
                 for v in key.data:
-                    msgs = v.link.drain()
-                    if msgs:
-                        v.tel.ingest(msgs, now)
+                    v.tel.ingest(v.link.drain(), now)
 
     def wait(self, timeout_s: float) -> None:
         self.poll(timeout_s)
@@ -345,7 +350,7 @@ class LockstepLoop(_Loop):
         spin_until: float | None = None
         self.poll(0.0)
         while True:
-            steps = [-1 if t.step is None else t.step.step for t in tels]
+            steps = self.steps()
             lo = min(steps)
             if lo > last and lo == max(steps):
                 return lo
@@ -520,6 +525,12 @@ class Formation:
         """Real time, agents in several processes: the Unix time at which the swarm's formation begins; step 0
         is then every vehicle's last sensor epoch before it (one clock grid: the same step on every agent)."""
         self._row = {v.index: r for r, v in enumerate(vehicles)}
+        shared = {id(v.tel.history) for v in vehicles}
+        self._history = vehicles[0].tel.history.f if len(shared) == 1 and vehicles else None
+        """The vehicles' one history array (None: each has its own)."""
+        self._rows = np.array([v.tel.row for v in vehicles], dtype=np.int64)
+        self._peers = np.full(self.nbr.shape, -1, dtype=np.int64)
+        """Per vehicle and neighbour slot, the sysid whose range the agents take (-1: none); set by start()."""
 
     def start(self) -> None:
         n = len(self.vehicles)
@@ -532,6 +543,8 @@ class Formation:
             [self.sysid_of(int(self.nbr[i, d])) if self.used[i, d] else None for d in range(self.nbr.shape[1])]
             for i in range(n)
         ]
+        self._peers = np.array([[-1 if p is None else p for p in row] for row in self.peer], dtype=np.int64
+                               ).reshape(self.nbr.shape)
         if isinstance(self.loop, LockstepLoop):
             self.epoch0 = [self.loop.t_us] * n
         else:
@@ -576,53 +589,31 @@ class Formation:
         return float(math.hypot(est[0], est[1]))
 
     def measurements(self, epochs: Sequence[int], active: np.ndarray | None = None) -> Measurements:
-        """Each active vehicle's odometry delta, ranges and detection at its epoch (the others: NaN)."""
-        n, d = self.nbr.shape
-        period = self.period_us
-        delta = np.full((n, 2), np.nan)
-        ranges = np.full((n, d), np.nan)
-        target = np.full((n, 2), np.nan)
-        valid = np.zeros(n, dtype=bool)
-        prox = np.full((n, PROXIMITY_SECTORS, 2), np.nan) if self.proximity else None
-        for i, v in enumerate(self.vehicles):
-            if active is not None and not active[i]:
-                self._pos[i] = self._vel[i] = np.nan
-                self._alt[i] = np.nan
-                continue
-            tel, t = v.tel, epochs[i]
-            a, b = tel.position_at(t), tel.position_at(t - period)
-            if a is not None and b is not None:
-                delta[i, 0] = a.ned[0] - b.ned[0]
-                delta[i, 1] = a.ned[1] - b.ned[1]
-            else:
-                self.missing["delta"] += 1
-            if a is not None:  # where the vehicle says it is, for the dashboard (the truth comes later)
-                self._pos[i] = (self.home_ne[i, 0] + a.ned[0], self.home_ne[i, 1] + a.ned[1])
-                self._vel[i] = a.vel[0:2]
-                self._alt[i] = -a.ned[2]
-                self._vertical[i] = (a.ned[2], a.vel[2])
-            else:
-                self._vertical[i] = None
-                self._pos[i] = self._vel[i] = np.nan
-                self._alt[i] = np.nan
-            got = tel.ranges_at(t, period)
-            for j, peer in enumerate(self.peer[i]):
-                if peer is not None:
-                    r = got.get(peer)
-                    if r is None:
-                        self.missing["range"] += 1
-                    else:
-                        ranges[i, j] = r.range_m
-            det = tel.detection_at(t, period)
-            if det is not None:
-                target[i, 0] = -det.ned[0]  # the agents want p_i - p_0: minus the camera's vector
-                target[i, 1] = -det.ned[1]
-                valid[i] = True
-            if prox is not None:
-                seen = tel.proximity_at(t, period)
-                if seen is not None:
-                    prox[i] = seen  # (north, east) from the vehicle to what each sector sees, as headless
-        return Measurements(delta=delta, ranges=ranges, target=target, target_valid=valid, proximity=prox)
+        """Each active vehicle's odometry delta, ranges and detection at its epoch (the others: NaN), sampled
+        from the histories in one call (:func:`~swarmctl.link.history.sample`)."""
+        n = len(self.vehicles)
+        alive = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        at = np.asarray(epochs, dtype=np.int64)
+        if self._history is not None:
+            got = history.sample(self._history, self._rows, at, float(self.period_us), self._peers, alive,
+                                 self.proximity)
+        else:  # histories of their own: one call per vehicle
+            parts = [history.sample(v.tel.history.f, np.array([v.tel.row]), at[i : i + 1], float(self.period_us),
+                                    self._peers[i : i + 1], alive[i : i + 1], self.proximity)
+                     for i, v in enumerate(self.vehicles)]
+            got = tuple(np.concatenate([p[k] for p in parts]) for k in range(6)) + (sum(p[6] for p in parts),)
+        delta, ranges, target, valid, prox, state, missing = got
+        self.missing["delta"] += int(missing[0])
+        self.missing["range"] += int(missing[1])
+        # where the vehicles say they are, for the dashboard (the truth comes later)
+        self._pos = self.home_ne + state[:, 0:2]
+        self._vel = state[:, 3:5]
+        self._alt = -state[:, 2]
+        known = np.isfinite(state[:, 2]).tolist()
+        z, vz = state[:, 2].tolist(), state[:, 5].tolist()
+        self._vertical = [(z[i], vz[i]) if known[i] else None for i in range(n)]
+        return Measurements(delta=delta, ranges=ranges, target=target, target_valid=valid,
+                            proximity=prox if self.proximity else None)
 
     def step(self, k: int, active: Sequence[bool]) -> None:
         epochs = [t0 + k * self.period_us for t0 in self.epoch0]
@@ -885,6 +876,7 @@ def run_fly(
     if progress is not None and agents.engine_name == "compiled":  # numba compiles once, then caches
         progress(FlyStatus(LOADING_PHASE, 0.0, -1, m.steps, math.nan, math.nan, ()))
     agents.warm_up(idle_measurements(agents.params, m.controller.collision is not None))
+    history.warm_up()  # the measurements' sampling (Formation.measurements)
     child: EmulatorProcess | None = None
     wall_start = clock.now()
     try:
@@ -912,11 +904,15 @@ def run_fly(
         altitudes = m.altitudes(loaded.profile.altitude)
         profiles = vehicle_profiles(loaded)
         autopilots = [for_profile(p.autopilot, p.velocity_time_constant) for p in profiles]
+        swarm_history = history.History(n)  # one array: the formation step samples the whole swarm in one call
         vehicles = [
-            VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own, autopilots[i]), altitudes[i],
-                      autopilots[i], own_failsafe(loaded, profiles[i], autopilots[i]))
+            VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own, autopilots[i], swarm_history, i),
+                      altitudes[i], autopilots[i], own_failsafe(loaded, profiles[i], autopilots[i]))
             for i in range(n)
         ]
+        for v in vehicles:
+            if isinstance(v.link, MavlinkLink):  # not one MAVSDK drives: it needs every message
+                v.link.route_hot(v.tel)
         cfg = config or flight_config(loaded)
         if not cfg.streams_hz:
             cfg = dataclasses.replace(cfg, streams_hz=stream_plan(REALTIME_POSITION_HZ if realtime else 10.0))
