@@ -363,6 +363,11 @@ class Ring:
     def __len__(self) -> int:
         return int(self._f[self._row, LEN + self._ring])
 
+    @property
+    def taken(self) -> int:
+        """Samples ever put into the ring (a new one changes it, even when the ring is full)."""
+        return int(self._f[self._row, CNT + self._ring])
+
     def __bool__(self) -> bool:
         return bool(self._f[self._row, LEN + self._ring] > 0)
 

@@ -199,7 +199,7 @@ class VehicleIO:
         self.position_t = math.nan
         """Flight time at which the latest position was first seen."""
         self._hb_wall = -1.0
-        self._last_position: object = None
+        self._positions_taken = 0
 
     @property
     def address(self) -> VehicleAddress:
@@ -217,9 +217,9 @@ class VehicleIO:
         if self.tel.heartbeat_wall != self._hb_wall:
             self._hb_wall = self.tel.heartbeat_wall
             self.heard_t = now
-        last = self.tel.positions[-1] if self.tel.positions else None
-        if last is not self._last_position:
-            self._last_position = last
+        taken = self.tel.positions.taken
+        if taken != self._positions_taken:
+            self._positions_taken = taken
             self.position_t = now
 
     def boot_ms(self) -> int:

@@ -56,6 +56,8 @@ class ScriptedPx4:
     """(from, to) s: only its telemetry is cut (it still hears)."""
     switch: tuple[float, str, str | None] | None = None
     """(at s, new mode, STATUSTEXT of severity 2 or None): the vehicle changes mode by itself."""
+    positions_until: float = math.inf
+    """From this time (s of its own clock) on it sends no LOCAL_POSITION_NED (heartbeats go on)."""
 
     def _cut(self, window: tuple[float, float] | None) -> bool:
         return window is not None and window[0] <= self.t_us * 1e-6 < window[1]
@@ -135,7 +137,7 @@ class ScriptedPx4:
                                        "chunk_seq": 0}))
         self._move()
         self.t_us += int(T * 1e6)
-        out += self._telemetry()
+        out += [m for m in self._telemetry() if m[0] != "LOCAL_POSITION_NED" or self.t_us * 1e-6 < self.positions_until]
         if not self._cut(self.silent_out):
             self.link.send(out)
 
@@ -409,6 +411,14 @@ def test_ctrl_c_during_the_takeoff_lands_everyone() -> None:
     for i, px in enumerate(pxs):
         assert 21 in px.commands() and not px.armed and px.z == 0.0
         assert events(flight, i + 1)[-3:] == ["land", "landed", "disarmed"]
+
+
+def test_a_vehicle_whose_positions_stop_leaves_the_formation() -> None:
+    # Only new positions count as fresh: the ring of samples stays full, its newest sample ages.
+    flight, (px,), drive = fly([{"positions_until": 12.0}], steps=1000)
+    assert isinstance(flight.error, FlightAborted) and "no position for 1.1 s" in str(flight.error)
+    lost = next(e for e in flight.events if e["event"] == "vehicle_lost")
+    assert lost["reason"] == "no position for 1.1 s" and 0 < drive.ran < 1000
 
 
 def test_leaving_offboard_during_the_formation_is_a_failsafe() -> None:
