@@ -351,6 +351,15 @@ class History:
         return self.f[:, STEP].copy()
 
 
+def shared(telemetry: Any) -> tuple[NDArray[np.float64], list[int]] | None:
+    """(history array, rows) when every telemetry of ``telemetry`` (VehicleTelemetry objects) keeps its
+    samples in the same :class:`History`, else None."""
+    tels = list(telemetry)
+    if not tels or len({id(t.history) for t in tels}) != 1:
+        return None
+    return tels[0].history.f, [t.row for t in tels]
+
+
 class Ring:
     """One ring of one row as a read-only sequence of samples, oldest first (what a deque gave before)."""
 

@@ -177,14 +177,20 @@ class _Loop:
         self.ticks = 0
         self.tick_wall: list[float] = []
         """Wall time spent in each tick's own work (ingest to send), s."""
-        shared = {id(v.tel.history) for v in vehicles}
-        self._history = vehicles[0].tel.history.f if len(shared) == 1 and vehicles else None
-        self._rows = [v.tel.row for v in vehicles]
+        # One read for the swarm (this runs in the lockstep's spin): a view of the column of steps when
+        # the vehicles are the history's rows in order (fly's case), else the rows picked each time.
+        self._steps_of = history.shared(v.tel for v in vehicles)
+        self._steps_view = None
+        if self._steps_of is not None and self._steps_of[1] == list(range(len(self._steps_of[0]))):
+            self._steps_view, self._steps_of = self._steps_of[0][:, history.STEP], None
 
-    def steps(self) -> list[int]:
+    def steps(self) -> list[float]:
         """The latest SWARM_STEP each vehicle's link heard (-1: none)."""
-        if self._history is not None:  # one read for the swarm (this runs in the lockstep's spin)
-            return self._history[self._rows, history.STEP].astype(np.int64).tolist()
+        if self._steps_view is not None:
+            return self._steps_view.tolist()  # type: ignore[no-any-return]
+        if self._steps_of is not None:
+            f, rows = self._steps_of
+            return f[rows, history.STEP].tolist()  # type: ignore[no-any-return]
         return [-1 if v.tel.step is None else v.tel.step.step for v in self.vehicles]
 
     def ingest(self) -> None:
@@ -353,7 +359,7 @@ class LockstepLoop(_Loop):
             steps = self.steps()
             lo = min(steps)
             if lo > last and lo == max(steps):
-                return lo
+                return int(lo)
             if max(steps) > last and spin_until is None:
                 # The emulator sends a step's datagrams back to back: poll for the rest instead of
                 # sleeping (a sleep and wake-up per datagram costs more than the wait itself).
@@ -525,8 +531,8 @@ class Formation:
         """Real time, agents in several processes: the Unix time at which the swarm's formation begins; step 0
         is then every vehicle's last sensor epoch before it (one clock grid: the same step on every agent)."""
         self._row = {v.index: r for r, v in enumerate(vehicles)}
-        shared = {id(v.tel.history) for v in vehicles}
-        self._history = vehicles[0].tel.history.f if len(shared) == 1 and vehicles else None
+        together = history.shared(v.tel for v in vehicles)
+        self._history = None if together is None else together[0]
         """The vehicles' one history array (None: each has its own)."""
         self._rows = np.array([v.tel.row for v in vehicles], dtype=np.int64)
         self._peers = np.full(self.nbr.shape, -1, dtype=np.int64)
