@@ -242,11 +242,13 @@ _UWB_STD, _UWB_COUNT, _UWB_PEERS, _UWB_FLAGS = 21, 22, 23, 43
 _LPN, _UWB, _TGT, _STEP = 0, 1, 2, 4
 
 
-def _scan_into(data, ids, fields, kinds, rows, vals, pts, f, row, own):  # pragma: no cover - compiled
+def _scan_into(data, ids, fields, kinds, rows, vals, pts, f, row, own, stamp, tlog):  # pragma: no cover - compiled
     """:func:`_scan`, then the hot messages of system ``own`` straight into row ``row`` of a history array
     ``f`` (:mod:`.history`; counted, implausible ones dropped and counted as the telemetry does): their rows'
-    kind becomes TAKEN. The last row gets (values used, frames of other systems, other frames of ``own``,
-    bytes of ``own``'s frames). Returns the number of frames, -1 when the datagram is not clean MAVLink 2."""
+    kind becomes TAKEN. With ``stamp`` >= 0, ``own``'s packets also go into ``tlog`` as tlog records (the
+    8-byte big-endian stamp, then the packet). The last row gets (values used, frames of other systems,
+    other frames of ``own``, bytes of ``own``'s frames, bytes of tlog records). Returns the number of
+    frames, -1 when the datagram is not clean MAVLink 2."""
     k = _scan_compiled(data, ids, fields, kinds, rows, vals, pts)
     if k < 0:
         return k
@@ -286,8 +288,19 @@ def _scan_into(data, ids, fields, kinds, rows, vals, pts, f, row, own):  # pragm
         f[row, history.COUNT + hk] += 1.0
         f[row, history.FRESH] += 1.0
         rows[j, 7] = TAKEN
+    m = 0
+    if stamp >= 0:
+        for j in range(k):
+            if rows[j, 4] != own:
+                continue
+            for b in range(8):
+                tlog[m + b] = (stamp >> (8 * (7 - b))) & 0xFF
+            m += 8
+            start, end = rows[j, 0], rows[j, 1]
+            tlog[m : m + end - start] = data[start:end]
+            m += end - start
     last = rows.shape[0] - 1
-    rows[last, 1], rows[last, 2], rows[last, 3] = foreign, left, nbytes
+    rows[last, 1], rows[last, 2], rows[last, 3], rows[last, 4] = foreign, left, nbytes, m
     return k
 
 
@@ -301,7 +314,7 @@ def tables(dialect: ModuleType) -> Tables:
     t = Tables(dialect)
     if _scan_compiled is not None:
         Scanner(t).scan(b"\0")
-        Scanner(t).scan_into(b"\0", 1, history.History(1).f, 0)
+        Scanner(t).scan_into(b"\0", 1, history.History(1).f, 0, 0)
     return t
 
 
@@ -359,6 +372,7 @@ class Scanner:
         self._rows = np.empty((0, 10), np.int64)
         self._vals = np.empty(0)
         self._pts = np.empty((0, ELEMENTS, 2))
+        self._tlog = np.empty(0, np.uint8)
         self._k = 0
 
     def _fit(self, size: int) -> None:
@@ -367,6 +381,7 @@ class Scanner:
             self._rows = np.empty((cap, 10), np.int64)
             self._vals = np.empty(cap * self.tables.width)
             self._pts = np.empty((cap, ELEMENTS, 2))
+            self._tlog = np.empty(cap * 20, np.uint8)  # a packet is at least 12 bytes, its stamp 8
 
     def scan(self, data: bytes) -> tuple[list[list[int]], list[float], NDArray[np.float64]] | None:
         """A clean datagram's frames: rows and the hot fields (one list; a frame's start at its row's
@@ -380,26 +395,27 @@ class Scanner:
             return None
         return self._rows[:k].tolist(), self._vals[: self._rows[-1, 0]].tolist(), self._pts
 
-    def scan_into(self, data: bytes, own: int, f: NDArray[np.float64], row: int) -> tuple[int, int, int, int] | None:
+    def scan_into(self, data: bytes, own: int, f: NDArray[np.float64], row: int, stamp: int = -1
+                  ) -> tuple[int, int, int, int, int] | None:
         """A clean datagram, its hot messages of system ``own`` put into row ``row`` of the history ``f``
         (:func:`_scan_into`): (frames, frames of other systems, other frames of ``own``, bytes of ``own``'s
-        frames); :attr:`rows` and :attr:`values` then give the frames. None when it needs the resynchronising parser."""
+        frames, bytes of tlog records); :meth:`frames` then gives the frames and, with a ``stamp`` (Unix µs)
+        >= 0, :meth:`tlog` ``own``'s packets as tlog records. None when it needs the resynchronising parser."""
         assert _scan_into_compiled is not None
         self._fit(len(data))
         t = self.tables
         k = _scan_into_compiled(np.frombuffer(data, np.uint8), t.ids, t.fields, t.kinds, self._rows, self._vals,
-                                self._pts, f, row, own)
+                                self._pts, f, row, own, stamp, self._tlog)
         if k < 0:
             return None
-        _, foreign, left, nbytes = self._rows[-1, :4].tolist()
+        _, foreign, left, nbytes, records = self._rows[-1, :5].tolist()
         self._k = k
-        return k, foreign, left, nbytes
+        return k, foreign, left, nbytes, records
 
-    def frames(self, values: bool = True) -> tuple[list[list[int]], list[float], NDArray[np.float64]]:
-        """The last :meth:`scan_into`'s frames as :meth:`scan` gives them (TAKEN rows included; ``values``:
-        with the hot fields, else an empty list)."""
-        return self._rows[: self._k].tolist(), self._vals[: self._rows[-1, 0]].tolist() if values else [], self._pts
+    def tlog(self, size: int) -> memoryview:
+        """The last :meth:`scan_into`'s tlog records (``size`` bytes; the buffer is reused: write it now)."""
+        return memoryview(self._tlog)[:size]
 
-    def bounds(self) -> list[list[int]]:
-        """The last :meth:`scan_into`'s frames: [start, end] in the datagram."""
-        return self._rows[: self._k, :2].tolist()
+    def frames(self) -> list[list[int]]:
+        """The rows of the last :meth:`scan_into`'s frames (see :func:`_scan`; a hot one of ``own`` is TAKEN)."""
+        return self._rows[: self._k].tolist()  # type: ignore[no-any-return]

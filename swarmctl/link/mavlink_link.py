@@ -222,26 +222,13 @@ class MavlinkLink:
         """A clean datagram by the compiled intake: the vehicle's messages into ``out`` (hot ones as
         HotFrames, or into the history of :meth:`route_hot`) and counted, other systems' counted as
         foreign; False when it needs the resynchronising parser. Needs the vehicle's sysid."""
-        own = self.sysid
-        assert own is not None
-        if self._hot_row is None:
-            got = scanner.scan(data)
-            if got is None:
-                return False
-        else:
-            summary = scanner.scan_into(data, own, *self._hot_row)
-            if summary is None:
-                return False
-            k, foreign, left, nbytes = summary
-            if not (foreign or left):  # every message went into the history
-                self.stats.packets_in += k
-                self.stats.bytes_in += nbytes
-                self.transport.accept_from(sender)
-                if self._tlog is not None:
-                    self._tlog.write_many([data[a:b] for a, b in scanner.bounds()])
-                return True
-            got = scanner.frames(values=False)  # the hot ones are in the history
+        if self._hot_row is not None:
+            return self._into_history(scanner, data, sender, out)
+        got = scanner.scan(data)
+        if got is None:
+            return False
         rows, values, pts = got
+        own = self.sysid
         kept: list[bytes] = []
         layouts = scanner.tables.layouts
         frames = self._frames
@@ -252,8 +239,6 @@ class MavlinkLink:
                 continue
             packet = data[start:end]
             kept.append(packet)
-            if kind == intake.TAKEN:
-                continue
             if kind < 0:
                 layout = frames._layout(msgid)
                 assert layout is not None  # the scan knows only the dialect's ids
@@ -268,6 +253,34 @@ class MavlinkLink:
                                        values[at : at + row_len[kind]], extra))
         if kept:
             self._count_in(kept, sender)
+        return True
+
+    def _into_history(self, scanner: intake.Scanner, data: bytes, sender: Any, out: list[Any]) -> bool:
+        """:meth:`_into` with the hot messages put into the history (and the tlog written) by the compiled
+        pass: only the other messages of the vehicle become objects."""
+        own = self.sysid
+        assert own is not None and self._hot_row is not None
+        tlog = self._tlog
+        summary = scanner.scan_into(data, own, *self._hot_row, -1 if tlog is None else tlog.stamp())
+        if summary is None:
+            return False
+        k, foreign, left, nbytes, records = summary
+        stats = self.stats
+        stats.packets_in += k - foreign
+        stats.bytes_in += nbytes
+        stats.foreign += foreign
+        if k > foreign:
+            self.transport.accept_from(sender)
+            if tlog is not None:
+                tlog.write_records(scanner.tlog(records), k - foreign)
+        if left:
+            frames = self._frames
+            for start, end, msgid, plen, sysid, compid, seq, kind, _, _ in scanner.frames():
+                if kind == -1 and sysid == own:  # not hot: decoded as the Python path does
+                    layout = frames._layout(msgid)
+                    assert layout is not None  # the scan knows only the dialect's ids
+                    out.append(frames._frame(layout, msgid, sysid, compid, seq, data[start + 10 : start + 10 + plen],
+                                             data[start:end]))
         return True
 
     @property

@@ -35,9 +35,18 @@ class TlogWriter:
 
     def write_many(self, packets: list[bytes]) -> None:
         """Log packets that arrived together (one time stamp, one write)."""
-        stamp = _STAMP.pack(int(self._clock() * 1e6) & ~3)
+        stamp = _STAMP.pack(self.stamp())
         self._fh.write(b"".join(stamp + packet for packet in packets))
         self.packets += len(packets)
+
+    def stamp(self) -> int:
+        """The current time as a record's stamp, Unix µs (its two low bits clear)."""
+        return int(self._clock() * 1e6) & ~3
+
+    def write_records(self, records: bytes | memoryview, packets: int) -> None:
+        """Append ``packets`` records made elsewhere (stamp, packet, as :meth:`write_many` writes them)."""
+        self._fh.write(records)
+        self.packets += packets
 
     def flush(self) -> None:
         if not self._fh.closed:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,11 +36,11 @@ def test_a_ring_keeps_the_newest_samples_drops_a_repeat_and_empties_on_a_reboot(
     assert not hist.Ring(h.f, 0, hist.POS) and len(hist.Ring(h.f, 0, hist.RNG)) == 0  # the other row
 
 
-def _routed(datagrams: list[bytes], compiled: bool) -> tuple[VehicleTelemetry, MavlinkLink]:
+def _routed(datagrams: list[bytes], compiled: bool, tlog: Path) -> tuple[VehicleTelemetry, MavlinkLink]:
     """The datagrams through a link into a telemetry: the compiled intake into the history, or the Python
     codec and the handlers."""
     ours, theirs = MemoryTransport.pair()
-    link = MavlinkLink(ours, sysid=SYSID)
+    link = MavlinkLink(ours, sysid=SYSID, tlog=tlog, wall_clock=lambda: 1_765_000_000.25)
     tel = VehicleTelemetry("v", OWN, history=hist.History(3), row=2)
     if compiled:
         link.route_hot(tel)
@@ -48,6 +49,7 @@ def _routed(datagrams: list[bytes], compiled: bool) -> tuple[VehicleTelemetry, M
     for k, data in enumerate(datagrams):
         theirs.write(data)
         tel.ingest(link.drain(), 0.1 * k)
+    link.close()
     return tel, link
 
 
@@ -63,8 +65,9 @@ def _mixed() -> list[bytes]:
 
 
 @pytest.mark.skipif(not intake.AVAILABLE, reason="the compiled intake needs numba (swarmctl[fast])")
-def test_the_compiled_intake_leaves_the_history_the_python_handlers_leave() -> None:
-    (fast, fast_link), (slow, slow_link) = _routed(_mixed(), True), _routed(_mixed(), False)
+def test_the_compiled_intake_leaves_the_history_the_python_handlers_leave(tmp_path: Path) -> None:
+    fast, fast_link = _routed(_mixed(), True, tmp_path / "fast.tlog")
+    slow, slow_link = _routed(_mixed(), False, tmp_path / "slow.tlog")
     ff, sf = fast.history.f[2], slow.history.f[2]
     rings = slice(hist.META, None)
     assert np.array_equal(ff[rings], sf[rings], equal_nan=True)  # bit for bit: every ring, every slot
@@ -78,6 +81,8 @@ def test_the_compiled_intake_leaves_the_history_the_python_handlers_leave() -> N
         slow_link.stats.packets_in, slow_link.stats.bytes_in, slow_link.stats.foreign)
     assert fast_link.stats.foreign == 1 and fast.step is not None and fast.step.step == 79
     assert np.array_equal(fast.history.f[:2], hist.History(2).f)  # the other rows are untouched
+    logged = (tmp_path / "fast.tlog").read_bytes()
+    assert logged == (tmp_path / "slow.tlog").read_bytes() and len(logged) > 80 * 400  # the same records
 
 
 def _filled(rng: np.random.Generator, n: int) -> tuple[hist.History, list[VehicleTelemetry]]:
