@@ -7,7 +7,11 @@ ground side. :func:`scan` walks a whole datagram in one numba call: it checks ev
 CRC (MAVLink 2 with the dialect's CRC extras) and decodes the fields of the hot messages into one row of
 doubles each, MAVLink 2 zero truncation undone; OBSTACLE_DISTANCE also gets its obstacle vectors, as
 :func:`~.decode.decode_obstacle_distance` computes them. The link turns a hot row into a :class:`HotFrame`
-(a message that reads its fields from the row) and unpacks the rest with the generic codec.
+(a message that reads its fields from the row) and unpacks the rest with the generic codec. A link whose
+telemetry keeps its histories in a :class:`~.history.History` (``MavlinkLink.route_hot``, what ``fly``
+does) skips the objects: :func:`_scan_into` puts the hot messages straight into the history with the
+telemetry's own checks (``history.put_*``) and writes the datagram's tlog records, so only the other
+messages (HEARTBEAT, SYS_STATUS, ...) become Python objects.
 
 A datagram that is not clean MAVLink 2 of known ids with good CRCs (garbage, MAVLink 1, a cut packet) is
 refused whole and takes the resynchronising parser (:meth:`~.frames.FrameCodec.scan`), as before.

@@ -2,9 +2,11 @@
 
 :class:`VehicleTelemetry` keeps the latest state (heartbeat, landed state, home, battery, sensor
 health), short histories of positions, UWB ranges, target detections and proximity readings
-(OBSTACLE_DISTANCE; for sampling them at the control epochs), command acknowledgements and status
-texts. The receive path is a dictionary of handlers with an explicit ignore list: an unexpected
-message type is reported once, and a handler that fails is logged without stopping the others (skybrush's receive loop).
+(OBSTACLE_DISTANCE; for sampling them at the control epochs; they live in a row of a
+:class:`~.history.History`, which a link's compiled intake may fill directly), command
+acknowledgements and status texts. The receive path is a dictionary of handlers with an explicit
+ignore list: an unexpected message type is reported once, and a handler that fails is logged without
+stopping the others (skybrush's receive loop).
 """
 
 from __future__ import annotations
@@ -154,19 +156,19 @@ class VehicleTelemetry:
     @property
     def counts(self) -> dict[str, int]:
         """Messages taken per type (a copy)."""
-        out = dict(self._counts)
-        for k, n in enumerate(self._f[self.row, hist.COUNT : hist.COUNT + len(hist.HOT)].tolist()):
-            if n:
-                out[hist.HOT[k]] = out.get(hist.HOT[k], 0) + int(n)
-        return out
+        return self._with_intake(self._counts, hist.COUNT)
 
     @property
     def rejected(self) -> dict[str, int]:
         """Messages dropped per type because a field was non-finite or impossible (corrupt or hostile), a copy."""
-        out = dict(self._rejected)
-        for k, n in enumerate(self._f[self.row, hist.REJECT : hist.REJECT + len(hist.HOT)].tolist()):
+        return self._with_intake(self._rejected, hist.REJECT)
+
+    def _with_intake(self, own: dict[str, int], column: int) -> dict[str, int]:
+        """``own`` counts plus the compiled intake's, per hot kind, from the history's ``column`` on."""
+        out = dict(own)
+        for kind, n in zip(hist.HOT, self._f[self.row, column : column + len(hist.HOT)].tolist(), strict=True):
             if n:
-                out[hist.HOT[k]] = out.get(hist.HOT[k], 0) + int(n)
+                out[kind] = out.get(kind, 0) + int(n)
         return out
 
     # ------------------------------------------------------------------ intake

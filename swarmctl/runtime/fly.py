@@ -181,14 +181,16 @@ class _Loop:
         # the vehicles are the history's rows in order (fly's case), else the rows picked each time.
         self._steps_of = history.shared(v.tel for v in vehicles)
         self._steps_view = None
-        if self._steps_of is not None and self._steps_of[1] == list(range(len(self._steps_of[0]))):
-            self._steps_view, self._steps_of = self._steps_of[0][:, history.STEP], None
+        if self._steps_of is not None:
+            f, rows = self._steps_of
+            if rows == list(range(len(f))):
+                self._steps_view = f[:, history.STEP]
 
     def steps(self) -> list[float]:
         """The latest SWARM_STEP each vehicle's link heard (-1: none)."""
         if self._steps_view is not None:
             return self._steps_view.tolist()  # type: ignore[no-any-return]
-        if self._steps_of is not None:
+        if self._steps_of is not None:  # some rows of a larger history
             f, rows = self._steps_of
             return f[rows, history.STEP].tolist()  # type: ignore[no-any-return]
         return [-1 if v.tel.step is None else v.tel.step.step for v in self.vehicles]
