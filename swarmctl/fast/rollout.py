@@ -13,7 +13,7 @@ same numbers.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numba import njit
@@ -172,6 +172,52 @@ _update_kernel = kernel._update
 
 
 @njit(cache=_CACHE, error_model="numpy")
+def _agents(k, delta, ranges, target, valid, prox, has_prox, has_prev, state, inbox, refused, nbr, used, screen,
+            prepare_c, n_total, update_c, counts):  # pragma: no cover - compiled
+    """SwarmAgents.step's agents and its perfect bus, for step k: agent.screen, prepare (and
+    AgentState.prepared), the bus's check and delivery (into ``inbox``, in place; counted into ``counts``:
+    sent, delivered, implausible, stale), update (and AgentState.updated). Returns the new state, the
+    refusal counts, theta_k (the phases of the step), accel, velocity and u_trac."""
+    (x, cov, u_prev, initialised, theta, pending, phase_theta, phase_stamp, seq, p_hat, gamma, d_prev,
+     rlse_stamp, hist, ind_var, prox_prev, x_bar, cov_bar, p_ij) = state
+    a3, q3, accel_gain, period, fallback, index, screen_c = prepare_c
+    # agent.screen
+    if screen:
+        delta, target, valid, refused, _ = kernel._screen(delta, target, valid, x, cov, initialised, refused,
+                                                          *screen_c)
+    # agent.prepare (and AgentState.prepared)
+    x_bar, cov_bar, theta, phase_theta, phase_stamp, data, pending = kernel._prepare(
+        x, cov, u_prev, a3, q3, accel_gain, period, initialised, valid, target, delta, theta, fallback,
+        pending, phase_theta, phase_stamp, index, float(k), seq)
+    initialised = initialised | valid
+    seq = seq + 1
+    theta_k = theta
+    # the bus
+    ok = kernel._plausible(data, n_total, PLAUSIBLE_LIMIT)
+    c0, c1, c2, c3 = _deliver(data, inbox, nbr, used, ok)
+    counts[0] += c0
+    counts[1] += c1
+    counts[2] += c2
+    counts[3] += c3
+    # agent.update (and AgentState.updated)
+    args = (float(k), inbox, p_hat, gamma, d_prev, rlse_stamp, hist, x_bar, cov_bar, u_prev, target, valid, delta,
+            ranges, ind_var, phase_theta, phase_stamp, theta, prox, prox_prev, has_prox, has_prev, initialised)
+    # kernel.update_kernel: _update here, _update_parallel in _agents_parallel (a function argument would
+    # not be cached; and a loop that never takes the parallel kernel does not compile it)
+    out = _update_kernel(*args, *update_c)
+    (p_hat, gamma, d_prev, x, cov, ind_var, theta, phase_theta, phase_stamp, accel, velocity, u_trac, p_ij,
+     rlse_stamp, hist) = out
+    state = (x, cov, accel, initialised, theta, pending, phase_theta, phase_stamp, seq, p_hat, gamma, d_prev,
+             rlse_stamp, hist, ind_var, prox, x_bar, cov_bar, p_ij)
+    return state, refused, theta_k, accel, velocity, u_trac
+
+
+_agents_parallel = njit(cache=_CACHE, error_model="numpy")(
+    kernel._twin(_agents, "_agents_parallel", _update_kernel=kernel._update_parallel))
+"""_agents with the agents' update of kernel._update_parallel (for batches from kernel.PARALLEL_FROM)."""
+
+
+@njit(cache=_CACHE, error_model="numpy")
 def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, prepare_c, n_total, update_c,
          rec):
     # pragma: no cover - compiled
@@ -181,9 +227,6 @@ def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, pr
     p3, vel, origin, odom_prev, visible = world
     noise_all, bypass_all, accel_all, tp, tv, occluded_all = draws
     nbr, used, footprint2, centers, radii, reach, is_velocity, dt, substeps, gain, max_speed, max_accel = sensing
-    (x, cov, u_prev, initialised, theta, pending, phase_theta, phase_stamp, seq, p_hat, gamma, d_prev,
-     rlse_stamp, hist, ind_var, prox_prev, x_bar, cov_bar, p_ij) = state
-    a3, q3, accel_gain, period, fallback, index, screen_c = prepare_c
     (r_p, r_v, r_alt, r_p0, r_v0, r_x, r_phat, r_theta, r_acc, r_vel, r_utr, r_vis, r_alive) = rec
     counts = np.zeros(4, dtype=np.int64)
     stopped = -1
@@ -194,36 +237,13 @@ def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, pr
         delta, ranges, target, valid, prox = _sense(p3, origin, odom_prev, noise_all[s], bypass_all[s], nbr, used,
                                                     p0, footprint2, centers, radii, occluded_all[s], reach)
         visible[:] = valid
-        # agent.screen
-        if screen:
-            delta, target, valid, refused, _ = kernel._screen(delta, target, valid, x, cov, initialised, refused,
-                                                              *screen_c)
-        # agent.prepare (and AgentState.prepared)
-        x_bar, cov_bar, theta, phase_theta, phase_stamp, data, pending = kernel._prepare(
-            x, cov, u_prev, a3, q3, accel_gain, period, initialised, valid, target, delta, theta, fallback,
-            pending, phase_theta, phase_stamp, index, float(k), seq)
-        initialised = initialised | valid
-        seq = seq + 1
-        theta_k = theta
-        # the bus
-        ok = kernel._plausible(data, n_total, PLAUSIBLE_LIMIT)
-        c0, c1, c2, c3 = _deliver(data, inbox, nbr, used, ok)
-        counts[0] += c0
-        counts[1] += c1
-        counts[2] += c2
-        counts[3] += c3
-        # agent.update (and AgentState.updated)
-        args = (float(k), inbox, p_hat, gamma, d_prev, rlse_stamp, hist, x_bar, cov_bar, u_prev, target, valid, delta,
-                ranges, ind_var, phase_theta, phase_stamp, theta, prox, prox_prev, has_prox, has_prox, initialised)
-        # kernel.update_kernel: _update here, _update_parallel in _run_parallel (a function argument would
-        # not be cached; and a loop that never takes the parallel kernel does not compile it)
-        out = _update_kernel(*args, *update_c)
-        (p_hat, gamma, d_prev, x, cov, ind_var, theta, phase_theta, phase_stamp, accel, velocity, u_trac, p_ij,
-         rlse_stamp, hist) = out
-        u_prev = accel
-        prox_prev = prox
+        # SwarmAgents.step (_agents_parallel in _run_parallel)
+        state, refused, theta_k, accel, velocity, u_trac = _agents(
+            k, delta, ranges, target, valid, prox, has_prox, has_prox, state, inbox, refused, nbr, used, screen,
+            prepare_c, n_total, update_c, counts)
         # metrics.Recorder.record
-        r_x[k], r_phat[k], r_theta[k], r_acc[k], r_vel[k], r_utr[k] = x, p_ij, theta_k, accel, velocity, u_trac
+        r_x[k], r_phat[k], r_theta[k] = state[0], state[18], theta_k  # x_hat, p_ij, theta
+        r_acc[k], r_vel[k], r_utr[k] = accel, velocity, u_trac
         r_alive[k] = 1.0
         r_p[k], r_v[k], r_alt[k], r_p0[k], r_v0[k] = p3[:, :2], vel, p3[:, 2], p0, v0
         for i in range(visible.shape[0]):
@@ -235,14 +255,94 @@ def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, pr
         # World.step
         _fly(p3, vel, velocity if is_velocity else accel, accel_all[s], is_velocity, dt, substeps, gain, max_speed,
              max_accel)
-    state = (x, cov, u_prev, initialised, theta, pending, phase_theta, phase_stamp, seq, p_hat, gamma, d_prev,
-             rlse_stamp, hist, ind_var, prox_prev, x_bar, cov_bar, p_ij)
     return state, inbox, refused, counts, stopped
 
 
 _run_parallel = njit(cache=_CACHE, error_model="numpy")(
-    kernel._twin(_run, "_run_parallel", _update_kernel=kernel._update_parallel))
+    kernel._twin(_run, "_run_parallel", _agents=_agents_parallel))
 """_run with the agents' update of kernel._update_parallel (for batches from kernel.PARALLEL_FROM)."""
+
+
+def _state(s: core.AgentState, proximity: np.ndarray | None) -> tuple[Any, ...]:
+    """The agents' state as the compiled loop carries it (``proximity``: the previous reading, or None)."""
+    prox_prev = proximity if proximity is not None else np.empty((1, 1, 2))
+    return (s.x, s.cov, s.u_prev, s.initialised, s.theta, s.phase_pending, s.phase_theta, s.phase_stamp, s.seq,
+            s.rlse.p_hat, s.rlse.gamma, s.rlse.d_prev, s.rlse_stamp, s.history.data, s.ind_var, prox_prev,
+            s.x_bar, s.cov_bar, s.p_ij)
+
+
+def _agent_state(out: tuple[Any, ...], k: int, before: core.AgentState, proximity: bool) -> core.AgentState:
+    """The AgentState at step ``k`` from the compiled loop's state ``out``."""
+    (x, cov, u_prev, initialised, theta, pending, pt, ps, seq, p_hat, gamma, d_prev, rlse_stamp, hist, ind_var,
+     prox, x_bar, cov_bar, p_ij) = out
+    return core.AgentState(
+        k=k, rlse=RlseState(p_hat=p_hat, gamma=gamma, d_prev=d_prev), x=x, cov=cov, x_bar=x_bar,
+        cov_bar=cov_bar, initialised=initialised, theta=theta, theta_fallback=before.theta_fallback, phase_theta=pt,
+        phase_stamp=ps, u_prev=u_prev, seq=seq, ind_var=ind_var, proximity=prox if proximity else None,
+        phase_pending=pending, history=core.OwnHistory(hist), rlse_stamp=rlse_stamp, p_ij=p_ij)
+
+
+def _constants(agents: SwarmAgents) -> tuple[Any, ...]:
+    """(screen, prepare's constants, n_total, update's constants) of the compiled agents."""
+    p, s = agents.params, agents.state
+    screen_c = (core.ODOMETRY_GATE * p.max_speed * p.period_s, p.period_s, p.std_target, core.DETECTION_GATE,
+                core.DETECTION_MIN_M * core.DETECTION_MIN_M, core.DETECTION_REACQUIRE)
+    prepare_c = (p.transition, p.process_noise, p.accel_gain, p.period_s, s.theta_fallback, p.index, screen_c)
+    return bool(p.screen), prepare_c, p.n_total, kernel.update_constants(p)
+
+
+def _count(bus: Any, counts: np.ndarray) -> None:
+    sent, delivered, bad, stale = counts.tolist()
+    bus.sent += sent
+    bus.delivered += delivered
+    bus.rejected_implausible += bad
+    bus.rejected_stale += stale
+
+
+def fused(agents: SwarmAgents) -> bool:
+    """Whether :func:`step` may run ``agents``' steps: the compiled engine and the in-process bus without
+    loss, latency or message faults. (The caller also checks that a step's measurements have a proximity
+    reading if and only if the previous step's had: step 0 of a mission with the collision term takes the
+    stage-by-stage path.)"""
+    from ..runtime.bus import Bus
+
+    bus = agents.bus
+    return (agents.engine_name == "compiled" and type(bus) is Bus and bus.drop == 0 and bus.latency == 0
+            and not agents.message_faults)
+
+
+def _step(agents: SwarmAgents, meas: core.Measurements) -> tuple[Any, ...]:
+    """_agents on the agents' state and a copy of their inbox (nothing is written): (state, inbox, refusal
+    counts, bus counts, theta_k, accel, velocity, u_trac)."""
+    p, s, bus = agents.params, agents.state, agents.bus
+    has_prox = meas.proximity is not None
+    prox = meas.proximity if has_prox else np.empty((1, 1, 2))
+    refused = np.zeros(p.batch, dtype=np.int64) if agents.refused is None else agents.refused.copy()
+    inbox = bus.inbox.data.copy()  # states and inboxes are shared, never written in place
+    counts = np.zeros(4, dtype=np.int64)
+    fn = _agents_parallel if kernel.update_kernel(p.batch) is kernel._update_parallel else _agents
+    out, refused, theta_k, accel, velocity, u_trac = fn(
+        s.k, meas.delta, meas.ranges, meas.target, meas.target_valid, prox, has_prox, s.proximity is not None,
+        _state(s, s.proximity), inbox, refused, p.nbr, p.nbr_used, *agents.fused_constants(), counts)
+    return out, inbox, refused, counts, theta_k, accel, velocity, u_trac
+
+
+def warm_up(agents: SwarmAgents, meas: core.Measurements) -> None:
+    """Load (or compile) :func:`step`'s kernel with one throw-away step: the agents do not move."""
+    _step(agents, meas)
+
+
+def step(agents: SwarmAgents, meas: core.Measurements) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One step of every agent (screen, prepare, the bus, update) in one compiled call, as
+    ``SwarmAgents.step`` runs it stage by stage (:func:`fused` says when it may); the agents and the bus
+    move on. Returns (theta_k, accel, velocity, u_trac)."""
+    p, s, bus = agents.params, agents.state, agents.bus
+    out, inbox, refused, counts, theta_k, accel, velocity, u_trac = _step(agents, meas)
+    agents.state = _agent_state(out, s.k + 1, s, meas.proximity is not None)
+    agents.refused = refused
+    bus.inbox = type(bus.inbox)(inbox, p.n_total)
+    _count(bus, counts)
+    return theta_k, accel, velocity, u_trac
 
 
 def run(agents: SwarmAgents, world: World, k0: int, k1: int, limit: float | None) -> int | None:
@@ -273,35 +373,18 @@ def run(agents: SwarmAgents, world: World, k0: int, k1: int, limit: float | None
     sensing = (world.nbr, world.nbr_used, *world.camera_and_obstacles(), float(reach),
                world.kind == "velocity", dt, sub, gain, float(prof.max_speed), float(prof.max_accel))
     refused = np.zeros(p.batch, dtype=np.int64) if agents.refused is None else agents.refused
-    prox_prev = s.proximity if s.proximity is not None else np.empty((1, 1, 2))
-    state = (s.x, s.cov, s.u_prev, s.initialised, s.theta, s.phase_pending, s.phase_theta, s.phase_stamp, s.seq,
-             s.rlse.p_hat, s.rlse.gamma, s.rlse.d_prev, s.rlse_stamp, s.history.data, s.ind_var, prox_prev,
-             s.x_bar, s.cov_bar, s.p_ij)
-    screen_c = (core.ODOMETRY_GATE * p.max_speed * p.period_s, p.period_s, p.std_target, core.DETECTION_GATE,
-                core.DETECTION_MIN_M * core.DETECTION_MIN_M, core.DETECTION_REACQUIRE)
-    prepare_c = (p.transition, p.process_noise, p.accel_gain, p.period_s, s.theta_fallback, p.index, screen_c)
     a = rec.arrays
     rec_t = (a["p"], a["v"], a["alt"], a["p0"], a["v0"], a["x_hat"], a["p_hat"], a["theta"], a["accel"], a["vel_sp"],
              a["u_trac"], a["visible"], a["alive"])
     steps_fn = _run_parallel if kernel.update_kernel(p.batch) is kernel._update_parallel else _run
     out, inbox, refused, counts, stopped = steps_fn(
         k0, k1, float(limit or 0.0), w, (dr.sense, dr.bypass, dr.accel, dr.target_p, dr.target_v, occluded),
-        sensing, state, bus.inbox.data.copy(), refused, bool(p.screen), prepare_c, p.n_total,
-        kernel.update_constants(p), rec_t)
+        sensing, _state(s, s.proximity), bus.inbox.data.copy(), refused, *agents.fused_constants(), rec_t)
     done = (stopped + 1 if stopped >= 0 else k1) - k0
-    (x, cov, u_prev, initialised, theta, pending, pt, ps, seq, p_hat, gamma, d_prev, rlse_stamp, hist, ind_var,
-     prox, x_bar, cov_bar, p_ij) = out
-    agents.state = core.AgentState(
-        k=k0 + done, rlse=RlseState(p_hat=p_hat, gamma=gamma, d_prev=d_prev), x=x, cov=cov, x_bar=x_bar,
-        cov_bar=cov_bar, initialised=initialised, theta=theta, theta_fallback=s.theta_fallback, phase_theta=pt,
-        phase_stamp=ps, u_prev=u_prev, seq=seq, ind_var=ind_var, proximity=prox if reach > 0 else None,
-        phase_pending=pending, history=core.OwnHistory(hist), rlse_stamp=rlse_stamp, p_ij=p_ij)
+    agents.state = _agent_state(out, k0 + done, s, reach > 0)
     agents.refused = refused
     bus.inbox = type(bus.inbox)(inbox, p.n_total)
-    bus.sent += int(counts[0])
-    bus.delivered += int(counts[1])
-    bus.rejected_implausible += int(counts[2])
-    bus.rejected_stale += int(counts[3])
+    _count(bus, counts)
     rec.count = k0 + done
     world.visible = visible
     world.k = k1 if stopped < 0 else stopped  # a stopped run's world did not fly its last step

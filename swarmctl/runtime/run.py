@@ -27,6 +27,11 @@ from . import metrics as mx
 from .bus import Bus, MessageFaults
 from .params import agent_params
 
+try:
+    from ..fast import rollout
+except ImportError:  # numba is optional: the agents' stages run one by one
+    rollout = None  # type: ignore[assignment]
+
 TRUTH = ("p0", "v0")
 """Recorder arrays that only the world knows (a flight records the vehicles' own position reports in
 ``p``, ``v`` and ``alt``, which the world's truth replaces when it has one)."""
@@ -96,6 +101,22 @@ class SwarmAgents:
         self._alive_before: np.ndarray | None = None
         self._fresh = self.impl.init(self.params, agent_seed)
         """A new agent state: what a re-admitted agent's filters restart from."""
+        self.fuse = rollout is not None
+        """Run a step's stages in one compiled call where :func:`~swarmctl.fast.rollout.fused` allows it (the
+        same numbers; tests switch it off to compare)."""
+        self._fused_constants: tuple[Any, ...] | None = None
+
+    @property
+    def _fused(self) -> bool:
+        return (self.fuse and not self._loss and not self._late and rollout is not None
+                and rollout.fused(self))
+
+    def fused_constants(self) -> tuple[Any, ...]:
+        """The compiled step's constants (:mod:`swarmctl.fast.rollout`), made once."""
+        if self._fused_constants is None:
+            assert rollout is not None
+            self._fused_constants = rollout._constants(self)
+        return self._fused_constants
 
     @property
     def engine_name(self) -> str:
@@ -111,6 +132,8 @@ class SwarmAgents:
         impl.plausible(msg)
         impl.update(p, warm, screened, self.bus.inbox)
         mx.min_separation(np.zeros((1, 2, 3)))  # the live errors' separations (compiled with the engine)
+        if self._fused:
+            rollout.warm_up(self, meas)  # the stages in one call, as step() takes them
 
     def step(self, meas: Measurements, alive: np.ndarray | None = None, **truth: Any) -> Command:
         """Run step k for every agent (prepare, bus, update) and record it with ``truth`` (recorder names).
@@ -123,6 +146,12 @@ class SwarmAgents:
             if self._alive_before is not None and (now & ~self._alive_before).any():
                 self.readmit(np.flatnonzero(now & ~self._alive_before))
             self._alive_before = now
+        if (self._fused and (alive is None or alive.all())
+                and (meas.proximity is None) == (self.state.proximity is None)):
+            theta_k, accel, velocity, u_trac = rollout.step(self, meas)
+            self.rec.record(x_hat=self.state.x, p_hat=self.state.p_ij, theta=theta_k, accel=accel, vel_sp=velocity,
+                            u_trac=u_trac, alive=1.0 if alive is None else alive, **truth)
+            return Command(accel=accel, velocity=velocity, u_trac=u_trac)
         meas, self.refused = impl.screen(p, self.state, meas, self.refused)
         state, msg = impl.prepare(p, self.state, meas)
         t = self.rec.count * p.period_s

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from swarmctl.fast import kernel, rollout
-from swarmctl.runtime import sim
+from swarmctl.runtime import run, sim
 from swarmctl.runtime.sim import run_headless
 from tests.conftest import mission
 
@@ -27,27 +27,38 @@ CASES = {
 }
 
 
-def _both(name, overrides, monkeypatch):
+def _all(name, overrides, monkeypatch):
+    """The run by the compiled loop, by the Python loop with each step in one compiled call
+    (rollout.step, what a flight takes), and by the Python loop stage by stage."""
     lm = mission(name, duration=60, **overrides)
     assert rollout.eligible(lm, "compiled")
     fast = run_headless(lm, engine="compiled")
     with monkeypatch.context() as mp:
         mp.setattr(sim, "rollout", None)
+        fused = run_headless(lm, engine="compiled")
+        init = run.SwarmAgents.__init__
+
+        def staged(self, *args, **kwargs):
+            init(self, *args, **kwargs)
+            self.fuse = False
+
+        mp.setattr(run.SwarmAgents, "__init__", staged)
         slow = run_headless(lm, engine="compiled")
-    return fast, slow
+    return fast, fused, slow
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_the_compiled_loop_is_the_python_loop(case, monkeypatch):
-    fast, slow = _both(*CASES[case], monkeypatch)
+    fast, fused, slow = _all(*CASES[case], monkeypatch)
     assert fast.arrays.keys() == slow.arrays.keys()
     for key in fast.arrays:
         if key == "wall":
             continue
         np.testing.assert_array_equal(fast.arrays[key], slow.arrays[key], err_msg=key)
+        np.testing.assert_array_equal(fused.arrays[key], slow.arrays[key], err_msg=key)
     for key in ("errors", "messages", "min_separation_m", "phase_spread_error_rad", "occluded_steps"):
-        assert fast.metrics[key] == slow.metrics[key], key
-    assert fast.events == slow.events
+        assert fast.metrics[key] == slow.metrics[key] == fused.metrics[key], key
+    assert fast.events == slow.events == fused.events
     if case == "circulant":  # 7 vehicles: the agents' oscillator reads the tables of f (kernel.TABLE_FROM)
         assert kernel.coupling_tables(7, None)[2][kernel.TABLE_FROM:].any()
     if case == "stopped":
@@ -68,9 +79,7 @@ def test_the_parallel_compiled_loop_is_the_serial_one(monkeypatch):
     name, overrides = CASES["circulant"]
     serial = run_headless(mission(name, duration=60, **overrides), engine="compiled")
     monkeypatch.setattr(kernel, "PARALLEL_FROM", 1)
-    fast, slow = _both(name, overrides, monkeypatch)
-    for key in serial.arrays:
-        if key == "wall":
-            continue
-        np.testing.assert_array_equal(fast.arrays[key], serial.arrays[key], err_msg=key)
-        np.testing.assert_array_equal(slow.arrays[key], serial.arrays[key], err_msg=key)
+    for got in _all(name, overrides, monkeypatch):  # the compiled loop, the fused steps, the stages
+        for key in serial.arrays:
+            if key != "wall":
+                np.testing.assert_array_equal(got.arrays[key], serial.arrays[key], err_msg=key)
