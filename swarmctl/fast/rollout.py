@@ -171,7 +171,7 @@ def _deliver(data, inbox, nbr, used, ok):  # pragma: no cover - compiled
 _update_kernel = kernel._update
 
 
-@njit(cache=_CACHE, error_model="numpy")
+@njit(cache=_CACHE, error_model="numpy", inline="always")  # inlined in _run: a call per step cost 5 %
 def _agents(k, delta, ranges, target, valid, prox, has_prox, has_prev, state, inbox, refused, nbr, used, screen,
             prepare_c, n_total, update_c, counts):  # pragma: no cover - compiled
     """SwarmAgents.step's agents and its perfect bus, for step k: agent.screen, prepare (and
@@ -212,7 +212,7 @@ def _agents(k, delta, ranges, target, valid, prox, has_prox, has_prev, state, in
     return state, refused, theta_k, accel, velocity, u_trac
 
 
-_agents_parallel = njit(cache=_CACHE, error_model="numpy")(
+_agents_parallel = njit(cache=_CACHE, error_model="numpy", inline="always")(
     kernel._twin(_agents, "_agents_parallel", _update_kernel=kernel._update_parallel))
 """_agents with the agents' update of kernel._update_parallel (for batches from kernel.PARALLEL_FROM)."""
 
