@@ -151,14 +151,6 @@ MAX_VELOCITY_MS = 1.0e3
 """Largest plausible velocity component (m/s)."""
 
 
-def plausible_state(ned: Vec3, vel: Vec3) -> bool:
-    """Every coordinate finite and within the plausible bounds (NaN compares false, so it fails too)."""
-    x, y, z = ned
-    a, b, c = vel
-    p, v = MAX_POSITION_M, MAX_VELOCITY_MS
-    return -p <= x <= p and -p <= y <= p and -p <= z <= p and -v <= a <= v and -v <= b <= v and -v <= c <= v
-
-
 def plausible_home(home: HomePosition) -> bool:
     """Latitude/longitude on the globe, altitude within -1 km .. 100 km AMSL."""
     return -90.0 <= home.lat_deg <= 90.0 and -180.0 <= home.lon_deg <= 180.0 and -1e3 <= home.alt_amsl_m <= 1e5

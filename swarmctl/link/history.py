@@ -114,7 +114,8 @@ def _stamp(f, row, t):  # pragma: no cover - compiled
 def put_position(f, row, t, x, y, z, vx, vy, vz):  # pragma: no cover - compiled
     """A position (NED m) and velocity (NED m/s) at vehicle time t: KEPT, SAME (that instant is there, e.g.
     from ODOMETRY and LOCAL_POSITION_NED) or REJECTED (a coordinate non-finite or beyond the plausible bounds,
-    :func:`~.decode.plausible_state`). A time before the newest one empties the ring: the vehicle rebooted."""
+    ``decode.MAX_POSITION_M`` and ``MAX_VELOCITY_MS``). A time before the newest one empties the ring: the
+    vehicle rebooted."""
     p, v = dec.MAX_POSITION_M, dec.MAX_VELOCITY_MS
     if not (-p <= x <= p and -p <= y <= p and -p <= z <= p and -v <= vx <= v and -v <= vy <= v and -v <= vz <= v):
         return REJECTED
@@ -342,13 +343,6 @@ class History:
         """(n, WIDTH): the rows (zeros until written: the pages are mapped on first touch)."""
         self.f[:, STEP] = -1.0
         self.f[:, NEWEST] = -1.0
-
-    def __len__(self) -> int:
-        return int(self.f.shape[0])
-
-    def steps(self) -> NDArray[np.float64]:
-        """(n,): each row's latest SWARM_STEP (-1: none), a copy."""
-        return self.f[:, STEP].copy()
 
 
 def shared(telemetry: Any) -> tuple[NDArray[np.float64], list[int]] | None:
