@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -186,6 +187,13 @@ class Dashboard:
               wall: FloatArray | None = None) -> None:
         """Send recorded steps k0 .. k0 + T - 1: ``a`` the recorder's arrays and ``series`` the error
         series cut to those steps, ``wall`` their Unix times (s) for real-time flights."""
+        for _ in self.step_parts(a, series, k0, wall):
+            pass
+
+    def step_parts(self, a: dict[str, FloatArray], series: dict[str, FloatArray], k0: int,
+                   wall: FloatArray | None = None) -> Iterator[None]:
+        """:meth:`steps` one entity at a time: it pauses (yields) after each send, so that a loop can
+        spread the work over the idle time of several ticks; the steps are sent when it is exhausted."""
         rr, s, emit = self._rr, self.scene, self._emit
         count, n = a["theta"].shape
         if count == 0:
@@ -209,30 +217,42 @@ class Dashboard:
             emit(path, rr.Scalars, index, [table.shape[1]] * count, scalars=table.reshape(-1))
 
         points("world/vehicles", p)
+        yield
         points("world/target/estimates", est)
+        yield
         if np.isfinite(a["p0"]).any():
             points("world/target/true", a["p0"])
+            yield
         centre = est.mean(axis=1)  # (T, 2): the swarm's mean estimate of the target
         strips("world/formation/circle", centre[:, None, :] + s.radius_m * CIRCLE[None], [1] * count)
+        yield
         points("world/formation/desired", est + s.radius_m * np.stack([np.cos(a["theta"]), np.sin(a["theta"])], -1))
+        yield
         vec = a["accel"] if s.setpoint == "acceleration" else a["vel_sp"]
         emit("world/setpoints", rr.Arrows2D, index, per_n, origins=p.reshape(-1, 2), vectors=vec.reshape(-1, 2))
+        yield
         if len(self._edges):
             e = self._edges
             strips("world/links", np.stack([p[:, e[:, 0]], p[:, e[:, 1]]], axis=2).reshape(-1, 2, 2),
                    [len(e)] * count)
+            yield
         self._blocked(a, strips)
+        yield
         self._trails(p, k, wall)
+        yield
         for name in (*SERIES, "min_separation"):
             if name in series and np.isfinite(series[name]).any():  # a flight knows the truth only at its end
                 scalars(f"errors/{name}", series[name])
                 self._sent_series.add(name)
+                yield
         if self._slots.size:
             true_pij = p[:, :, None, :] - p[:, s.nbr, :]
             rel = np.linalg.norm(a["p_hat"] - true_pij, axis=-1).reshape(count, -1)[:, self._slots]
             if np.isfinite(rel).any():
                 scalars("vehicles/relative_localization", rel)
+                yield
         scalars("vehicles/control_effort", np.linalg.norm(a["accel"], axis=-1))
+        yield
         scalars("vehicles/saturation", np.linalg.norm(a["u_trac"], axis=-1) / s.u_max)
         self.steps_sent = k0 + count
 

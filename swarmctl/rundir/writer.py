@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -107,6 +107,10 @@ FLUSH_S = 0.5
 """Wall seconds between two flushes of the incremental files (a kill loses at most this much)."""
 
 
+PART_VALUES = 500
+"""Values of timeseries.csv formatted between two pauses of :meth:`RunWriter.row_parts` (about 0.2 ms)."""
+
+
 def _format_rows(table: FloatArray) -> str:
     # One format string per row: savetxt's per-value Python loop is several times slower.
     if table.shape[0] == 0:
@@ -159,9 +163,19 @@ class RunWriter:
 
     def rows(self, arrays: dict[str, FloatArray], series: dict[str, FloatArray]) -> None:
         """Append the next recorded steps (arrays and series cut to those steps)."""
+        for _ in self.row_parts(arrays, series):
+            pass
+
+    def row_parts(self, arrays: dict[str, FloatArray], series: dict[str, FloatArray]) -> Iterator[None]:
+        """:meth:`rows` a few rows at a time (about :data:`PART_VALUES` values), pausing (yielding) after each;
+        the steps are appended when it is exhausted."""
         table = timeseries_table(arrays, series, self.period_s, self.rows_written)
-        self._csv.write(_format_rows(table))
-        self.rows_written += table.shape[0]
+        per = max(1, PART_VALUES // max(1, table.shape[1]))
+        for r in range(0, table.shape[0], per):
+            part = table[r : r + per]
+            self._csv.write(_format_rows(part))
+            self.rows_written += part.shape[0]
+            yield
 
     def due(self) -> bool:
         """True when the last flush is :data:`FLUSH_S` old."""

@@ -78,6 +78,9 @@ enough for the interpolated odometry at the epochs; more is the largest share of
 (at 50 Hz, 10,000 packets/s for 200 vehicles)."""
 SPIN_S = 0.002
 """Lockstep: once one link has the next step, poll this long (wall s) for the others before sleeping."""
+OUTPUT_BUDGET_S = 0.25e-3
+"""Lockstep: wall seconds a tick spends on the run's output (timeseries.csv, the dashboard) after its
+setpoints are out, while the emulator steps (about 0.45 ms at n = 4); a send takes many ticks."""
 
 
 @dataclass(frozen=True)
@@ -942,12 +945,14 @@ def run_fly(
         rows: list[Any] = [(), -math.inf]
         """The vehicle table and the flight time it was made (rebuilt twice a flight second)."""
 
+        output_budget = math.inf if realtime else OUTPUT_BUDGET_S
+
         def on_tick() -> None:
             now = clock.now()
             if not sim0:
                 sim0.append(loop.flight_time())
                 wall0.append(now)
-            out.poll()
+            out.poll(budget_s=output_budget)
             if loop.flight_time() - rows[1] >= 0.5:
                 rows[:] = [vehicle_rows(vehicles, now, cfg), loop.flight_time()]
                 out.status(status_markdown(rows[0]), max(0, out.sent - 1))

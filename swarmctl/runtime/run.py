@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -282,6 +282,8 @@ class RunOutput:
         self.monitor: list[dict[str, Any]] = []
         """The monitors' events sent so far (separation, visibility), stamped when they happened."""
         self._last = -math.inf
+        self._job: Iterator[None] | None = None
+        """The send in progress (see :meth:`poll`)."""
 
     def event(self, ev: dict[str, Any]) -> None:
         """One event of the run, written through at once."""
@@ -290,17 +292,35 @@ class RunOutput:
         if self.dashboard is not None:
             self.dashboard.event(ev)
 
-    def poll(self, force: bool = False) -> None:
-        """Send the new steps if ``interval_s`` has passed (or ``force``)."""
+    def poll(self, force: bool = False, budget_s: float = math.inf) -> None:
+        """Send the new steps if ``interval_s`` has passed (or ``force``: everything recorded so far).
+
+        A send runs in parts: with a ``budget_s`` (wall seconds) this call stops after the part that
+        used it up, and the next calls carry on (a lockstep flight spends the time it waits for the
+        emulator on it, instead of stalling the emulator for the whole send).
+        """
         if self.writer is None and self.dashboard is None:
             return
-        now = self.wall_clock()
-        if not force and now - self._last < self.interval_s:
-            return
-        self._last = now
+        start = self.wall_clock()
+        if self._job is None:
+            if not force and start - self._last < self.interval_s:
+                return
+            self._last = start
+            self._job = self._send()
+        end = math.inf if force else start + budget_s
+        for _ in self._job:
+            if self.wall_clock() >= end:
+                return
+        self._job = None
+        if force and self.agents.rec.count > self.sent:  # recorded while the job ran: send them too
+            self.poll(force=True)
+
+    def _send(self) -> Iterator[None]:
+        """One send (see :meth:`poll`), pausing between its parts: the steps recorded when it starts."""
         rec, k0 = self.agents.rec, self.sent
-        if rec.count > k0:
-            a = {k: v[k0:rec.count] for k, v in rec.arrays.items()}
+        k1 = rec.count
+        if k1 > k0:
+            a = {k: v[k0:k1] for k, v in rec.arrays.items()}
             params = self.agents.params
             series = mx.error_series(a, params.nbr, params.edge_slots, self.radius)
             events = mx.separation_events(a["theta"], self.radius, self.safe, self.loaded.mission.period, k0=k0,
@@ -309,14 +329,15 @@ class RunOutput:
             events += mx.visibility_events(a["visible"], self.loaded.mission.period, k0=k0, before=self._seen)
             self._seen = a["visible"][-1] > 0.5
             events.sort(key=lambda ev: ev["step"])
+            yield
             if self.writer is not None:
-                self.writer.rows(a, series)
+                yield from self.writer.row_parts(a, series)
             for ev in events:
                 self.event(ev)
             self.monitor += events
             if self.dashboard is not None:
-                self.dashboard.steps(a, series, k0, a["wall"] if self.realtime else None)
-            self.sent = rec.count
+                yield from self.dashboard.step_parts(a, series, k0, a["wall"] if self.realtime else None)
+            self.sent = k1
         if self.writer is not None:
             self.writer.flush()
 
