@@ -13,6 +13,7 @@ same numbers.
 from __future__ import annotations
 
 import math
+import operator
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -218,6 +219,49 @@ _agents_parallel = njit(cache=_CACHE, error_model="numpy", inline="always")(
 
 
 @njit(cache=_CACHE, error_model="numpy")
+def _agents_into(k, delta, ranges, target, valid, prox, has_prox, has_prev, state, inbox, refused, nbr, used, screen,
+                 prepare_c, n_total, update_c, counts, out):  # pragma: no cover - compiled
+    """_agents with its results copied into arrays the caller made, ``out``: (the next state's 19 arrays
+    in _state's order, theta_k, velocity, u_trac); the refusal counts into ``refused`` and accel is the
+    state's u_prev. Each new array handed back to Python costs about a microsecond, more than the
+    agents' arithmetic at n = 4."""
+    st, refused_k, theta_k, accel, velocity, u_trac = _agents(
+        k, delta, ranges, target, valid, prox, has_prox, has_prev, state, inbox, refused, nbr, used, screen,
+        prepare_c, n_total, update_c, counts)
+    s_out, theta_o, velocity_o, u_trac_o = out
+    (x, cov, u_prev, initialised, theta, pending, phase_theta, phase_stamp, seq, p_hat, gamma, d_prev,
+     rlse_stamp, hist, ind_var, prox_o, x_bar, cov_bar, p_ij) = s_out
+    x[:] = st[0]
+    cov[:] = st[1]
+    u_prev[:] = st[2]
+    initialised[:] = st[3]
+    theta[:] = st[4]
+    pending[:] = st[5]
+    phase_theta[:] = st[6]
+    phase_stamp[:] = st[7]
+    seq[:] = st[8]
+    p_hat[:] = st[9]
+    gamma[:] = st[10]
+    d_prev[:] = st[11]
+    rlse_stamp[:] = st[12]
+    hist[:] = st[13]
+    ind_var[:] = st[14]
+    prox_o[:] = st[15]
+    x_bar[:] = st[16]
+    cov_bar[:] = st[17]
+    p_ij[:] = st[18]
+    refused[:] = refused_k
+    theta_o[:] = theta_k
+    velocity_o[:] = velocity
+    u_trac_o[:] = u_trac
+
+
+_agents_parallel_into = njit(cache=_CACHE, error_model="numpy")(
+    kernel._twin(_agents_into, "_agents_parallel_into", _agents=_agents_parallel))
+"""_agents_into with _agents_parallel."""
+
+
+@njit(cache=_CACHE, error_model="numpy")
 def _run(k0, k1, limit, world, draws, sensing, state, inbox, refused, screen, prepare_c, n_total, update_c,
          rec):
     # pragma: no cover - compiled
@@ -311,20 +355,46 @@ def fused(agents: SwarmAgents) -> bool:
             and not agents.message_faults)
 
 
+_NO_PROXIMITY = np.empty((1, 1, 2))
+"""The proximity argument of a step without one (never read)."""
+
+
+def _outputs(agents: SwarmAgents, state: tuple[Any, ...], prox: np.ndarray) -> tuple[Any, ...]:
+    """Arrays for :func:`_agents_into` to write the next step into, sharing none with ``state`` (the current
+    one's; ``prox`` the step's proximity argument): two sets, taken in turn, so that the state a step
+    replaces stays intact until the step after (the AgentState of two steps ago is overwritten: nothing
+    keeps one that long). A set is (the 19 state arrays, theta_k, velocity, u_trac)."""
+
+    def fresh() -> tuple[Any, ...]:
+        n = agents.params.batch
+        arrays = tuple(np.empty_like(prox if i == 15 else a) for i, a in enumerate(state))
+        return arrays, np.empty(n), np.empty((n, 2)), np.empty((n, 2))
+
+    sets = agents.fused_outputs
+    if sets is None or sets[0][0][15].shape != prox.shape:
+        sets = agents.fused_outputs = [fresh(), fresh()]
+    for out in sets:
+        if not any(map(operator.is_, out[0], state)):  # a field's array stays in its field
+            return out
+    return fresh()  # a state made of both sets (stage-by-stage steps in between)
+
+
 def _step(agents: SwarmAgents, meas: core.Measurements) -> tuple[Any, ...]:
-    """_agents on the agents' state and a copy of their inbox (nothing is written): (state, inbox, refusal
-    counts, bus counts, theta_k, accel, velocity, u_trac)."""
-    p, s, bus = agents.params, agents.state, agents.bus
+    """_agents on the agents' state and a copy of their inbox (the state is not written): (state, inbox,
+    refusal counts, bus counts, theta_k, accel, velocity, u_trac)."""
+    p, s = agents.params, agents.state
     has_prox = meas.proximity is not None
-    prox = meas.proximity if has_prox else np.empty((1, 1, 2))
+    prox = meas.proximity if has_prox else _NO_PROXIMITY
     refused = np.zeros(p.batch, dtype=np.int64) if agents.refused is None else agents.refused.copy()
-    inbox = bus.inbox.data.copy()  # states and inboxes are shared, never written in place
+    inbox = agents.bus.inbox.data.copy()  # states and inboxes are shared, never written in place
     counts = np.zeros(4, dtype=np.int64)
-    fn = _agents_parallel if kernel.update_kernel(p.batch) is kernel._update_parallel else _agents
-    out, refused, theta_k, accel, velocity, u_trac = fn(
-        s.k, meas.delta, meas.ranges, meas.target, meas.target_valid, prox, has_prox, s.proximity is not None,
-        _state(s, s.proximity), inbox, refused, p.nbr, p.nbr_used, *agents.fused_constants(), counts)
-    return out, inbox, refused, counts, theta_k, accel, velocity, u_trac
+    state = _state(s, s.proximity)
+    out = _outputs(agents, state, prox)
+    fn = _agents_parallel_into if kernel.update_kernel(p.batch) is kernel._update_parallel else _agents_into
+    fn(s.k, meas.delta, meas.ranges, meas.target, meas.target_valid, prox, has_prox, s.proximity is not None,
+       state, inbox, refused, p.nbr, p.nbr_used, *agents.fused_constants(), counts, out)
+    new, theta_k, velocity, u_trac = out
+    return new, inbox, refused, counts, theta_k, new[2], velocity, u_trac
 
 
 def warm_up(agents: SwarmAgents, meas: core.Measurements) -> None:
@@ -335,7 +405,7 @@ def warm_up(agents: SwarmAgents, meas: core.Measurements) -> None:
 def step(agents: SwarmAgents, meas: core.Measurements) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One step of every agent (screen, prepare, the bus, update) in one compiled call, as
     ``SwarmAgents.step`` runs it stage by stage (:func:`fused` says when it may); the agents and the bus
-    move on. Returns (theta_k, accel, velocity, u_trac)."""
+    move on. Returns (theta_k, accel, velocity, u_trac), valid until the step after next."""
     p, s, bus = agents.params, agents.state, agents.bus
     out, inbox, refused, counts, theta_k, accel, velocity, u_trac = _step(agents, meas)
     agents.state = _agent_state(out, s.k + 1, s, meas.proximity is not None)

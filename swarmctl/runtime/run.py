@@ -105,11 +105,17 @@ class SwarmAgents:
         """Run a step's stages in one compiled call where :func:`~swarmctl.fast.rollout.fused` allows it (the
         same numbers; tests switch it off to compare)."""
         self._fused_constants: tuple[Any, ...] | None = None
+        self._fusable: bool | None = None
+        self.fused_outputs: list[tuple[Any, ...]] | None = None
+        """The arrays the fused steps write into, in turn (:func:`~swarmctl.fast.rollout.step`)."""
 
     @property
     def _fused(self) -> bool:
-        return (self.fuse and not self._loss and not self._late and rollout is not None
-                and rollout.fused(self))
+        if not self.fuse or self._loss or self._late or rollout is None:
+            return False
+        if self._fusable is None:  # what it asks of the engine and the bus does not change in a run
+            self._fusable = rollout.fused(self)
+        return self._fusable
 
     def fused_constants(self) -> tuple[Any, ...]:
         """The compiled step's constants (:mod:`swarmctl.fast.rollout`), made once."""
