@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import selectors
 import socket
@@ -90,6 +91,12 @@ COALESCE_MIN_S = 0.0003
 COALESCE_MIN_ACKS = 8
 COALESCE_MAX_S = 0.003
 COALESCE_SHRINK = 0.8  # the burst's guess after a pause that was long enough
+# While its clients answer within this (wall s, their typical answer: SPIN_SMOOTHING), the lockstep wait
+# polls without sleeping for that long before it blocks: a sleeping process costs its client a wake-up
+# (a few tens of µs in a virtual machine, each way) that is as long as the whole answer at n = 4. Slower
+# clients (a large swarm, a loaded machine) get the blocking wait: the spin would only burn their core.
+SPIN_S = 0.002
+SPIN_SMOOTHING = 0.1  # weight of the newest wait in the typical wait
 # Battery model: a 4S LiPo whose voltage follows the remaining charge linearly between PX4's default
 # BAT_V_EMPTY and BAT_V_CHARGED per cell (16.2 V full, as reported before the battery was modelled).
 BAT_CELLS = 4
@@ -524,6 +531,8 @@ class Emulator:
         """Wall time the first ack of the step waited for arrived (None: none yet)."""
         self._ack_burst_s = 0.0
         """Wall s from the first to the last ack of the previous lockstep step."""
+        self._ack_wait_s = 0.0
+        """The clients' typical answer, wall s: :meth:`_lockstep_wait`'s time, smoothed (SPIN_SMOOTHING)."""
         self._dirty: list[int] = []
         self._staged: list[tuple[MessageSpec, np.ndarray, np.ndarray, np.ndarray]] = []
         """Payload rows queued by :meth:`_stage`, framed together by :meth:`_commit`."""
@@ -1491,6 +1500,7 @@ class Emulator:
         timeout = self.config.ack_timeout_s
         coalesced = False  # paused once for the burst of acks
         waited = False  # and still had to wait after the pause
+        spin_until = start + SPIN_S if self._ack_wait_s < SPIN_S else start
         try:
             while True:
                 with self._lock:
@@ -1523,6 +1533,10 @@ class Emulator:
                     first = self._first_ack_wall
                     if coalesced:
                         waited = True
+                if time.monotonic() < spin_until:
+                    os.sched_yield()
+                    self._service_io(0.0)
+                    continue
                 if (not coalesced and first is not None and self._ack_burst_s >= COALESCE_MIN_S
                         and self._unacked >= COALESCE_MIN_ACKS):
                     # The step's acks are arriving, one client datagram after another: instead of waking for
@@ -1538,6 +1552,7 @@ class Emulator:
                 self._service_io(next_check - time.monotonic())
         finally:
             self._wait_k = -1
+            self._ack_wait_s += SPIN_SMOOTHING * (time.monotonic() - start - self._ack_wait_s)
 
     def _heartbeat_keepalive(self, now: float) -> None:
         """While lockstep time stands still, keep 1 Hz heartbeats going so clients stay connected."""

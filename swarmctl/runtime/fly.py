@@ -77,7 +77,12 @@ REALTIME_POSITION_HZ = 20.0
 enough for the interpolated odometry at the epochs; more is the largest share of the ground's intake
 (at 50 Hz, 10,000 packets/s for 200 vehicles)."""
 SPIN_S = 0.002
-"""Lockstep: once one link has the next step, poll this long (wall s) for the others before sleeping."""
+"""Lockstep: how long (wall s) a wait for the next step polls without sleeping before it blocks: from the
+start of the wait while the emulator answers within it (its typical answer, SPIN_SMOOTHING), else once one
+link has the step (the emulator sends a step's datagrams back to back). A sleeping process costs the
+sender a wake-up, each way a few tens of µs in a virtual machine: as long as the emulator's step at n = 4."""
+SPIN_SMOOTHING = 0.1
+"""Weight of the newest wait in the emulator's typical answer."""
 OUTPUT_BUDGET_S = 0.25e-3
 """Lockstep: wall seconds a tick spends on the run's output (timeseries.csv, the dashboard) after its
 setpoints are out, while the emulator steps (about 0.45 ms at n = 4); a send takes many ticks."""
@@ -312,6 +317,8 @@ class LockstepLoop(_Loop):
         self.step_timeout_s = step_timeout_s
         self.step = -1
         self.t_us = 0
+        self.answer_s = 0.0
+        """The emulator's typical answer to our acknowledgement (wall s): :meth:`wait_step`'s time, smoothed."""
 
     def flight_time(self) -> float:
         return self.t_us * 1e-6
@@ -356,19 +363,19 @@ class LockstepLoop(_Loop):
         """Block until every link heard the same SWARM_STEP newer than ``last``; returns it."""
         tels = [v.tel for v in self.vehicles]
         repeats = [t.step_repeats for t in tels]
-        deadline = self.clock.now() + self.step_timeout_s
-        next_check = self.clock.now() + 0.5
-        spin_until: float | None = None
+        start = self.clock.now()
+        deadline = start + self.step_timeout_s
+        next_check = start + 0.5
+        spin_until = start + SPIN_S if self.answer_s < SPIN_S else None
         self.poll(0.0)
         while True:
             steps = self.steps()
             lo = min(steps)
             if lo > last and lo == max(steps):
+                self.answer_s += SPIN_SMOOTHING * (self.clock.now() - start - self.answer_s)
                 return int(lo)
             if max(steps) > last and spin_until is None:
-                # The emulator sends a step's datagrams back to back: poll for the rest instead of
-                # sleeping (a sleep and wake-up per datagram costs more than the wait itself).
-                spin_until = self.clock.now() + SPIN_S
+                spin_until = self.clock.now() + SPIN_S  # the rest of the step's datagrams are on their way
             if spin_until is not None and self.clock.now() < spin_until:
                 os.sched_yield()
                 self.poll(0.0)

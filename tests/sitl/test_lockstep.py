@@ -72,10 +72,12 @@ def test_silent_client_is_dropped_after_the_timeout(make_emulator: MakeEmu, make
         silent.send("SWARM_STEP_ACK", step=0, target_system=1, target_component=1)
         emu.poll(0.0)
         assert emu.registered_clients() == [(0, 77, 5), (0, 201, 1)]
-        start = time.monotonic()
+        start, cpu = time.monotonic(), time.thread_time()
         emu.advance(0.1)
         first_step = time.monotonic() - start
         assert 0.5 <= first_step < 1.5
+        # The wait polls without sleeping for SPIN_S at most, then blocks: the silent client costs no core.
+        assert time.thread_time() - cpu < 0.25 * first_step
         assert emu.registered_clients() == [(0, 201, 1)] and emu.stats.dropped_clients == 1
         start = time.monotonic()
         emu.advance(0.5)
