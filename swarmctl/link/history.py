@@ -272,24 +272,19 @@ def newest_at(f, row, ring, t, period, valid_only):  # pragma: no cover - compil
 
 
 @_jit()
-def sample(f, rows, epochs, period, peers, active, proximity):  # pragma: no cover - compiled
-    """Every vehicle's measurements at its epoch, in one pass: ``rows`` (n,) history rows, ``epochs`` (n,)
-    vehicle µs, ``period`` µs, ``peers`` (n, d) the sysid of each measured neighbour (-1: none), ``active``
-    (n,) bool (inactive ones get NaN), ``proximity``: fill ``prox``.
-
-    Returns delta (n, 2) the odometry over the last period, NED m; ranges (n, d) m; target (n, 2) the vehicle
-    minus the target (minus the camera's vector), m; valid (n,); prox (n, 72, 2) (or (0, 72, 2)); state (n, 6)
-    position and velocity at the epoch, NED (NaN: unknown); missing (2,) the deltas and ranges not there.
-    """
+def sample_into(f, rows, epochs, period, peers, active, proximity, delta, ranges, target, valid, prox, state,
+                missing):  # pragma: no cover - compiled
+    """:func:`sample` into arrays the caller made, of the shapes it returns (overwritten whole): handing new
+    arrays back to Python costs about a microsecond each, a lockstep flight samples every step."""
     n, d = peers.shape
     nan = np.nan
-    delta = np.full((n, 2), nan)
-    ranges = np.full((n, d), nan)
-    target = np.full((n, 2), nan)
-    valid = np.zeros(n, np.bool_)
-    prox = np.full((n if proximity else 0, SECTORS, 2), nan)
-    state = np.full((n, 6), nan)
-    missing = np.zeros(2, np.int64)
+    delta[:] = nan
+    ranges[:] = nan
+    target[:] = nan
+    valid[:] = False
+    prox[:] = nan
+    state[:] = nan
+    missing[:] = 0
     a = np.empty(6)
     b = np.empty(6)
     got = np.empty((PEERS * LENGTHS[RNG], 4))
@@ -329,7 +324,30 @@ def sample(f, rows, epochs, period, peers, active, proximity):  # pragma: no cov
                 for j in range(SECTORS):
                     prox[i, j, 0] = f[r, c + 2 + 2 * j]
                     prox[i, j, 1] = f[r, c + 3 + 2 * j]
+
+
+@_jit()
+def sample(f, rows, epochs, period, peers, active, proximity):  # pragma: no cover - compiled
+    """Every vehicle's measurements at its epoch, in one pass: ``rows`` (n,) history rows, ``epochs`` (n,)
+    vehicle µs, ``period`` µs, ``peers`` (n, d) the sysid of each measured neighbour (-1: none), ``active``
+    (n,) bool (inactive ones get NaN), ``proximity``: fill ``prox``.
+
+    Returns delta (n, 2) the odometry over the last period, NED m; ranges (n, d) m; target (n, 2) the vehicle
+    minus the target (minus the camera's vector), m; valid (n,); prox (n, 72, 2) (or (0, 72, 2)); state (n, 6)
+    position and velocity at the epoch, NED (NaN: unknown); missing (2,) the deltas and ranges not there.
+    """
+    out = sample_buffers(peers.shape[0], peers.shape[1], proximity)
+    delta, ranges, target, valid, prox, state, missing = out
+    sample_into(f, rows, epochs, period, peers, active, proximity, delta, ranges, target, valid, prox, state,
+                missing)
     return delta, ranges, target, valid, prox, state, missing
+
+
+@_jit()
+def sample_buffers(n, d, proximity):  # pragma: no cover - compiled
+    """New arrays for :func:`sample_into`: (delta, ranges, target, valid, prox, state, missing)."""
+    return (np.empty((n, 2)), np.empty((n, d)), np.empty((n, 2)), np.zeros(n, np.bool_),
+            np.empty((n if proximity else 0, SECTORS, 2)), np.empty((n, 6)), np.zeros(2, np.int64))
 
 
 # ---------------------------------------------------------------------------------------- Python side
@@ -415,10 +433,12 @@ def proximity_sample(r: NDArray[np.float64], c: int) -> dec.ProximitySample:
 
 
 def warm_up() -> None:
-    """Compile :func:`sample` (the only function without a fixed signature) before a flight needs it."""
+    """Compile :func:`sample` and :func:`sample_into` (the functions without a fixed signature) before a flight
+    needs them."""
     h = History(1)
-    sample(h.f, np.zeros(1, np.int64), np.zeros(1, np.int64), 100_000.0, np.zeros((1, 1), np.int64),
-           np.ones(1, np.bool_), True)
-    sample(h.f, np.zeros(1, np.int64), np.zeros(1, np.int64), 100_000.0, np.zeros((1, 1), np.int64),
-           np.ones(1, np.bool_), False)
+    for proximity in (True, False):
+        args = (h.f, np.zeros(1, np.int64), np.zeros(1, np.int64), 100_000.0, np.zeros((1, 1), np.int64),
+                np.ones(1, np.bool_), proximity)
+        sample(*args)
+        sample_into(*args, *sample_buffers(1, 1, proximity))
 

@@ -547,6 +547,9 @@ class Formation:
         self._history = None if together is None else together[0]
         """The vehicles' one history array (None: each has its own)."""
         self._rows = np.array([v.tel.row for v in vehicles], dtype=np.int64)
+        shape = (n, self.nbr.shape[1], self.proximity)
+        self._samples = [history.sample_buffers(*shape), history.sample_buffers(*shape)]
+        self._turn = 0
         self._peers = np.full(self.nbr.shape, -1, dtype=np.int64)
         """Per vehicle and neighbour slot, the sysid whose range the agents take (-1: none); set by start()."""
 
@@ -613,8 +616,12 @@ class Formation:
         alive = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         at = np.asarray(epochs, dtype=np.int64)
         if self._history is not None:
-            got = history.sample(self._history, self._rows, at, float(self.period_us), self._peers, alive,
-                                 self.proximity)
+            # Into arrays made once, two sets in turn: what the agents keep of a step (its proximity
+            # reading) stays intact through the next one.
+            self._turn ^= 1
+            got = self._samples[self._turn]
+            history.sample_into(self._history, self._rows, at, float(self.period_us), self._peers, alive,
+                                self.proximity, *got)
         else:  # histories of their own: one call per vehicle
             parts = [history.sample(v.tel.history.f, np.array([v.tel.row]), at[i : i + 1], float(self.period_us),
                                     self._peers[i : i + 1], alive[i : i + 1], self.proximity)
