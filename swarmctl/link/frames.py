@@ -40,6 +40,7 @@ HEADER_V1 = 6
 
 _HEAD = struct.Struct("<BBBBBBHB")
 """A MAVLink 2 header after the magic byte: length, flags, seq, sysid, compid, msgid (24 bit)."""
+_CRC = struct.Struct("<H")
 
 
 def _crc16() -> Any:
@@ -106,6 +107,8 @@ class Frame(Packet):
 class _Layout:
     name: str
     crc_extra: int
+    extra: bytes
+    """``crc_extra`` as the byte the CRC ends with."""
     size: int
     unpack: Any
     pack: Any
@@ -166,6 +169,7 @@ class FrameCodec:
             layout = _Layout(
                 str(cls.msgname),
                 int(cls.crc_extra),
+                bytes((int(cls.crc_extra),)),
                 int(cls.unpacker.size),
                 cls.unpacker.unpack,
                 cls.unpacker.pack,
@@ -197,11 +201,11 @@ class FrameCodec:
                     values.append(value)
         payload = layout.pack(*values).rstrip(b"\0") or b"\0"  # MAVLink 2 truncation keeps one byte
         signer = self.signer
-        head = _HEAD.pack(len(payload), 0 if signer is None else 1, 0, self.seq, self.sysid, self.compid,
-                          msgid & 0xFFFF, msgid >> 16)
-        self.seq = (self.seq + 1) & 0xFF
-        crc = self._crc(head + payload + bytes((layout.crc_extra,)))
-        frame = b"\xfd" + head + payload + crc.to_bytes(2, "little")
+        seq = self.seq
+        self.seq = (seq + 1) & 0xFF
+        body = _HEAD.pack(len(payload), 0 if signer is None else 1, 0, seq, self.sysid, self.compid, msgid & 0xFFFF,
+                          msgid >> 16) + payload
+        frame = b"\xfd" + body + _CRC.pack(self._crc(body + layout.extra))
         return frame if signer is None else frame + signer.signature(frame)
 
     def split(self, data: bytes) -> list[Frame] | None:
@@ -226,7 +230,7 @@ class FrameCodec:
             if layout is None:
                 return None
             body_end = i + HEADER + plen
-            if crc(data[i + 1 : body_end] + bytes((layout.crc_extra,))) != (
+            if crc(data[i + 1 : body_end] + layout.extra) != (
                 data[body_end] | data[body_end + 1] << 8
             ):
                 return None
@@ -325,7 +329,7 @@ class FrameCodec:
                 start = i + HEADER_V1
                 seq, sysid, compid = data[i + 2], data[i + 3], data[i + 4]
             body_end = start + plen
-            if crc(data[i + 1 : body_end] + bytes((layout.crc_extra,))) != data[body_end] | data[body_end + 1] << 8:
+            if crc(data[i + 1 : body_end] + layout.extra) != data[body_end] | data[body_end + 1] << 8:
                 self.bad_crc += 1
                 i += 1
                 continue

@@ -26,7 +26,7 @@ from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, Mess
 from .frames import FrameCodec
 from .signing import Signer, SigningConfig, Verifier, crc_extras, now_timestamp
 from .tlog import TlogWriter
-from .transport import MemoryTransport, StreamTransport, Transport, datagrams, open_transport
+from .transport import MAX_DATAGRAM, MemoryTransport, StreamTransport, Transport, datagrams, open_transport
 from .url import LinkUrl, parse_url
 
 MAV_AUTOPILOT_INVALID = 8
@@ -137,8 +137,12 @@ class MavlinkLink:
             ]
         if self._tlog is not None:
             self._tlog.write_many(packets)
+        size = sum(map(len, packets))
         self.stats.packets_out += len(packets)
-        self.stats.bytes_out += sum(len(p) for p in packets)
+        self.stats.bytes_out += size
+        if size <= MAX_DATAGRAM:  # what a tick sends a vehicle: one datagram
+            self.transport.write(b"".join(packets))
+            return
         for data in datagrams(packets):
             self.transport.write(data)
 

@@ -35,8 +35,7 @@ class TlogWriter:
 
     def write_many(self, packets: list[bytes]) -> None:
         """Log packets that arrived together (one time stamp, one write)."""
-        stamp = _STAMP.pack(self.stamp())
-        self._fh.write(b"".join(stamp + packet for packet in packets))
+        self._fh.write(_STAMP.pack(self.stamp()).join([b"", *packets]))  # stamp, packet, stamp, packet, ...
         self.packets += len(packets)
 
     def stamp(self) -> int:
