@@ -7,8 +7,10 @@ private loopback ports), as ``swarmctl fly`` does, and reports:
 
 * ``realtime_factor``: formation seconds simulated per wall second (metrics.json's figure; issue 3
   asks >= 50x for n = 4, aim 100x), and the same for the whole flight (takeoff and landing included);
-* the CPU of each side during the formation, per step (ms), from ``time.process_time`` in swarmctl and
-  ``/proc/<pid>/stat`` of the emulator;
+* the split of a step's wall time: swarmctl's own work, and its wait for the emulator (the emulator's step
+  and the transport both ways); and the CPU of each side during the formation, per step (ms), from
+  ``time.process_time`` in swarmctl and ``/proc/<pid>/stat`` of the emulator (each side polls without
+  sleeping while the other answers quickly, so at n = 4 both are busy all the time);
 * MAVLink packets per wall second during the formation (both directions), and per step.
 
 n = 4 is ``missions/track.yaml`` itself; larger n scale it like ``bench_headless.py`` (vehicles on a
@@ -61,6 +63,14 @@ def fly_once(path: Path, out: Path, shared_port: bool = False) -> dict[str, Any]
         "emulator_ms_per_step": None
         if cpu["emulator_formation_s"] is None
         else round(1e3 * cpu["emulator_formation_s"] / steps, 3),
+        # The wall split (the CPU times include each side's polling while it waits for the other): swarmctl's
+        # own work per step, and its wait for the emulator's step and the transport both ways.
+        "swarmctl_busy_ms_per_step": None
+        if cpu.get("swarmctl_waiting_formation_s") is None
+        else round(1e3 * (m["wall_s"] - cpu["swarmctl_waiting_formation_s"]) / steps, 3),
+        "waiting_ms_per_step": None
+        if cpu.get("swarmctl_waiting_formation_s") is None
+        else round(1e3 * cpu["swarmctl_waiting_formation_s"] / steps, 3),
         "packets_per_s": packets,
         "packets_per_step": round(packets * m["wall_s"] / steps, 1) if packets else None,
         "tracking_tail_mean_m": m["errors"]["tracking"]["tail_mean"] if m["errors"] else None,
@@ -115,7 +125,8 @@ def main() -> int:
             print(
                 f"n={n:3d}  {best['realtime_factor']:7.1f}x real time (runs: "
                 f"{', '.join(f'{r:.1f}' for r in best['realtime_factor_all_runs'])}; whole flight "
-                f"{best['flight_realtime_factor']:.1f}x)  CPU per step: swarmctl "
+                f"{best['flight_realtime_factor']:.1f}x)  wall per step: swarmctl {best['swarmctl_busy_ms_per_step']} "
+                f"ms, waiting for the emulator {best['waiting_ms_per_step']} ms; CPU per step: swarmctl "
                 f"{best['swarmctl_ms_per_step']} ms, emulator {best['emulator_ms_per_step']} ms  "
                 f"{best['packets_per_s']:.0f} packets/s "
                 f"({best['packets_per_step']} per step)",

@@ -7,7 +7,8 @@ Run: ``python benchmarks/run.py [--quick] [--only headless lockstep realtime das
   the same run its baselines: the Python loop with the compiled agents, and the numpy agents (n <= 64).
   The cost per agent and step, µs, is the loop's wall time per step over n.
 * **lockstep** (``swarmctl fly`` against the built-in emulator, n = 4, 16, 64): the real-time factor,
-  the CPU per step of swarmctl and of the emulator, MAVLink packets per second; the ratio to headless.
+  the wall time per step of swarmctl's work and of its wait for the emulator, the CPU per step of each
+  side, MAVLink packets per second; the ratio to headless.
 * **realtime** (``swarmctl fly --realtime``, 60 s of formation at 10 Hz, n rising): late ticks (a tick
   that starts more than T late), the p99 lateness, and the CPU per vehicle of each side. The largest n
   with zero late ticks and p99 <= 20 ms is the figure; the emulator and swarmctl share the 2 cores.
@@ -117,8 +118,9 @@ def lockstep(sizes: list[int], repeat: int, tmp: Path, headless_rows: list[dict[
                                               else round(h["realtime_factor"] / best["realtime_factor"], 1))
             rows.append(best)
             ratio = "" if h is None else f"; headless is {best['headless_over_lockstep']}x faster"
-            print(f"lockstep n={n:4d} ({best['ports']:>11})  {best['realtime_factor']:7.1f}x  swarmctl "
-                  f"{best['swarmctl_ms_per_step']} ms/step, emulator {best['emulator_ms_per_step']} ms/step, "
+            print(f"lockstep n={n:4d} ({best['ports']:>11})  {best['realtime_factor']:7.1f}x  wall per step: "
+                  f"swarmctl {best['swarmctl_busy_ms_per_step']} ms, waiting {best['waiting_ms_per_step']} ms; CPU: "
+                  f"swarmctl {best['swarmctl_ms_per_step']} ms/step, emulator {best['emulator_ms_per_step']} ms/step, "
                   f"{best['packets_per_s']:.0f} packets/s ({best['packets_per_step']}/step){ratio}", flush=True)
     return rows
 

@@ -183,6 +183,8 @@ class _Loop:
         self.next_heartbeat = -math.inf
         self.next_heartbeat_flight = -math.inf
         self.ticks = 0
+        self.intake_s = 0.0
+        """Wall s spent draining the links after a poll found data (the intake of what arrived)."""
         self.tick_wall: list[float] = []
         """Wall time spent in each tick's own work (ingest to send), s."""
         # One read for the swarm (this runs in the lockstep's spin): a view of the column of steps when
@@ -220,6 +222,7 @@ class _Loop:
             for key, _ in events:
                 for v in key.data:
                     v.tel.ingest(v.link.drain(), now)
+            self.intake_s += self.clock.now() - now
 
     def wait(self, timeout_s: float) -> None:
         self.poll(timeout_s)
@@ -319,6 +322,9 @@ class LockstepLoop(_Loop):
         self.t_us = 0
         self.answer_s = 0.0
         """The emulator's typical answer to our acknowledgement (wall s): :meth:`wait_step`'s time, smoothed."""
+        self.waited_s = 0.0
+        """Wall s spent in :meth:`wait_step` so far, its intake of the datagrams aside: the emulator's steps
+        and the transport both ways."""
 
     def flight_time(self) -> float:
         return self.t_us * 1e-6
@@ -363,7 +369,7 @@ class LockstepLoop(_Loop):
         """Block until every link heard the same SWARM_STEP newer than ``last``; returns it."""
         tels = [v.tel for v in self.vehicles]
         repeats = [t.step_repeats for t in tels]
-        start = self.clock.now()
+        start, intake = self.clock.now(), self.intake_s
         deadline = start + self.step_timeout_s
         next_check = start + 0.5
         spin_until = start + SPIN_S if self.answer_s < SPIN_S else None
@@ -372,7 +378,9 @@ class LockstepLoop(_Loop):
             steps = self.steps()
             lo = min(steps)
             if lo > last and lo == max(steps):
-                self.answer_s += SPIN_SMOOTHING * (self.clock.now() - start - self.answer_s)
+                waited = self.clock.now() - start
+                self.waited_s += waited - (self.intake_s - intake)
+                self.answer_s += SPIN_SMOOTHING * (waited - self.answer_s)
                 return int(lo)
             if max(steps) > last and spin_until is None:
                 spin_until = self.clock.now() + SPIN_S  # the rest of the step's datagrams are on their way
@@ -509,6 +517,8 @@ class Formation:
         """Vehicle 1's epoch of every step run, vehicle µs (the truth is looked up there)."""
         self.peer: list[list[int | None]] = []
         self.wall_start = math.nan
+        self.waited_start = math.nan
+        self.waited_end = math.nan
         self.wall_end = math.nan
         self.cpu_start = math.nan
         self.cpu_end = math.nan
@@ -585,6 +595,7 @@ class Formation:
                     self.epoch0[0] + self.period_us + tel.clock_offset_us
                 ) * 1e-6 + REALTIME_MARGIN_S
         self.wall_start = self.clock.now()
+        self.waited_start = self.waited_end = getattr(self.loop, "waited_s", math.nan)
         self.cpu_start = time.process_time()
         self.packets_start = self._packets()
         if self.child_cpu is not None:
@@ -659,6 +670,7 @@ class Formation:
             v.outbox.append(spec)
         self.flight_t.append(self.loop.flight_time())
         self.wall_end = self.clock.now()
+        self.waited_end = getattr(self.loop, "waited_s", math.nan)
         self.cpu_end = time.process_time()
         self.packets_end = self._packets()
         if k == self.steps - 1 and self.child_cpu is not None:
@@ -1047,6 +1059,11 @@ def run_fly(
         "swarmctl_formation_s": round(formation.cpu_end - formation.cpu_start, 6) if steps else None,
         "emulator_formation_s": child_cpu,
         "emulator_total_s": None if child is None or child.cpu_s is None else round(child.cpu_s, 6),
+        # Lockstep: the wall time swarmctl waited for the emulator's steps in the formation (their work and the
+        # transport both ways; its own intake of their datagrams aside). Its CPU time includes the polling part
+        # of those waits (SPIN_S).
+        "swarmctl_waiting_formation_s": round(formation.waited_end - formation.waited_start, 6)
+        if steps and isinstance(loop, LockstepLoop) else None,
     }
     metrics["loop"] = loop_stats(loop, m.period)
     if metrics["ground_truth"]:
