@@ -85,7 +85,7 @@ SPIN_SMOOTHING = 0.1
 """Weight of the newest wait in the emulator's typical answer."""
 OUTPUT_BUDGET_S = 0.25e-3
 """Lockstep: wall seconds a tick spends on the run's output (timeseries.csv, the dashboard) after its
-setpoints are out, while the emulator steps (about 0.45 ms at n = 4); a send takes many ticks."""
+setpoints are out, while the emulator steps (about 0.35 ms at n = 4); a send takes many ticks."""
 
 
 @dataclass(frozen=True)
