@@ -6,6 +6,7 @@ Assumption 1, Theorem 2) by :func:`consistency`, which reports the key path of e
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -427,6 +428,23 @@ class GeofenceConfig(Section):
     """m above home; only checked once the vehicle is airborne above it."""
     max_altitude: Annotated[Pos, Field(le=1e5)] | None = None
     """m above home."""
+
+    def outside(self, x: float, y: float, altitude: float) -> bool:
+        """(``x``, ``y``) world m, ``altitude`` m above home lie outside the keep-in region (the circle, the
+        polygon by the even-odd rule, or above ``max_altitude``; ``min_altitude`` needs the climb's history)."""
+        if self.circle is not None:
+            cx, cy = self.circle.center
+            if math.hypot(x - cx, y - cy) > self.circle.radius:
+                return True
+        if self.polygon is not None:
+            inside = False
+            pts = self.polygon
+            for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1], strict=True):
+                if (y0 > y) != (y1 > y) and x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+                    inside = not inside
+            if not inside:
+                return True
+        return self.max_altitude is not None and altitude > self.max_altitude
 
 
 class SafetyConfig(Section):

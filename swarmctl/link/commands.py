@@ -73,7 +73,12 @@ def px4_mode_name(custom_mode: int) -> str:
 
 @dataclass(frozen=True, slots=True)
 class CommandRequest:
-    """A MAV_CMD and its params (up to 7; missing ones are sent as NaN, "unset", as MAVSDK does)."""
+    """A MAV_CMD and its params (up to 7; missing ones are sent as 0).
+
+    NaN appears only where MAVLink gives it a meaning, "the current value", in a yaw or a location field
+    (PX4's NAV_TAKEOFF and NAV_LAND here: keep the heading, here): an unused field is 0, as MAVLink's command convention says. Real ArduCopter
+    SITL dies of a floating-point exception on a NaN in a field it compares (SET_MESSAGE_INTERVAL param 3,
+    COMPONENT_ARM_DISARM param 2), and on hardware it refuses the command."""
 
     command: int
     params: tuple[float, ...]
@@ -85,7 +90,7 @@ class CommandRequest:
 
 def command_long(target: VehicleAddress, request: CommandRequest, confirmation: int = 0) -> MessageSpec:
     """COMMAND_LONG for ``request``; ``confirmation`` counts the retries."""
-    p = tuple(float(x) for x in request.params) + (math.nan,) * (7 - len(request.params))
+    p = tuple(float(x) for x in request.params) + (0.0,) * (7 - len(request.params))
     fields = {
         "target_system": target.sysid,
         "target_component": target.compid,
@@ -107,13 +112,14 @@ def disarm(force: bool = False) -> CommandRequest:
 
 
 def takeoff(altitude_amsl_m: float) -> CommandRequest:
-    """Take off here to ``altitude_amsl_m``, m (PX4: param 7 is AMSL, notes G7)."""
+    """Take off here to ``altitude_amsl_m``, m (PX4: param 7 is AMSL): NaN yaw, latitude and longitude are
+    MAVLink's "current" (0 would be a place: 0 N, 0 E)."""
     nan = math.nan
-    return CommandRequest(MAV_CMD_NAV_TAKEOFF, (nan, 0.0, 0.0, nan, nan, nan, float(altitude_amsl_m)))
+    return CommandRequest(MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, nan, nan, nan, float(altitude_amsl_m)))
 
 
 def land() -> CommandRequest:
-    """Land here, keeping the heading (NaN yaw)."""
+    """Land here, keeping the heading: NaN yaw and location, MAVLink's "current"."""
     return CommandRequest(MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan))
 
 

@@ -106,9 +106,20 @@ class SysStatus:
 
 @dataclass(frozen=True, slots=True)
 class HomePosition:
+    """HOME_POSITION: the home geodetic (deg, m AMSL) and where it lies in the local NED frame (m)."""
+
     lat_deg: float
     lon_deg: float
     alt_amsl_m: float
+    local_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The home in LOCAL_POSITION_NED's frame. PX4's local origin is its home (0, 0, 0 here); ArduCopter's
+    is the EKF origin, and its home moves to where it is armed, so this moves with it."""
+
+    def origin_offset_m(self, ref_lat_deg: float, ref_lon_deg: float) -> tuple[float, float]:
+        """(north, east), m: the local frame's origin seen from (``ref_lat_deg``, ``ref_lon_deg``): the home's
+        offset less its local position, which a re-homing (ArduCopter arms) leaves unchanged."""
+        n, e = local_offset_m(self.lat_deg, self.lon_deg, ref_lat_deg, ref_lon_deg)
+        return n - self.local_ned[0], e - self.local_ned[1]
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,8 +132,47 @@ class BatteryStatus:
 
 @dataclass(frozen=True, slots=True)
 class StatusText:
+    """A STATUSTEXT, its chunks joined and its padding (NULs, PX4's trailing tab) stripped."""
+
     severity: int
     text: str
+
+
+STATUSTEXT_CHUNK = 50
+"""Characters in one STATUSTEXT: a longer text comes in chunks of one ``id``, the last one shorter."""
+
+
+class StatusTextJoiner:
+    """Joins MAVLink 2 STATUSTEXT chunks (same nonzero ``id``, ``chunk_seq`` 0, 1, ...) into one text.
+
+    A text is complete at a chunk shorter than 50 characters (or ending in NUL); an id whose next chunk
+    never comes is given out as far as it got once another id starts. ``id`` 0 is a text of one chunk.
+    """
+
+    def __init__(self) -> None:
+        self._id = 0
+        self._severity = 0
+        self._parts: list[str] = []
+
+    def add(self, severity: int, raw: str, text_id: int = 0, chunk_seq: int = 0) -> list[StatusText]:
+        """Feed one STATUSTEXT; returns the texts it completes (0, 1 or 2 of them)."""
+        out: list[StatusText] = []
+        if self._parts and (text_id != self._id or chunk_seq != len(self._parts)):
+            out.append(self._flush())  # a chunk was lost: what came of that text
+        chunk = raw.split("\0", 1)[0]
+        if text_id == 0:
+            out.append(StatusText(int(severity), chunk.strip()))
+            return out
+        self._id, self._severity = text_id, int(severity)
+        self._parts.append(chunk)
+        if len(chunk) < STATUSTEXT_CHUNK:
+            out.append(self._flush())
+        return out
+
+    def _flush(self) -> StatusText:
+        text = StatusText(self._severity, "".join(self._parts).strip())
+        self._parts = []
+        return text
 
 
 class ProximitySample(NamedTuple):
@@ -300,7 +350,8 @@ def local_offset_m(lat_deg: float, lon_deg: float, ref_lat_deg: float, ref_lon_d
 
 
 def decode_home_position(msg: Any) -> HomePosition:
-    return HomePosition(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+    return HomePosition(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3,
+                        (float(msg.x), float(msg.y), float(msg.z)))
 
 
 def decode_battery_status(msg: Any) -> BatteryStatus:
@@ -308,9 +359,14 @@ def decode_battery_status(msg: Any) -> BatteryStatus:
     return BatteryStatus(int(msg.battery_remaining), cell / 1000.0 if cell != 0xFFFF else math.nan)
 
 
+def statustext_raw(msg: Any) -> str:
+    """A STATUSTEXT's 50 characters as sent (NULs included)."""
+    return msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
+
+
 def decode_statustext(msg: Any) -> StatusText:
-    text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
-    return StatusText(int(msg.severity), text.rstrip("\0"))
+    """One STATUSTEXT on its own (no chunk joining: :class:`StatusTextJoiner` does that)."""
+    return StatusText(int(msg.severity), statustext_raw(msg).split("\0", 1)[0].strip())
 
 
 def decode_swarm_step(msg: Any) -> SwarmStep:

@@ -57,6 +57,10 @@ IGNORED = frozenset(
 )
 """Message types the flight does not use (PX4 streams them by default); dropped silently."""
 
+BATTERY_LOW_PCT = 15
+"""%: PX4's BAT_LOW_THR default, where its low-battery failsafe acts."""
+SENSOR_BATTERY = 0x2000000
+"""MAV_SYS_STATUS_SENSOR_BATTERY."""
 MAX_ACKS = 256
 """Unconsumed COMMAND_ACKs kept (the oldest go first): a flood of ACKs must not grow memory without bound."""
 
@@ -104,7 +108,8 @@ class VehicleTelemetry:
         self.acks: list[dec.CommandAck] = []
         """Unconsumed COMMAND_ACKs addressed to this process."""
         self.statustexts: list[tuple[float, dec.StatusText]] = []
-        """(wall s, text) of every STATUSTEXT."""
+        """(wall s, text) of every STATUSTEXT, chunks joined, padding stripped."""
+        self._texts = dec.StatusTextJoiner()
         self.clock_offset_us: float | None = None
         """min(wall - vehicle time) over timestamped messages, µs: maps vehicle time to wall time."""
         self.params: dict[str, float] = {}
@@ -320,7 +325,10 @@ class VehicleTelemetry:
                 del self.acks[0]
 
     def _on_statustext(self, msg: Any) -> None:
-        self.statustexts.append((self._wall, dec.decode_statustext(msg)))
+        chunk = dec.statustext_raw(msg)
+        for text in self._texts.add(int(msg.severity), chunk, int(getattr(msg, "id", 0) or 0),
+                                    int(getattr(msg, "chunk_seq", 0) or 0)):
+            self.statustexts.append((self._wall, text))
 
     def _on_param_value(self, msg: Any) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
@@ -347,6 +355,15 @@ class VehicleTelemetry:
     @property
     def mode(self) -> str | None:
         return None if self.heartbeat is None else self.heartbeat.mode
+
+    def battery_low(self, threshold_pct: int = BATTERY_LOW_PCT) -> bool:
+        """Its battery is reported unhealthy (SYS_STATUS) or at or below ``threshold_pct`` (BATTERY_STATUS, else
+        SYS_STATUS; unknown: not low)."""
+        st = self.sys_status
+        if st is not None and st.present & SENSOR_BATTERY and not st.health & SENSOR_BATTERY:
+            return True
+        pct = self.battery.remaining_pct if self.battery is not None else st.remaining_pct if st is not None else -1
+        return 0 <= pct <= threshold_pct
 
     @property
     def armed(self) -> bool:

@@ -39,6 +39,10 @@ SENSOR_GYRO, SENSOR_ACCEL = 0x1, 0x2
 SENSOR_AHRS = 0x200000
 SENSOR_PREARM_CHECK = 0x10000000
 MSG_HOME_POSITION = 242
+SYSTEM_STATUS_CRITICAL, SYSTEM_STATUS_EMERGENCY = 5, 6
+"""MAV_STATE in HEARTBEAT while a failsafe is engaged (PX4 and ArduCopter)."""
+FAILSAFE_TEXT_S = 2.0
+"""Wall s: a CRITICAL text this close before a mode change marks it as a failsafe's."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -149,6 +153,10 @@ class FormationDriver(Protocol):
         """Vehicles whose controller is stopped at step ``k`` (a ``controller_stopped`` fault)."""
         ...
 
+    def outside_fence(self, i: int) -> bool:
+        """Vehicle ``i`` is outside the mission's geofence by its own position report (False: no fence)."""
+        ...
+
 
 class VehicleIO:
     """One vehicle for the sequence: its link, telemetry, outbox and flight plan.
@@ -183,6 +191,8 @@ class VehicleIO:
         """Wall time of the accepted switch to external control (later heartbeats must show that mode)."""
         self.texts_seen = 0
         """STATUSTEXTs already checked for failsafe reports."""
+        self.critical_wall = -math.inf
+        """Wall time of its latest CRITICAL (or worse) STATUSTEXT under swarmctl's control."""
         self.member = "active"
         """In the formation phase: ``active``, ``lost`` (may rejoin), ``rejoining``, ``retired`` (out for
         the rest of the flight) or ``stopped`` (its controller is not running)."""
@@ -194,6 +204,8 @@ class VehicleIO:
         """Flight time before which no rejoin is tried."""
         self.muted = False
         """Nothing is sent to the vehicle (its controller is stopped); lockstep acknowledgements still go."""
+        self.home_z = 0.0
+        """The home's local NED z (m) when it took off (HOME_POSITION): the altitude's zero."""
         self.heard_t = math.nan
         """Flight time at which the latest HEARTBEAT was first seen."""
         self.position_t = math.nan
@@ -209,8 +221,9 @@ class VehicleIO:
 
     @property
     def z_down_m(self) -> float:
-        """The altitude setpoint, NED z from home."""
-        return -self.altitude_m
+        """The altitude setpoint, local NED z (m): ``altitude_m`` above the home, where the autopilot's
+        takeoff goes (PX4 climbs to home + altitude AMSL; the home need not be the local origin)."""
+        return self.home_z - self.altitude_m
 
     def notice(self, now: float) -> None:
         """Stamp what arrived since the last tick with the flight time ``now`` (s)."""
@@ -536,6 +549,11 @@ class Flight:
 
     def _arm(self, v: VehicleIO) -> Tick:
         ap = v.autopilot
+        if not ap.control_before_arm and v.tel.mode == ap.external_mode:
+            # PX4 stays in Offboard after a landing's auto-disarm (and after a failsafe landing), and refuses to
+            # arm there without a setpoint stream: arm in Hold, as on a fresh boot.
+            yield from self.command(v, ap.set_mode(ap.hold_mode))
+            self.event("mode", v, mode=ap.hold_mode)
         if ap.control_before_arm and v.tel.mode != ap.external_mode:
             yield from self.command(v, ap.set_mode(ap.external_mode))  # ArduCopter takes off in GUIDED only
             self.event("mode", v, mode=ap.external_mode)
@@ -574,7 +592,9 @@ class Flight:
                 yield
 
     def _takeoff(self, v: VehicleIO) -> Tick:
-        assert v.tel.home is not None  # the preflight made sure
+        if v.tel.home is None:
+            raise PreflightError("no home position", vehicle=v.vid, check="home")
+        v.home_z = v.tel.home.local_ned[2]
         yield from self._act(
             v, v.autopilot.takeoff(v.tel.home.alt_amsl_m, v.altitude_m), lambda m: m.takeoff(v.altitude_m)
         )
@@ -663,29 +683,47 @@ class Flight:
             return f"no position for {stale:.1f} s", True, False
         texts = v.tel.statustexts
         for wall, text in texts[v.texts_seen :]:
-            if wall >= v.offboard_wall and text.severity <= 2:  # CRITICAL and worse: PX4's failsafe reports
-                self.event("failsafe", v, kind="warning", text=text.text, severity=text.severity)
-                low = text.text.lower()
-                v.texts_seen = len(texts)
-                if "offboard" in low:
-                    # Our setpoints stopped reaching it (a cut uplink): it holds; Offboard again once we reach it.
-                    return f"failsafe: {text.text}", False, True
-                if "fence" in low:  # PX4's "Geofence breached", ArduPilot's fence texts
-                    return f"failsafe: {text.text}", True, False  # PX4 holds on a breach: swarmctl lands it
-                if "battery" in low:
-                    return f"failsafe: {text.text}", False, False  # the vehicle lands itself
-                return f"failsafe: {text.text}", False, False
+            if wall >= v.offboard_wall and text.severity <= 2:  # CRITICAL and worse: reported, not parsed
+                self.event("failsafe_text", v, kind="warning", text=text.text, severity=text.severity)
+                v.critical_wall = wall
         v.texts_seen = len(texts)
         hb = v.tel.heartbeat
         external = v.autopilot.external_mode
         if hb is not None and v.tel.heartbeat_wall > v.offboard_wall and hb.mode != external:
-            self.event("failsafe", v, kind="warning", mode=hb.mode)
+            cause = self._cause(v)
+            self.event("failsafe", v, kind="warning", mode=hb.mode, cause=cause)
+            if cause == "battery":
+                return f"failsafe: battery low (now {hb.mode})", False, False  # it lands itself
+            if cause == "geofence":  # PX4 holds on a breach: swarmctl lands it
+                return f"failsafe: outside the geofence (now {hb.mode})", True, False
+            if cause == "link":
+                # Our setpoints or heartbeats stopped reaching it (a cut uplink): it holds, or lands after the
+                # data-link-loss delay; it rejoins once we reach it again.
+                return f"failsafe: offboard or data link lost (now {hb.mode})", False, True
             # Someone else switched it (a pilot, another ground station): leave it to them.
             return f"left {'Offboard' if external == 'OFFBOARD' else external} (now {hb.mode})", False, False
         insane = self.formation.health(v.index)
         if insane is not None:
             return f"estimator: {insane}", True, False
         return None
+
+    def _cause(self, v: VehicleIO) -> str:
+        """Why a vehicle left external control, from its state (never from the words of a text, which differ
+        between autopilots and releases): ``battery`` (its battery is low or unhealthy), ``geofence`` (a
+        failsafe while its own position is outside the mission's fence), ``link`` (any other failsafe: PX4
+        and ArduCopter report CRITICAL in HEARTBEAT, or send a CRITICAL text, when one engages; with swarmctl
+        in charge that is its setpoints or its heartbeats no longer arriving) or ``operator`` (no failsafe:
+        someone switched it)."""
+        tel = v.tel
+        if tel.battery_low():
+            return "battery"
+        hb = tel.heartbeat
+        failsafe = hb is not None and hb.system_status in (SYSTEM_STATUS_CRITICAL, SYSTEM_STATUS_EMERGENCY)
+        if not failsafe and v.critical_wall >= v.offboard_wall:
+            failsafe = tel.heartbeat_wall - v.critical_wall <= FAILSAFE_TEXT_S
+        if not failsafe:
+            return "operator"
+        return "geofence" if self.formation.outside_fence(v.index) else "link"
 
     def _leave(self, v: VehicleIO, why: str, land: bool, may_rejoin: bool) -> None:
         v.member, v.why, v.may_rejoin = "lost", why, may_rejoin
@@ -747,10 +785,6 @@ class Flight:
             problems = preflight_problems(tel, self.cfg, v.autopilot)
             if problems:
                 raise PreflightError(f"cannot rejoin: {problems[0][1]}", vehicle=v.vid, check=problems[0][0])
-            if tel.mode == v.autopilot.external_mode and not v.autopilot.control_before_arm:
-                # PX4 goes back to the user's mode after a failsafe landing: Offboard, which refuses to arm
-                # without a setpoint stream. Arm in Hold, as at the start.
-                yield from self.command(v, v.autopilot.set_mode(v.autopilot.hold_mode))
             yield from self._arm(v)
             yield from self._takeoff(v)
         yield from self._offboard(v)
@@ -848,6 +882,9 @@ def preflight_problems(
         out.append(("armable", "already armed (another controller may be flying it)"))
     if tel.landed_state not in (None, "ON_GROUND"):
         out.append(("armable", f"not on the ground ({tel.landed_state})"))
-    if st.present & SENSOR_PREARM_CHECK and not st.health & SENSOR_PREARM_CHECK and not autopilot.arm_until_armable:
+    # PX4 reports its pre-arm check in `health` only (never in `present`: its SYS_STATUS stream); an
+    # autopilot that sets neither bit says nothing about it. ArduCopter is asked until it can arm.
+    prearm_reported = (st.present | st.health) & SENSOR_PREARM_CHECK or autopilot.name == "px4"
+    if prearm_reported and not st.health & SENSOR_PREARM_CHECK and not autopilot.arm_until_armable:
         out.append(("armable", f"PX4 pre-arm check failing (mode {hb.mode})"))
     return out

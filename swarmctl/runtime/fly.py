@@ -548,6 +548,9 @@ class Formation:
         self.proximity = m.controller.collision is not None
         """The collision term needs each vehicle's proximity sensor (OBSTACLE_DISTANCE, 72 sectors)."""
         self.stops = [f for f in m.faults if f.kind == "controller_stopped"]
+        self.fence = m.geofence
+        """The mission's keep-in region, world frame (the display frame with the built-in emulator or a truth
+        source), for telling a geofence failsafe from the others."""
         self.sysid_of = sysid_of or (lambda j: self.vehicles[j].link.sysid)
         self.start_wall: Callable[[], float | None] = lambda: None
         """Real time, agents in several processes: the Unix time at which the swarm's formation begins; step 0
@@ -693,6 +696,12 @@ class Formation:
 
     def closest(self) -> tuple[float, int, int] | None:
         return closest_pair(np.column_stack([self._pos, self._alt]))  # the vehicles' own reports
+
+    def outside_fence(self, i: int) -> bool:
+        pos, alt = self._pos[i], float(self._alt[i])
+        if self.fence is None or not (np.isfinite(pos).all() and math.isfinite(alt)):
+            return False
+        return self.fence.outside(float(pos[0]), float(pos[1]), alt)
 
     def stopped(self, k: int) -> frozenset[int]:
         t = k * self.period_us * 1e-6

@@ -55,7 +55,9 @@ class ScriptedPx4:
     silent_out: tuple[float, float] | None = None
     """(from, to) s: only its telemetry is cut (it still hears)."""
     switch: tuple[float, str, str | None] | None = None
-    """(at s, new mode, STATUSTEXT of severity 2 or None): the vehicle changes mode by itself."""
+    """(at s, new mode, STATUSTEXT of severity 2 or None): the vehicle changes mode by itself; with a text it
+    is a failsafe (HEARTBEAT system_status CRITICAL from then on, as PX4 reports one)."""
+    failsafe: bool = False
     positions_until: float = math.inf
     """From this time (s of its own clock) on it sends no LOCAL_POSITION_NED (heartbeats go on)."""
 
@@ -130,11 +132,11 @@ class ScriptedPx4:
             _, self.mode, text = self.switch
             self.switch = None
             if text is not None:
+                self.failsafe = True
                 out.append(("STATUSTEXT", {"severity": 2, "text": text, "id": 0, "chunk_seq": 0}))
         if self.mode == "OFFBOARD" and self.t_us - self.last_setpoint_us > 1_000_000:
-            self.mode = "HOLD"  # PX4's offboard loss (COM_OF_LOSS_T 1 s, action Hold)
-            out.append(("STATUSTEXT", {"severity": 2, "text": "Failsafe: offboard signal lost, Hold", "id": 0,
-                                       "chunk_seq": 0}))
+            self.mode, self.failsafe = "HOLD", True  # PX4's offboard loss (COM_OF_LOSS_T 1 s, action Hold)
+            out.append(("STATUSTEXT", {"severity": 2, "text": "Failsafe activated\t", "id": 0, "chunk_seq": 0}))
         self._move()
         self.t_us += int(T * 1e6)
         out += [m for m in self._telemetry() if m[0] != "LOCAL_POSITION_NED" or self.t_us * 1e-6 < self.positions_until]
@@ -151,6 +153,7 @@ class ScriptedPx4:
             self.mode = "LAND"
         elif c == 176:
             self.mode = next(n for n, (m, s) in cmds.PX4_MODES.items() if (m, s) == (msg.param2, msg.param3))
+            self.failsafe = False
 
     def _move(self) -> None:
         if not self.armed:
@@ -168,8 +171,9 @@ class ScriptedPx4:
 
     def _telemetry(self) -> list[tuple[str, dict[str, Any]]]:
         base = 1 | (128 if self.armed else 0)
-        present = 0x1 | 0x2 | 0x200000 | 0x10000000
-        health = present if self.prearm_ok else present & ~0x10000000
+        # As PX4 reports it: the pre-arm check only in `health`, never in `present`.
+        present = 0x1 | 0x2 | 0x200000
+        health = present | (0x10000000 if self.prearm_ok else 0)
         landed = 1 if self.z == 0.0 else 2
         return [
             (
@@ -179,7 +183,7 @@ class ScriptedPx4:
                     "autopilot": self.autopilot,
                     "base_mode": base,
                     "custom_mode": MODES[self.mode],
-                    "system_status": 4 if self.armed else 3,
+                    "system_status": 5 if self.failsafe and self.armed else 4 if self.armed else 3,
                     "mavlink_version": 3,
                 },
             ),
@@ -248,6 +252,12 @@ class StubFormation:
     def stopped(self, k: int) -> frozenset[int]:
         return frozenset()
 
+    outside: frozenset[int] = frozenset()
+    """Vehicles outside the geofence (by index)."""
+
+    def outside_fence(self, i: int) -> bool:
+        return i in self.outside
+
 
 def fly(
     pxs_kw: list[dict[str, Any]],
@@ -256,6 +266,7 @@ def fly(
     stop_at: str | None = None,
     max_ticks: int = 2000,
     too_close: tuple[float, int, int] | None = None,
+    outside: frozenset[int] = frozenset(),
     **cfg: Any,
 ) -> tuple[Flight, list[ScriptedPx4], StubFormation]:
     """Run the sequence for len(pxs_kw) vehicles, one tick per 0.1 s of the manual clock."""
@@ -267,6 +278,7 @@ def fly(
         vehicles.append(VehicleIO(i, swarm, VehicleTelemetry(f"vehicle {i + 1}", (245, 190)), altitude_m=6.0))
     drive = StubFormation(vehicles, steps)
     drive.too_close = too_close
+    drive.outside = outside
     stop = threading.Event()
     flight = Flight(
         vehicles, clock, clock.now, drive, stop, FlightConfig(streams_hz=stream_plan(10.0)[:2], **cfg)
@@ -401,6 +413,7 @@ def test_preflight_problems_are_listed_all_at_once(d: Any) -> None:
         "battery",
         "armable",
         "armable",
+        "armable",  # PX4 without the pre-arm bit in `health` (where PX4 reports it) may not arm
     ]
 
 
@@ -523,14 +536,15 @@ def test_an_emergency_stop_holds_everyone_then_lands() -> None:
 @pytest.mark.parametrize(
     ("switch", "reason", "landed_by_us"),
     [
-        ((12.0, "HOLD", "Geofence breached, Hold"), "failsafe: Geofence breached, Hold", True),
+        # Classified by state, not by the text's words: a failsafe (CRITICAL) outside the fence is the fence's
+        ((12.0, "HOLD", "Failsafe activated"), "failsafe: outside the geofence (now HOLD)", True),
         ((12.0, "POSCTL", None), "left Offboard (now POSCTL)", False),  # a pilot took over: not fought
     ],
 )
 def test_a_vehicle_that_leaves_offboard_on_its_own_is_retired(
     switch: tuple[float, str, str | None], reason: str, landed_by_us: bool
 ) -> None:
-    flight, (one, two), drive = fly([{}, {"switch": switch}], steps=200)
+    flight, (one, two), drive = fly([{}, {"switch": switch}], steps=200, outside=frozenset({1}))
     assert flight.error is None and drive.ran == 200 and "vehicle_lost" not in events(flight, 1)
     lost = next(e for e in flight.events if e["event"] == "vehicle_lost")
     assert lost["vehicle"] == 2 and lost["reason"] == reason and not lost["rejoin"] and lost["land"] is landed_by_us

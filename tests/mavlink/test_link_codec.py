@@ -68,11 +68,25 @@ def test_time_boot_ms_wraps_like_the_uint32_field() -> None:
 # ---------------------------------------------------------------------------- commands
 
 
-def test_command_long_fills_unset_params_with_nan_and_counts_confirmations() -> None:
+def test_command_long_fills_unset_params_with_zero_and_counts_confirmations() -> None:
     name, f = cmds.command_long(VehicleAddress(4), cmds.takeoff(503.0), confirmation=2)
     assert name == "COMMAND_LONG" and f["command"] == 22 and f["confirmation"] == 2
-    assert f["param7"] == 503.0 and math.isnan(f["param1"]) and math.isnan(f["param5"])
+    # NaN only where MAVLink means "current" (yaw, latitude, longitude); the unused pitch is 0
+    assert f["param7"] == 503.0 and f["param1"] == 0.0 and math.isnan(f["param5"]) and math.isnan(f["param4"])
     assert (f["target_system"], f["target_component"]) == (4, 1)
+
+
+def test_no_nan_in_unused_command_fields() -> None:
+    """Real ArduCopter SITL dies (floating-point exception) on a NaN in SET_MESSAGE_INTERVAL's param 3 or in
+    COMPONENT_ARM_DISARM's param 2: every field a command does not use goes out as 0."""
+    from swarmctl.link.autopilot import ARDUCOPTER
+
+    requests = [cmds.set_message_interval(32, 10.0), cmds.request_message(242), cmds.arm(), cmds.disarm(),
+                ARDUCOPTER.set_mode("GUIDED"), ARDUCOPTER.takeoff(584.0, 15.0), ARDUCOPTER.land()]
+    for req in requests:
+        _, f = cmds.command_long(VehicleAddress(1), req)
+        params = [f[f"param{k}"] for k in range(1, 8)]
+        assert all(math.isfinite(p) for p in params), (req.name, params)
 
 
 def test_px4_modes_round_trip_through_custom_mode() -> None:

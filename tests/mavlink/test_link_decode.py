@@ -86,6 +86,33 @@ def test_status_messages(d: Any) -> None:
     assert (step.step, step.t_us) == (12, 1_200_000)
 
 
+def test_statustext_chunks_are_joined_and_padding_stripped(d: Any) -> None:
+    """PX4 sends texts over 50 characters in chunks of one id, and appends a tab to every text: the reason
+    a refusal gives must read whole (an arming refusal once read "(t\t)")."""
+    tel = VehicleTelemetry("v1", OWN)
+    text = "Arming denied: Resolve system health failures first\t"  # 52 characters
+    tel.ingest([d.MAVLink_statustext_message(4, text[:50].encode(), 7, 0),
+                d.MAVLink_statustext_message(4, text[50:].encode(), 7, 1),
+                d.MAVLink_statustext_message(2, b"Failsafe activated\t", 0, 0)], 1.0)
+    assert [(t.severity, t.text) for _, t in tel.statustexts] == [
+        (4, "Arming denied: Resolve system health failures first"), (2, "Failsafe activated")]
+    joiner = dec.StatusTextJoiner()
+    assert joiner.add(6, "x" * 50, 3, 0) == []
+    # chunk 1 of id 3 was lost: what came of it is given out, then the new text
+    assert [t.text for t in joiner.add(6, "next", 4, 0)] == ["x" * 50, "next"]
+
+
+def test_home_position_keeps_its_local_position(d: Any) -> None:
+    """ArduCopter's local frame stays on the EKF origin while its home moves to each arming place: the
+    origin, home less its local position, is what the positions hang on."""
+    home = dec.decode_home_position(
+        d.MAVLink_home_position_message(473977420, 85455940, 488000, 3.0, -4.0, 0.5, [1, 0, 0, 0], 0, 0, 0))
+    assert home.local_ned == (3.0, -4.0, 0.5)
+    n, e = home.origin_offset_m(47.397742, 8.545594)
+    n0, e0 = dec.local_offset_m(47.397742, 8.545594, 47.397742, 8.545594)
+    assert (n, e) == pytest.approx((n0 - 3.0, e0 + 4.0))
+
+
 def test_positions_are_interpolated_at_the_epoch_and_extrapolated_briefly(d: Any) -> None:
     tel = VehicleTelemetry("v1", OWN)
     tel.ingest([_lpn(d, 100, 1.0, 2.0), _lpn(d, 200, 1.2, 2.0)], wall_s=1.0)
