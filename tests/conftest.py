@@ -53,7 +53,7 @@ def free_port_block(n: int, offset: int = 40) -> int:
 
 @pytest.fixture(autouse=True)
 def _realtime_runs_alone(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """Under pytest-xdist (``pytest -n 2``), a test marked ``realtime`` runs alone.
+    """Under pytest-xdist (``pytest -n 2``), a test marked ``realtime`` or ``firmware`` runs alone.
 
     Its numbers depend on the wall clock (late ticks, messages in their period), which the other worker's
     lockstep flights would take from it on two cores. It holds a lock file exclusively and every other test
@@ -63,7 +63,7 @@ def _realtime_runs_alone(request: pytest.FixtureRequest, tmp_path_factory: pytes
         yield
         return
     locks = tmp_path_factory.getbasetemp().parent  # shared by the workers of one session
-    alone = request.node.get_closest_marker("realtime") is not None
+    alone = any(request.node.get_closest_marker(m) is not None for m in ("realtime", "firmware"))
     with open(locks / "turnstile.lock", "a") as gate, open(locks / "realtime.lock", "a") as lock:
         fcntl.flock(gate, fcntl.LOCK_EX)
         try:

@@ -76,9 +76,9 @@ class CommandRequest:
     """A MAV_CMD and its params (up to 7; missing ones are sent as 0).
 
     NaN appears only where MAVLink gives it a meaning, "the current value", in a yaw or a location field
-    (PX4's NAV_TAKEOFF and NAV_LAND here: keep the heading, here): an unused field is 0, as MAVLink's command convention says. Real ArduCopter
-    SITL dies of a floating-point exception on a NaN in a field it compares (SET_MESSAGE_INTERVAL param 3,
-    COMPONENT_ARM_DISARM param 2), and on hardware it refuses the command."""
+    (PX4's NAV_TAKEOFF and NAV_LAND here: keep the heading, here); an unused field is 0, as MAVLink's
+    command convention says. Real ArduCopter SITL dies of a floating-point exception on a NaN in a field it
+    compares (SET_MESSAGE_INTERVAL param 3, COMPONENT_ARM_DISARM param 2); on hardware it refuses it."""
 
     command: int
     params: tuple[float, ...]

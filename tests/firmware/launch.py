@@ -177,8 +177,8 @@ class ArduCopterSitl(FirmwareInstance):
 def start_px4(root: Path, work: Path, index: int, offset: int, home: Home) -> Px4Sitl:
     """Start PX4 SIH instance ``index`` (MAV_SYS_ID index + 1) with ``PX4_PORT_OFFSET=offset``, in ``work/px4-<index>``.
 
-    ``work/px4-<index>`` must not exist yet (PX4 keeps its parameters there). Bind the API and truth ports (or not)
-    before or after: PX4 sends to them from its boot on. Pair with :func:`wait_ready` and :meth:`~FirmwareInstance.stop`.
+    ``work/px4-<index>`` must not exist yet (PX4 keeps its parameters there). The API and truth ports may be bound
+    before or after the start: PX4 sends to them from its boot on. Pair with :func:`wait_ready` and ``stop()``.
     """
     if not 0 <= index <= PX4_MAX_INDEX:
         raise ValueError(f"PX4 index {index}: must be 0..{PX4_MAX_INDEX} (above 9, PX4 shares one API port)")
@@ -341,9 +341,7 @@ def fleet(
             for i in range(n):
                 instances.append(pick_arducopter_instance())
                 started.append(
-                    start_arducopter(
-                        root, work, i, serial0_ports[i], home_east(base, i * spacing_m), instances[-1]
-                    )
+                    start_arducopter(root, work, i, serial0_ports[i], home_east(base, i * spacing_m), instances[-1])
                 )
         else:
             raise ValueError(f"unknown firmware kind {kind!r}")

@@ -170,7 +170,7 @@ def test_preflight_checks_the_profiles_autopilot_and_leaves_arming_to_the_retrie
                 battery_remaining=100,
             ),
             _Msg("LOCAL_POSITION_NED", time_boot_ms=1000, x=0.0, y=0.0, z=0.0, vx=0.0, vy=0.0, vz=0.0),
-            _Msg("HOME_POSITION", latitude=473977420, longitude=85455940, altitude=488000),
+            _Msg("HOME_POSITION", latitude=473977420, longitude=85455940, altitude=488000, x=0.0, y=0.0, z=0.0),
             _Msg("EXTENDED_SYS_STATE", landed_state=1, vtol_state=0),
         ],
         1.0,
