@@ -32,6 +32,58 @@ from sitl.mavlink.px4 import (
 
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 
+# AUTOPILOT_VERSION as ArduCopter 4.7.0-dev SITL (90700977) sends it. MAV_PROTOCOL_CAPABILITY bits 0-3
+# (MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT), 5 FTP, 6 SET_ATTITUDE_TARGET, 7
+# SET_POSITION_TARGET_LOCAL_NED, 8 SET_POSITION_TARGET_GLOBAL_INT, 9 TERRAIN, 11 FLIGHT_TERMINATION, 12
+# COMPASS_CALIBRATION, 13 MAVLINK2, 14 MISSION_FENCE, 15 MISSION_RALLY: 64495. Neither PARAM_ENCODE_BYTEWISE (4)
+# nor PARAM_ENCODE_C_CAST (17), although it sends its parameters C-cast. FTP is advertised as ArduPilot does;
+# the emulator ignores FILE_TRANSFER_PROTOCOL, so a client falls back to the parameter protocol.
+CAPABILITIES = 64495
+FLIGHT_SW_VERSION = (4 << 24) | (7 << 16) | (0 << 8) | 0
+"""4.7.0, FIRMWARE_VERSION_TYPE_DEV (0)."""
+FLIGHT_CUSTOM_VERSION = b"90700977"
+"""The first 8 characters of the git hash, as ArduPilot fills flight_custom_version."""
+
+AP_MESSAGE_IDS = frozenset({
+    0, 1, 2, 22, 24, 26, 27, 29, 30, 31, 32, 33, 34, 35, 36, 42, 46, 49, 62, 65, 74, 83, 85, 87, 100, 108, 116,
+    124, 125, 127, 128, 129, 132, 133, 137, 143, 147, 148, 152, 162, 163, 164, 165, 168, 173, 178, 180, 181, 191,
+    192, 193, 194, 195, 226, 241, 242, 245, 246, 285, 286, 9005, 11020, 11030,
+})
+"""MAVLink ids ArduCopter has an ap_message for (GCS_MAVLINK::mavlink_id_to_ap_message_id): the ones
+SET_MESSAGE_INTERVAL and REQUEST_MESSAGE take. Not ALTITUDE (141), ODOMETRY (331), STATUSTEXT, COMMAND_ACK."""
+
+# REQUEST_DATA_STREAM: MAV_DATA_STREAM id -> the messages of ArduCopter's stream group (GCS_Mavlink.cpp
+# STREAM_*_msgs) that the emulator can send. The others of each group are not emulated: RAW_SENSORS (RAW_IMU,
+# SCALED_IMU2/3, SCALED_PRESSURE/2/3), EXTENDED_STATUS (POWER_STATUS, MEMINFO, MISSION_CURRENT,
+# NAV_CONTROLLER_OUTPUT, ...), RC_CHANNELS (SERVO_OUTPUT_RAW, RC_CHANNELS), EXTRA1 (SIMSTATE, AHRS2, PID_TUNING),
+# EXTRA3 (AHRS, WIND, EKF_STATUS_REPORT, VIBRATION, ESC_TELEMETRY_1_TO_4, ...).
+DATA_STREAM_ALL = 0
+DATA_STREAMS: dict[int, tuple[str, ...]] = {
+    1: (),  # RAW_SENSORS
+    2: ("SYS_STATUS", "GPS_RAW_INT"),  # EXTENDED_STATUS
+    3: (),  # RC_CHANNELS
+    4: (),  # RAW_CONTROLLER
+    6: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),  # POSITION
+    10: ("ATTITUDE",),  # EXTRA1
+    11: ("VFR_HUD",),  # EXTRA2
+    12: ("SYSTEM_TIME", "BATTERY_STATUS"),  # EXTRA3
+}
+
+
+def stream_interval_us(rate_hz: int) -> int:
+    """A REQUEST_DATA_STREAM rate as ArduPilot turns it into its message interval: 1000 // rate ms (0 Hz: -1,
+    off), at most 60 s."""
+    if rate_hz <= 0:
+        return -1
+    return max(1, min(1000 // rate_hz, 60000)) * 1000
+
+
+NAN_CRASH = (
+    "NaN in COMMAND_%s %d param%d from %d:%d: real ArduCopter SITL dies of a floating point exception (SIGFPE) "
+    "on this (on hardware it refuses); refused with DENIED. Further ones of this command are counted in "
+    "stats.would_crash_ardupilot, not logged"
+)
+
 FORCE_ARM_MAGIC = 2989
 """COMPONENT_ARM_DISARM param2 with which ArduPilot arms without its checks."""
 FORCE_DISARM_MAGIC = 21196

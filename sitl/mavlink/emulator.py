@@ -71,6 +71,9 @@ except ImportError:  # pragma: no cover - numba is optional
     _quiet_tick = _quiet_ticks = None
 _TAKEOFF, _RTL, _OFFBOARD = (MODE_INDEX[m] for m in (Mode.TAKEOFF, Mode.RTL, Mode.OFFBOARD))
 _LAND = MODE_INDEX[Mode.LAND]
+_HOLD, _POSCTL = MODE_INDEX[Mode.HOLD], MODE_INDEX[Mode.POSCTL]
+_HOLDING_MODES = (Mode.HOLD, Mode.POSCTL)
+"""Modes that hold the braking point: Hold, and Position mode (a PX4 offboard-loss fallback) without sticks."""
 
 EARTH_RADIUS = 6378137.0  # m, WGS84 equatorial radius (tangent-plane approximation)
 API, GCS = 0, 1
@@ -83,6 +86,7 @@ HEARTBEAT_KEEPALIVE_S = 1.0  # wall s; heartbeats keep flowing while lockstep ti
 PARAM_BURST = 5  # PARAM_VALUEs per 20 ms while answering PARAM_REQUEST_LIST
 MAX_LOGGED_SENDERS = 256  # distinct (vehicle, reason, sender) signing rejections logged; later ones only counted
 STATUSTEXT_REPEAT_S = 1.0  # identical STATUSTEXTs of one vehicle are not repeated faster than this
+STATUSTEXT_CHUNK = 50  # characters of a STATUSTEXT; longer texts go out in chunks
 RESEND_STEP_S = 0.5  # wall s between repeated SWARM_STEP while waiting for acks (UDP may drop one)
 # Lockstep acks that trickle in over a burst longer than this (wall s, the previous step's) are waited for
 # once, for at most COALESCE_MAX_S, rather than one wake-up per datagram, when at least COALESCE_MIN_ACKS
@@ -180,6 +184,7 @@ CMD_NAV_LAND = 21
 CMD_NAV_TAKEOFF = 22
 CMD_DO_SET_MODE = 176
 CMD_COMPONENT_ARM_DISARM = 400
+CMD_GET_MESSAGE_INTERVAL = 510
 CMD_SET_MESSAGE_INTERVAL = 511
 CMD_REQUEST_MESSAGE = 512
 CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
@@ -392,6 +397,9 @@ class Stats:
     """Other refused setpoints: unsupported frame, force, everything ignored."""
     ignored_setpoint: int = 0
     """Setpoints an ArduPilot-personality vehicle ignored because it was not in GUIDED."""
+    would_crash_ardupilot: int = 0
+    """Commands with a NaN (or infinite) param sent to an ArduPilot-personality vehicle: real ArduCopter SITL
+    dies of a floating point exception on them; the emulator refuses them (DENIED) and logs the first."""
     cut_in: int = 0
     """Incoming packets dropped because the vehicle's uplink is cut (:meth:`Emulator.cut_link`)."""
     cut_out: int = 0
@@ -487,6 +495,12 @@ class Emulator:
         self.sp_yaw_rate = self._sp[:, 10]
         self.sp_time_us = np.full(n, -(1 << 60), dtype=np.int64)
         self._statustext_last: dict[tuple[int, str], float] = {}
+        self._text_id = 0  # id of the last STATUSTEXT sent in chunks (1..65535)
+        self._nan_logged: set[tuple[int, int]] = set()  # (vehicle, command) of the NaN commands already logged
+        # PX4's failsafe-action delay (COM_FAIL_ACT_T): the action a vehicle holds for, and when it takes effect.
+        self._fs_delayed = np.zeros(n, dtype=np.int64)  # FailsafeAction (0: none pending)
+        self._fs_due_us = np.zeros(n, dtype=np.int64)
+        self._fs_waiting = False  # some action is pending
         self._pending_after_ack: list[Callable[[], None]] = []
         # Failsafes checked once per step period (_step_checks): data-link loss, geofence, battery.
         self._gcs_heard_us = np.full(n, -1, dtype=np.int64)  # sim time of the last GCS HEARTBEAT (-1 never)
@@ -606,6 +620,7 @@ class Emulator:
             21: self._on_param_request_list,
             23: self._on_param_set,
             43: self._on_mission_request_list,
+            66: self._on_request_data_stream,
             75: self._on_command,
             76: self._on_command,
             111: self._on_timesync,
@@ -1107,10 +1122,17 @@ class Emulator:
         link.outbox.append(packet)
 
     def _reply(self, link: _Link, addr: tuple[str, int], name: str, /, **values: Any) -> None:
-        """Send one message straight to ``addr`` (answers addressed to one client)."""
+        """Send one message straight to ``addr`` (answers addressed to one client).
+
+        What the link has queued carries earlier sequence numbers (a refused command's STATUSTEXT, the
+        telemetry of the tick): it goes out first, so that every packet leaves in the order of its number."""
         if link.cut_out:
             self.stats.cut_out += 1
             return
+        if self._staged:
+            self._commit()
+        if link.outbox:
+            self._flush_packets(link.network[0] if link.network is not None else link, self._take_outbox(link))
         pkt = self._frame(link, name, **values)
         if self._signer is not None:
             pkt = self._sign(link, [pkt])[0]
@@ -1175,9 +1197,20 @@ class Emulator:
         if not event and now - self._statustext_last.get(key, -math.inf) < STATUSTEXT_REPEAT_S:
             return
         self._statustext_last[key] = now
-        raw = text.encode("ascii", "replace")[:50]
+        raw = text.encode("ascii", "replace")
+        if len(raw) <= STATUSTEXT_CHUNK:
+            for link in self._vehicle_links(i):
+                self._queue(link, "STATUSTEXT", severity=severity, text=raw)
+            return
+        # Longer texts in chunks of one id (MAVLink 2), as PX4 and ArduPilot send them; a text of a whole number
+        # of chunks ends with an empty one, so the receiver knows it is complete.
+        self._text_id = self._text_id % 0xFFFF + 1
+        chunks = [raw[k : k + STATUSTEXT_CHUNK] for k in range(0, len(raw), STATUSTEXT_CHUNK)]
+        if len(raw) % STATUSTEXT_CHUNK == 0:
+            chunks.append(b"")
         for link in self._vehicle_links(i):
-            self._queue(link, "STATUSTEXT", severity=severity, text=raw)
+            for seq, chunk in enumerate(chunks[:256]):
+                self._queue(link, "STATUSTEXT", severity=severity, text=chunk, id=self._text_id, chunk_seq=seq)
 
     # ================================================================== incoming traffic
 
@@ -1385,6 +1418,31 @@ class Emulator:
                 mission_type=msg.fields["mission_type"],
             )
 
+    def _on_request_data_stream(self, link: _Link, addr: tuple[str, int], msg: Inbound) -> None:
+        """REQUEST_DATA_STREAM, as ArduCopter takes it (PX4 ignores it): every message of the stream group
+        (ALL: every group) at the rate, on this link; rate 0 or start_stop 0 stops them. No answer. A later
+        SET_MESSAGE_INTERVAL of one of them overrides its rate, and the group's next request overrides that."""
+        f = msg.fields
+        if not self.ap[link.vehicle] or not self._targets_me(link, f):
+            return
+        start_stop = int(f["start_stop"])
+        if start_stop not in (0, 1):
+            return  # ArduPilot ignores other values
+        rate = int(f["req_message_rate"]) if start_stop == 1 else 0
+        stream = int(f["req_stream_id"])
+        if stream == ap.DATA_STREAM_ALL:
+            names = [name for group in ap.DATA_STREAMS.values() for name in group]
+        elif stream in ap.DATA_STREAMS:
+            names = list(ap.DATA_STREAMS[stream])
+        else:
+            return
+        interval = ap.stream_interval_us(rate)
+        for name in names:
+            s = _STREAM_INDEX[name]
+            self._interval[s, link.index] = interval
+            self._next_due[s, link.index] = self._t_us + max(interval, 0)
+        self._update_min_due()
+
     # ------------------------------------------------------------------ parameters
 
     def _param_count(self, i: int) -> int:
@@ -1578,6 +1636,7 @@ class Emulator:
         if msg.msgid == 76:
             params = [float(f[f"param{k}"]) for k in range(1, 8)]
             frame = None
+            sent = list(enumerate(params, 1))  # (param number, value) of the floats the client sent
         else:
             frame = int(f["frame"])
             # COMMAND_INT carries x/y as degE7 integers; 0 and INT32_MAX mean "not set".
@@ -1593,10 +1652,12 @@ class Emulator:
                 lon,
             ]
             params.append(float(f["z"]))
+            sent = [*enumerate(params[:4], 1), (7, params[6])]  # x and y (5, 6) are integers
         try:
-            result = self._execute(link, addr, command, params, frame)
-            if result == RESULT_DENIED:  # every DENIED of _execute is a NaN/inf where a number is needed
-                self.stats.rejected_nonfinite += 1
+            if self.ap[link.vehicle] and not all(x - x == 0.0 for _, x in sent):
+                result = self._ap_nan_command(link.vehicle, msg, command, sent)
+            else:
+                result = self._execute(link, addr, command, params, frame)
         except Exception:  # still answer exactly once, then report the bug
             _log.exception("vehicle %d: command %d failed", link.vehicle, command)
             self.stats.handler_errors += 1
@@ -1617,6 +1678,26 @@ class Emulator:
         for fn in pending:
             fn()
 
+    def _ap_nan_command(self, i: int, msg: Inbound, command: int, sent: list[tuple[int, float]]) -> int:
+        """A command with a NaN (or infinite) param for an ArduPilot vehicle: real ArduCopter SITL dies of a
+        floating point exception on it (it compares the value, or converts it to an integer: param 5 and 6 of
+        every COMMAND_LONG), hardware refuses it. Refused (DENIED), counted, and logged as an error once per
+        vehicle and command, so that a test of a client sees the command that would have killed the autopilot."""
+        self.stats.would_crash_ardupilot += 1
+        self.stats.rejected_nonfinite += 1
+        key = (i, command)
+        if key not in self._nan_logged:
+            self._nan_logged.add(key)
+            k = next(k for k, x in sent if x - x != 0.0)
+            _log.error("sysid %d: " + ap.NAN_CRASH, int(self.sysids[i]), "LONG" if msg.msgid == 76 else "INT",
+                       command, k, msg.sysid, msg.compid)
+        return RESULT_DENIED
+
+    def _deny_nonfinite(self) -> int:
+        """DENIED for a NaN or infinity where a command needs a number (counted in Stats.rejected_nonfinite)."""
+        self.stats.rejected_nonfinite += 1
+        return RESULT_DENIED
+
     def _execute(
         self, link: _Link, addr: tuple[str, int], cmd: int, p: list[float], frame: int | None
     ) -> int:
@@ -1625,14 +1706,14 @@ class Emulator:
             return self._ap_execute(i, cmd, p)
         if cmd == CMD_COMPONENT_ARM_DISARM:
             if not math.isfinite(p[0]):
-                return RESULT_DENIED
+                return self._deny_nonfinite()
             force = math.isfinite(p[1]) and int(round(p[1])) == px4.FORCE_MAGIC
             if int(round(p[0])) == 1:
                 return RESULT_ACCEPTED if self._arm(i, force) else RESULT_TEMP_REJECTED
             return RESULT_ACCEPTED if self._disarm_command(i, force) else RESULT_TEMP_REJECTED
         if cmd == CMD_DO_SET_MODE:
             if not (math.isfinite(p[0]) and math.isfinite(p[1])):
-                return RESULT_DENIED
+                return self._deny_nonfinite()
             if not int(p[0]) & px4.MODE_FLAG_CUSTOM_MODE_ENABLED:
                 # PX4 would map plain base_mode flags to manual/auto modes; none is available here.
                 self._statustext(i, "Mode change without custom mode not supported", 4)
@@ -1648,24 +1729,38 @@ class Emulator:
         if cmd == CMD_NAV_LAND:
             target = self._latlon_to_local(i, p[4], p[5])
             ok = self._set_mode(i, Mode.LAND, user=True, land_xy=target)
+            if ok:
+                self._statustext(i, px4.TEXT_LANDING_HERE)
             return RESULT_ACCEPTED if ok else RESULT_TEMP_REJECTED
         if cmd == CMD_NAV_RETURN_TO_LAUNCH:
             return RESULT_ACCEPTED if self._set_mode(i, Mode.RTL, user=True) else RESULT_TEMP_REJECTED
         if cmd == CMD_REQUEST_MESSAGE:
             if not math.isfinite(p[0]):
-                return RESULT_DENIED
+                return self._deny_nonfinite()
             msgid = int(round(p[0]))
+            if self.ap[i] and msgid not in ap.AP_MESSAGE_IDS:
+                return RESULT_FAILED  # ArduPilot: no ap_message for it
             if not self._can_send_once(msgid):
                 return RESULT_UNSUPPORTED
             self._pending_after_ack.append(lambda: self._send_once(link, msgid))
             return RESULT_ACCEPTED
         if cmd == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            if self.ap[i] and p[0] != 1.0:
+                return RESULT_FAILED  # ArduPilot answers param 1 = 1 only
             self._pending_after_ack.append(lambda: self._send_once(link, 148))
             return RESULT_ACCEPTED
+        if cmd == CMD_GET_MESSAGE_INTERVAL:
+            return self._get_message_interval(link, p[0])
         if cmd == CMD_SET_MESSAGE_INTERVAL:
             if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+                return self._deny_nonfinite()
+            msgid = int(p[0])
+            if self.ap[i] and msgid not in ap.AP_MESSAGE_IDS:
+                self._statustext(i, f"No ap_message for mavlink id ({msgid})")  # ArduPilot's text, INFO
                 return RESULT_DENIED
-            s = _STREAM_INDEX.get(self.codec.spec(int(p[0])).name) if self.codec.known(int(p[0])) else None
+            if msgid == 0 and not self.ap[i]:
+                return RESULT_FAILED  # PX4 refuses to change its HEARTBEAT rate
+            s = self._stream_of(msgid)
             if s is None:
                 return RESULT_UNSUPPORTED
             # Clamped: a huge finite interval (1e30 µs) would overflow the int64 schedule (OverflowError).
@@ -1681,6 +1776,30 @@ class Emulator:
             self._update_min_due()
             return RESULT_ACCEPTED
         return RESULT_UNSUPPORTED
+
+    def _stream_of(self, msgid: int) -> int | None:
+        """Index in STREAMS of a message id (None: not a stream of the emulator)."""
+        return _STREAM_INDEX.get(self.codec.spec(msgid).name) if self.codec.known(msgid) else None
+
+    def _get_message_interval(self, link: _Link, param1: float) -> int:
+        """MAV_CMD_GET_MESSAGE_INTERVAL: MESSAGE_INTERVAL after the ACK, with the interval on this link, µs.
+        PX4 says 0 for a message it does not stream; ArduPilot -1 for one it could stream but does not, 0 for
+        one it has no ap_message for."""
+        if not math.isfinite(param1):
+            return self._deny_nonfinite()
+        msgid = int(param1)
+        if not 0 <= msgid <= 0xFFFF:
+            return RESULT_DENIED
+        s = self._stream_of(msgid)
+        interval = int(self._interval[s, link.index]) if s is not None else -1
+        if self.ap[link.vehicle]:
+            value = 0 if msgid not in ap.AP_MESSAGE_IDS else (interval if interval > 0 else -1)
+        else:
+            value = max(interval, 0)
+        value = min(value, 0x7FFFFFFF)  # int32 on the wire (the longest interval is 1 h)
+        self._pending_after_ack.append(
+            lambda: self._queue(link, "MESSAGE_INTERVAL", message_id=msgid, interval_us=value))
+        return RESULT_ACCEPTED
 
     def _latlon_to_local(self, i: int, lat: float, lon: float) -> tuple[float, float] | None:
         """Local NED (north, east) of a lat/lon (deg) for vehicle i; None if unset (NaN or 0,0)."""
@@ -1722,6 +1841,7 @@ class Emulator:
                 capabilities=ap.CAPABILITIES,
                 uid=0x5357_524D_0000_0000 | int(self.sysids[i]),
                 flight_sw_version=ap.FLIGHT_SW_VERSION,
+                flight_custom_version=list(ap.FLIGHT_CUSTOM_VERSION),
                 middleware_sw_version=0,
                 os_sw_version=0,
                 board_version=0,
@@ -1768,7 +1888,9 @@ class Emulator:
             elif mode in px4.PREVENT_ARMING_MODES:
                 reason = f"mode {mode.name} prevents arming"
             elif mode == Mode.OFFBOARD and not self._stream_fresh(i):
-                reason = "no offboard signal"
+                # PX4's health check "No offboard signal" is an event; its text is the general one (CRITICAL).
+                self._statustext(i, px4.TEXT_ARM_HEALTH, 2)
+                return False
             elif self.battery[i] < self.params.get(i, "BAT_CRIT_THR"):
                 reason = "battery critically low"  # PX4's battery check fails below BAT_CRIT_THR
             if reason is not None:
@@ -1780,23 +1902,29 @@ class Emulator:
         # As PX4, a battery level already reached at arming (a forced arm) triggers no action in flight.
         self._bat_acted[i] = max(int(self._bat_acted[i]), int(self._bat_warned[i]))
         self.airborne_since_arm[i] = not self.landed[i]
-        if mode == Mode.HOLD:
+        if mode in _HOLDING_MODES:
             self.hold_pt[i] = self.phys.p[i]
-        self._statustext(i, "Armed by external command")
+        self._statustext(i, px4.TEXT_ARMED)
         return True
 
     def _disarm_command(self, i: int, force: bool) -> bool:
         if not self.armed[i]:
             return True
         if not force and not self.landed[i]:
-            self._statustext(i, "Disarming denied: not landed", 4)
+            if self.ap[i]:
+                self._statustext(i, "Disarming denied: not landed", 4)
+            else:
+                self._statustext(i, px4.TEXT_DISARM_DENIED, 2)
             return False
-        self._disarm(i, "Disarmed by external command")
+        self._disarm(i, "external command")
         return True
 
     def _disarm(self, i: int, reason: str) -> None:
+        """Disarm vehicle i; ``reason`` completes "Disarmed by ...": external command, landing, auto preflight
+        disarming."""
         self.armed[i] = False
         self.failsafe[i] = False
+        self._fs_delayed[i] = 0
         mode = self._mode_of(i)
         if self.ap[i]:
             # ArduCopter keeps its mode when it disarms (after LAND it shows LAND); a disarmed guided
@@ -1804,12 +1932,12 @@ class Emulator:
             self.ap_engaged[i] = False
             if mode == Mode.TAKEOFF:
                 self._enter_mode(i, Mode.OFFBOARD)
-            self._statustext(i, reason)
+            self._statustext(i, f"Disarmed by {reason}")
             return
         if mode in px4.PREVENT_ARMING_MODES or mode == Mode.TAKEOFF:
             # PX4 returns to the last user-selected mode that allows arming (normally Hold).
             self._enter_mode(i, px4.MODES[int(self.user_mode[i])])
-        self._statustext(i, reason)
+        self._statustext(i, px4.TEXT_DISARMED.format(reason))
 
     def _set_mode(
         self,
@@ -1827,11 +1955,13 @@ class Emulator:
         if self.terminated[i]:
             self._statustext(i, "Flight termination active", 4)
             return False
-        if mode == Mode.OFFBOARD and not self._stream_fresh(i):
-            self._statustext(i, "Switching to Offboard denied: no setpoints", 4)
+        if mode == Mode.OFFBOARD and not self._stream_fresh(i) and self.armed[i]:
+            # Disarmed, PX4 takes any mode (arming then fails its checks); armed, Offboard needs the stream.
+            self._statustext(i, px4.TEXT_MODE_NOT_AVAILABLE.format("Offboard"), 2)
             return False
         if user:
             self.failsafe[i] = False
+            self._fs_delayed[i] = 0  # a mode change ends a delayed failsafe action, as in PX4
             if mode not in px4.PREVENT_ARMING_MODES and mode != Mode.TAKEOFF:
                 self.user_mode[i] = MODE_INDEX[mode]
         if mode == current and takeoff is None and land_xy is None:
@@ -1858,8 +1988,9 @@ class Emulator:
             if mode == Mode.OFFBOARD:
                 self._ap_guided_hold(i)
                 return
-        if mode == Mode.HOLD:
-            # Hold at the braking point, as PX4 does, rather than snapping back.
+        if mode in _HOLDING_MODES:
+            # Hold at the braking point, as PX4 does, rather than snapping back (Position mode without sticks
+            # holds too).
             acc = max(float(min(self.params.get(i, "MPC_ACC_HOR_MAX"), self._profile_acc[i])), 0.5)
             speed = math.hypot(v[0], v[1])
             brake = speed / (2.0 * acc)
@@ -1876,9 +2007,10 @@ class Emulator:
             self.land_xy[i] = (0.0, 0.0)
 
     def _offboard_lost(self, i: int) -> None:
+        # A mode fallback in PX4: never delayed by COM_FAIL_ACT_T; its only text is the generic one.
         action = px4.offboard_loss_action(int(self.params.get(i, "COM_OBL_RC_ACT")))
         self._failsafe(i, action)
-        self._statustext(i, f"Failsafe: offboard signal lost, {px4.FAILSAFE_NAMES[action]}", 2, event=True)
+        self._statustext(i, px4.TEXT_FAILSAFE, 2, event=True)
 
     def _failsafe(self, i: int, action: FailsafeAction) -> None:
         """Apply a failsafe action to vehicle i (NONE/WARN: nothing; the caller reports it).
@@ -1889,13 +2021,13 @@ class Emulator:
         if action <= FailsafeAction.WARN:
             return
         mode = int(self.mode[i])
-        if action in (FailsafeAction.HOLD, FailsafeAction.RTL) and (
-            mode == _LAND or (mode == _RTL and action == FailsafeAction.HOLD)
-        ):
+        if action <= FailsafeAction.RTL and (mode == _LAND or (mode == _RTL and action < FailsafeAction.RTL)):
             self.failsafe[i] = True
             return
         self.failsafe[i] = True
-        if action == FailsafeAction.RTL:
+        if action == FailsafeAction.POSITION:
+            self._enter_mode(i, Mode.POSCTL)
+        elif action == FailsafeAction.RTL:
             self._enter_mode(i, Mode.RTL)
         elif action == FailsafeAction.LAND:
             self._enter_mode(i, Mode.LAND)
@@ -2082,19 +2214,19 @@ class Emulator:
         """The commands ArduCopter answers differently from PX4 (every refusal is FAILED)."""
         if cmd == CMD_COMPONENT_ARM_DISARM:
             if not math.isfinite(p[0]):
-                return RESULT_DENIED
+                return self._deny_nonfinite()
             magic = int(round(p[1])) if math.isfinite(p[1]) else 0
             if int(round(p[0])) == 1:
                 return RESULT_ACCEPTED if self._ap_arm(i, magic == ap.FORCE_ARM_MAGIC) else RESULT_FAILED
             return RESULT_ACCEPTED if self._disarm_command(i, magic == ap.FORCE_DISARM_MAGIC) else RESULT_FAILED
         if cmd == CMD_DO_SET_MODE:
             if not (math.isfinite(p[0]) and math.isfinite(p[1])):
-                return RESULT_DENIED
+                return self._deny_nonfinite()
             ok = bool(int(p[0]) & px4.MODE_FLAG_CUSTOM_MODE_ENABLED) and self._ap_set_mode(i, int(round(p[1])))
             return RESULT_ACCEPTED if ok else RESULT_FAILED
         if cmd == CMD_NAV_TAKEOFF:
             if not math.isfinite(p[6]):
-                return RESULT_DENIED
+                return self._deny_nonfinite()
             return RESULT_ACCEPTED if self._ap_takeoff(i, p[6]) else RESULT_FAILED
         mode = CopterMode.LAND if cmd == CMD_NAV_LAND else CopterMode.RTL
         return RESULT_ACCEPTED if self._ap_set_mode(i, int(mode)) else RESULT_FAILED
@@ -2336,8 +2468,10 @@ class Emulator:
         yaw_rate = np.zeros(n)
         prm = self.params
 
-        if counts[MODE_INDEX[Mode.HOLD]]:
-            m = mode == MODE_INDEX[Mode.HOLD]
+        if counts[_HOLD] or counts[_POSCTL]:
+            m = mode == _HOLD
+            if counts[_POSCTL]:
+                m |= mode == _POSCTL
             pos[m] = self.hold_pt[m]
             vel[m] = 0.0
 
@@ -2493,14 +2627,14 @@ class Emulator:
             for i in np.nonzero(self.armed & self.landed & (p[:, 2] < -TAKEOFF_DETECT_M))[0]:
                 self.landed[i] = False
                 self.airborne_since_arm[i] = True
-                self._statustext(int(i), "Takeoff detected")
+                self._statustext(int(i), "Takeoff detected" if self.ap[i] else px4.TEXT_TAKEOFF_DETECTED)
         if any_contact:
             settled = now - self.contact_since_us >= LAND_DETECT_S * 1e6
             touchdown = self.armed & ~self.landed & contact & settled
             for i in np.nonzero(touchdown)[0]:
                 self.landed[i] = True
                 self.landed_since_us[i] = now
-                self._statustext(int(i), "Landing detected")
+                self._statustext(int(i), "Landing detected" if self.ap[i] else px4.TEXT_LANDING_DETECTED)
         if not self.armed.all():
             # Without motors the vehicle is landed exactly when it rests on the ground.
             idle = ~self.armed
@@ -2541,11 +2675,11 @@ class Emulator:
         after_landing = self.armed & self.landed & self.airborne_since_arm & (t_land > 0)
         after_landing &= now - self.landed_since_us >= t_land * 1e6
         for i in np.nonzero(after_landing)[0]:
-            self._disarm(int(i), "Disarmed by landing")
+            self._disarm(int(i), "landing")
         preflight = self.armed & self.landed & ~self.airborne_since_arm & (t_prflt > 0)
         preflight &= now - self.arm_time_us >= t_prflt * 1e6
         for i in np.nonzero(preflight)[0]:
-            self._disarm(int(i), "Disarmed by auto preflight disarming")
+            self._disarm(int(i), "auto preflight disarming")
 
     # ------------------------------------------------------------------ failsafes checked per step period
 
@@ -2555,6 +2689,8 @@ class Emulator:
         Per step rather than per physics tick: they are slow conditions (seconds, metres), PX4 checks
         them at a few Hz too, and the quiet-tick batches stay free of them.
         """
+        if self._fs_waiting:
+            self._delayed_failsafes(now)
         if self._any_gcs:
             self._check_data_link(now)
         if self._fence_version != self.params.version:
@@ -2587,8 +2723,36 @@ class Emulator:
             action = px4.data_link_loss_action(int(prm.get(i, "NAV_DLL_ACT")))
             if action == FailsafeAction.NONE:
                 continue
+            if self.ap[i]:
+                self._failsafe(i, action)
+                self._statustext(i, f"Failsafe: no connection to GCS, {px4.FAILSAFE_NAMES[action]}", 2, event=True)
+                continue
+            mode = int(self.mode[i])
+            if mode == _LAND:
+                continue  # PX4 ignores the loss of its ground station while landing
+            delay = prm.get(i, "COM_FAIL_ACT_T")
+            if action in px4.DELAYED_ACTIONS and delay > 0.1 and mode != _RTL:
+                # PX4 holds for COM_FAIL_ACT_T first (a pilot could take over), then acts.
+                self._failsafe(i, FailsafeAction.HOLD)
+                if action > FailsafeAction.HOLD:
+                    self._fs_delayed[i] = int(action)
+                    self._fs_due_us[i] = now + int(round(delay * 1e6))
+                    self._fs_waiting = True
+                self._statustext(i, px4.TEXT_FAILSAFE_HOLD.format(int(delay + 0.5)), 2, event=True)
+                continue
             self._failsafe(i, action)
-            self._statustext(i, f"Failsafe: no connection to GCS, {px4.FAILSAFE_NAMES[action]}", 2, event=True)
+            self._statustext(i, px4.TEXT_FAILSAFE, 2, event=True)
+
+    def _delayed_failsafes(self, now: int) -> None:
+        """The failsafe actions whose COM_FAIL_ACT_T has run out (a mode change or a disarm cancelled the others)."""
+        pending = self._fs_delayed
+        for i in np.flatnonzero((pending > 0) & (self._fs_due_us <= now)).tolist():
+            action = FailsafeAction(int(pending[i]))
+            pending[i] = 0
+            if self.armed[i] and not self.terminated[i]:
+                self._failsafe(i, action)
+                self._statustext(i, px4.TEXT_FAILSAFE, 2, event=True)
+        self._fs_waiting = bool(pending.any())
 
     def _init_fence(self) -> None:
         """Precompute the configured fence (world frame) for the vectorised checks."""
@@ -2731,6 +2895,11 @@ class Emulator:
         self._status_dirty = False
         self._ls = self._landed_state()
         status = np.full(self.n, int(SystemStatus.STANDBY), dtype=np.uint8)
+        if not self.armed.all():
+            # PX4 reports STANDBY only while its pre-flight checks pass in the current mode; otherwise (e.g.
+            # disarmed in Offboard without a setpoint stream, after a landing) UNINIT.
+            blocked = ~self.armed & ~self.ap & ~self._preflight_ok()
+            status[blocked] = SystemStatus.UNINIT
         status[self.armed] = SystemStatus.ACTIVE
         status[self.armed & self.failsafe] = SystemStatus.CRITICAL
         status[self.terminated] = SystemStatus.FLIGHT_TERMINATION
@@ -3068,6 +3237,15 @@ class Emulator:
         r["current_battery"] = -1
         r["battery_remaining"] = np.round(self.battery[v] * 100.0)
         return r
+
+    def _preflight_ok(self) -> np.ndarray:
+        """(n,) PX4's pre_flight_checks_pass: arming would pass its checks in the current mode."""
+        mode = self.mode
+        ok = ~px4.PREVENT_ARMING_TABLE[mode] & ~self.terminated & (self.battery >= self.params.column("BAT_CRIT_THR"))
+        offboard = mode == _OFFBOARD
+        if offboard.any():
+            ok &= ~offboard | (self._t_us - self.sp_time_us <= self._loss_t_us())
+        return ok
 
     def _armable(self, v: np.ndarray) -> np.ndarray:
         ok = ~px4.PREVENT_ARMING_TABLE[self.mode[v]] & ~self.terminated[v]

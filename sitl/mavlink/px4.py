@@ -96,6 +96,7 @@ BASE_MODE_TABLE = np.array([[base_mode(m, False), base_mode(m, True)] for m in M
 class SystemStatus(IntEnum):
     """MAV_STATE values used in HEARTBEAT.system_status."""
 
+    UNINIT = 0
     BOOT = 1
     CALIBRATING = 2
     STANDBY = 3
@@ -149,6 +150,20 @@ SENSORS_PRESENT = (
 # GEOFENCE is reported healthy (not present): MAVProxy prints "fence breach" otherwise.
 SENSORS_HEALTH_OK = SENSORS_PRESENT | SENSOR_GEOFENCE
 
+# STATUSTEXTs as PX4 c7e78c92ee words them. PX4 ends every text that doubles an event of its events interface
+# with a tab (a ground station that shows the event drops the text); longer than 50 characters, a text goes
+# out in chunks (STATUSTEXT id and chunk_seq).
+TEXT_ARMED = "Armed by external command\t"
+TEXT_DISARMED = "Disarmed by {}\t"  # external command, landing, auto preflight disarming
+TEXT_DISARM_DENIED = "Disarming denied: not landed\t"
+TEXT_TAKEOFF_DETECTED = "Takeoff detected\t"
+TEXT_LANDING_DETECTED = "Landing detected\t"
+TEXT_LANDING_HERE = "Landing at current position\t"
+TEXT_ARM_HEALTH = "Arming denied: Resolve system health failures first\t"
+TEXT_MODE_NOT_AVAILABLE = "Switching to {} is currently not available\t"  # PX4's mode name: Offboard, ...
+TEXT_FAILSAFE = "Failsafe activated\t"
+TEXT_FAILSAFE_HOLD = "Failsafe activated: entering Hold for {} seconds\t"  # COM_FAIL_ACT_T, rounded
+
 FORCE_MAGIC = 21196
 """COMPONENT_ARM_DISARM param2 that skips arming checks / allows disarming in the air."""
 
@@ -177,19 +192,22 @@ FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
 
 
 class FailsafeAction(IntEnum):
-    """What a failsafe does, ordered by severity (PX4's failsafe framework ``Action``)."""
+    """What a failsafe does, ordered by severity (PX4's failsafe framework ``Action``: its fallback to Position
+    mode is milder than Hold)."""
 
     NONE = 0
     WARN = 1
-    HOLD = 2
-    RTL = 3
-    LAND = 4
-    TERMINATE = 5
-    DISARM = 6
+    POSITION = 2
+    HOLD = 3
+    RTL = 4
+    LAND = 5
+    TERMINATE = 6
+    DISARM = 7
 
 
 FAILSAFE_NAMES = {
     FailsafeAction.WARN: "Warning",
+    FailsafeAction.POSITION: "Position",
     FailsafeAction.HOLD: "Hold",
     FailsafeAction.RTL: "Return",
     FailsafeAction.LAND: "Land",
@@ -198,17 +216,21 @@ FAILSAFE_NAMES = {
 }
 
 _A = FailsafeAction
-# COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized need RC, which the emulator has not: Hold, as 5.
-_OFFBOARD_LOSS = {0: _A.HOLD, 1: _A.HOLD, 2: _A.HOLD, 3: _A.RTL, 4: _A.LAND, 5: _A.HOLD, 6: _A.TERMINATE,
+# COM_OBL_RC_ACT: 0 Position mode (PX4's default, and what PX4 SIH c7e78c92ee does without RC: main 3, which the
+# emulator flies as a hold), 1 Altitude and 2 Stabilized need sticks the emulator has not: Hold, as 5.
+_OFFBOARD_LOSS = {0: _A.POSITION, 1: _A.HOLD, 2: _A.HOLD, 3: _A.RTL, 4: _A.LAND, 5: _A.HOLD, 6: _A.TERMINATE,
                   7: _A.DISARM}
+DELAYED_ACTIONS = frozenset({_A.HOLD, _A.RTL, _A.LAND})
+"""Failsafe actions PX4 delays by COM_FAIL_ACT_T (holding meanwhile) when their cause allows it (a data-link
+loss does; Terminate and Disarm never wait)."""
 # NAV_DLL_ACT (4 was a removed "auto recovery": PX4 treats unknown values as no action).
 _DATA_LINK_LOSS = {1: _A.HOLD, 2: _A.RTL, 3: _A.LAND, 5: _A.TERMINATE, 6: _A.DISARM}
 _GEOFENCE = {1: _A.WARN, 2: _A.HOLD, 3: _A.RTL, 4: _A.TERMINATE, 5: _A.LAND}
 
 
 def offboard_loss_action(com_obl_rc_act: int) -> FailsafeAction:
-    """COM_OBL_RC_ACT -> action (unknown values: Hold)."""
-    return _OFFBOARD_LOSS.get(com_obl_rc_act, _A.HOLD)
+    """COM_OBL_RC_ACT -> action (unknown values: Position, as PX4's default branch)."""
+    return _OFFBOARD_LOSS.get(com_obl_rc_act, _A.POSITION)
 
 
 def data_link_loss_action(nav_dll_act: int) -> FailsafeAction:

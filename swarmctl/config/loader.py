@@ -421,6 +421,9 @@ def _fleet(
             where = (host, int(port))
         else:
             where = (mesh.host, mesh.base_port + i)
+        feed = None if e is None else e.feed
+        if feed is None and mission.sensors.source != "world":  # the sensor bridge's measurements come here
+            feed = f"udpin:127.0.0.1:{mission.sensors.feed_base_port + i}"
         out.append(VehicleSettings(id=vid, profile=prof, profile_path=prof_path, altitude_m=alt, url=url,
-                                   sysid=sysid, link=link, mesh=where, feed=None if e is None else e.feed))
+                                   sysid=sysid, link=link, mesh=where, feed=feed))
     return tuple(out), warnings

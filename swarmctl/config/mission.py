@@ -215,6 +215,17 @@ class ControllerConfig(Section):
     allow_unproven_gains: Bool = False
 
 
+class GeodeticOrigin(Section):
+    """Where the world frame's origin is on the globe (x north, y east, altitude up from ``alt``)."""
+
+    lat: Annotated[Num, Field(ge=-90, le=90)]
+    """deg."""
+    lon: Annotated[Num, Field(ge=-180, le=180)]
+    """deg."""
+    alt: Annotated[Num, Field(ge=-1000, le=1e5)] = 0.0
+    """m AMSL: the ground of the world frame."""
+
+
 class SensorsConfig(Section):
     odometry_noise: NonNeg = 0.01
     range_noise: NonNeg = 0.01
@@ -223,6 +234,20 @@ class SensorsConfig(Section):
     uwb_message: Literal["set", "single"] = "set"
     """How the UWB modules report over MAVLink: one UWB_RANGE_SET per ranging round (all peers), or
     one UWB_RANGE per peer (swarmctl reads both)."""
+    source: Literal["world", "px4_sih", "ardupilot_sitl"] = "world"
+    """Who makes the swarm sensors: ``world``, the built-in world or emulator; else swarmctl's sensor bridge
+    makes them from a truth source with this section's noise models (docs/missions.md, "Sensors")."""
+    origin: GeodeticOrigin | None = None
+    """The world frame's geodetic origin, for the SITL truth sources (their truth is geodetic)."""
+    truth_base_port: Annotated[Int, Field(ge=1024, le=65535)] = 19410
+    """``px4_sih``: vehicle i's SIH truth link (HIL_STATE_QUATERNION) arrives on UDP 127.0.0.1:truth_base_port+i
+    (PX4 sends it to 19410 + PX4_PORT_OFFSET + instance)."""
+    truth_urls: tuple[Str, ...] = ()
+    """``ardupilot_sitl``: one MAVLink URL per vehicle where its SIM_STATE is read (e.g. the SITL's SERIAL1,
+    ``tcp:127.0.0.1:5762``); empty: requested on each vehicle's own link."""
+    feed_base_port: Annotated[Int, Field(ge=1024, le=65535)] = 47700
+    """The bridge sends vehicle i's measurements to UDP 127.0.0.1:feed_base_port+i (its ``vehicles.fleet``
+    entry's ``feed`` wins), where ``fly`` or ``agent`` listens."""
 
 
 class Obstacle(Section):
@@ -650,6 +675,36 @@ def _host_port(text: str) -> bool:
     return bool(sep and host and port.isdigit() and 1 <= int(port) <= 65535)
 
 
+def _sensor_source_problems(m: Mission) -> list[Problem]:
+    """A truth source has what it needs: an origin for the geodetic SITL truth, a URL per vehicle, ports in
+    range, external vehicles."""
+    from ..link.url import parse_url  # the URL grammar lives with the links
+
+    s, n = m.sensors, m.vehicles.count
+    out: list[Problem] = []
+    if s.source in ("px4_sih", "ardupilot_sitl") and s.origin is None:
+        out.append(("sensors.origin", f"required for sensors.source: {s.source} (the world frame's lat, lon, alt)"))
+    if s.truth_urls and s.source != "ardupilot_sitl":
+        out.append(("sensors.truth_urls", f"only used with sensors.source: ardupilot_sitl, not {s.source}"))
+    if s.truth_urls and len(s.truth_urls) != n:
+        out.append(("sensors.truth_urls", f"has {len(s.truth_urls)} URLs but vehicles.count is {n}"))
+    for k, url in enumerate(s.truth_urls):
+        try:
+            parse_url(url)
+        except ValueError as exc:
+            out.append((f"sensors.truth_urls[{k}]", str(exc)))
+    if s.truth_base_port + n - 1 > 65535:
+        out.append(("sensors.truth_base_port", f"truth_base_port + count - 1 must be <= 65535, got "
+                                               f"{s.truth_base_port + n - 1}"))
+    if s.feed_base_port + n - 1 > 65535:
+        out.append(("sensors.feed_base_port", f"feed_base_port + count - 1 must be <= 65535, got "
+                                              f"{s.feed_base_port + n - 1}"))
+    if s.source != "world" and not m.vehicles.external:
+        out.append(("sensors.source", f"{s.source} makes the sensors of external vehicles (vehicles.fleet urls or "
+                                      "vehicles.base_port); the built-in emulator makes its own: use world"))
+    return out
+
+
 RLSE_MEMORY_RAD = 0.5
 """Least turn of the pattern (rad) the RLSE's forgetting should keep in memory (docs/large-swarms.md)."""
 
@@ -676,6 +731,7 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
     if isinstance(alt, tuple) and len(alt) != n:
         errors.append(("vehicles.altitude", f"has {len(alt)} values but vehicles.count is {n}"))
     errors.extend(_link_problems(m.vehicles))
+    errors.extend(_sensor_source_problems(m))
     if m.comms.mesh.base_port + n - 1 > 65535:
         top = m.comms.mesh.base_port + n - 1
         errors.append(("comms.mesh.base_port", f"base_port + count - 1 must be <= 65535, got {top}"))

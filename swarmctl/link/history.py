@@ -350,6 +350,18 @@ def sample_buffers(n, d, proximity):  # pragma: no cover - compiled
             np.empty((n if proximity else 0, SECTORS, 2)), np.empty((n, 6)), np.zeros(2, np.int64))
 
 
+def newest_times(f: NDArray[np.float64], rows: NDArray[np.int64], ring: int) -> NDArray[np.float64]:
+    """(n,) vehicle µs of the newest sample of ``ring`` in each of ``rows`` (-inf: none yet)."""
+    count = f[rows, CNT + ring].astype(np.int64)
+    col = BASES[ring] + ((count - 1) % LENGTHS[ring]) * WIDTHS[ring]
+    return np.where(f[rows, LEN + ring] > 0, f[rows, col], -np.inf)
+
+
+def taken(f: NDArray[np.float64], rows: NDArray[np.int64], ring: int) -> NDArray[np.float64]:
+    """(n,) samples ever put in ``ring`` of each of ``rows``."""
+    return f[rows, CNT + ring].copy()
+
+
 # ---------------------------------------------------------------------------------------- Python side
 
 

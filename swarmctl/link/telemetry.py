@@ -22,6 +22,7 @@ from . import decode as dec
 from . import history as hist
 from .autopilot import PX4, Autopilot
 from .intake import HotFrame
+from .timebase import ClockOffset
 
 _log = logging.getLogger(__name__)
 
@@ -110,8 +111,8 @@ class VehicleTelemetry:
         self.statustexts: list[tuple[float, dec.StatusText]] = []
         """(wall s, text) of every STATUSTEXT, chunks joined, padding stripped."""
         self._texts = dec.StatusTextJoiner()
-        self.clock_offset_us: float | None = None
-        """min(wall - vehicle time) over timestamped messages, µs: maps vehicle time to wall time."""
+        self.clock = ClockOffset()
+        """wall - vehicle time over timestamped messages, µs (:mod:`.timebase`): maps vehicle time to wall time."""
         self.params: dict[str, float] = {}
         """Parameters the vehicle reported (PARAM_VALUE), by name, decoded."""
         self._counts: dict[str, int] = {}
@@ -211,9 +212,7 @@ class VehicleTelemetry:
         newest = f[r, hist.NEWEST]
         if newest >= 0:
             f[r, hist.NEWEST] = -1.0
-            offset = wall_s * 1e6 - newest
-            if self.clock_offset_us is None or offset < self.clock_offset_us:
-                self.clock_offset_us = offset
+            self.clock.update(wall_s * 1e6, newest)
 
     def _on_heartbeat(self, msg: Any) -> None:
         self.heartbeat = dec.decode_heartbeat(msg, self.autopilot.mode_name)
@@ -355,6 +354,11 @@ class VehicleTelemetry:
     @property
     def mode(self) -> str | None:
         return None if self.heartbeat is None else self.heartbeat.mode
+
+    @property
+    def clock_offset_us(self) -> float | None:
+        """wall - vehicle time, µs (None: nothing timestamped heard yet)."""
+        return self.clock.value
 
     def battery_low(self, threshold_pct: int = BATTERY_LOW_PCT) -> bool:
         """Its battery is reported unhealthy (SYS_STATUS) or at or below ``threshold_pct`` (BATTERY_STATUS, else

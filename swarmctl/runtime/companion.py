@@ -48,7 +48,8 @@ from ..errors import ConfigError, LinkTimeout, SwarmctlError
 from ..link import history
 from ..link.autopilot import for_profile
 from ..link.base import GROUND_COMPID, GROUND_SYSID
-from ..link.mavlink_link import MavlinkLink, open_link
+from ..link.feed import WithFeed
+from ..link.mavlink_link import open_link
 from ..link.mesh import Mesh, PeerTable, chunks_at, state_specs
 from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
@@ -359,44 +360,6 @@ class AgentResult:
     interrupted: bool
     part: Path | None
     status: dict[str, Any]
-
-
-class WithFeed:
-    """A vehicle's autopilot link whose :meth:`drain` also returns what its local sensor feed brought (a UWB
-    module's or a camera's bridge sending the dialect's ranges and detections with the vehicle's id)."""
-
-    def __init__(self, link: MavlinkLink, feed: MavlinkLink) -> None:
-        self.link, self.feed = link, feed
-
-    @property
-    def sysid(self) -> int | None:
-        return self.link.sysid
-
-    @property
-    def stats(self) -> Any:
-        return self.link.stats
-
-    @property
-    def name(self) -> str:
-        return self.link.name
-
-    def send(self, specs: Sequence[Any]) -> None:
-        self.link.send(specs)
-
-    def drain(self) -> list[Any]:
-        return self.link.drain() + self.feed.drain()
-
-    def fileno(self) -> int | None:
-        # Ticks follow the autopilot (its positions, or the lockstep clock); the feed is read at each tick.
-        return self.link.fileno()
-
-    def flush(self) -> None:
-        self.link.flush()
-        self.feed.flush()
-
-    def close(self) -> None:
-        self.link.close()
-        self.feed.close()
 
 
 def _check_agent_mission(loaded: LoadedMission) -> None:

@@ -39,6 +39,7 @@ SENSOR_GYRO, SENSOR_ACCEL = 0x1, 0x2
 SENSOR_AHRS = 0x200000
 SENSOR_PREARM_CHECK = 0x10000000
 MSG_HOME_POSITION = 242
+MSG_HEARTBEAT = 0
 SYSTEM_STATUS_CRITICAL, SYSTEM_STATUS_EMERGENCY = 5, 6
 """MAV_STATE in HEARTBEAT while a failsafe is engaged (PX4 and ArduCopter)."""
 FAILSAFE_TEXT_S = 2.0
@@ -155,6 +156,10 @@ class FormationDriver(Protocol):
 
     def outside_fence(self, i: int) -> bool:
         """Vehicle ``i`` is outside the mission's geofence by its own position report (False: no fence)."""
+        ...
+
+    def odometry_gap(self, i: int) -> float:
+        """s for which vehicle ``i``'s odometry has been missing at its epochs (0: it was there last step)."""
         ...
 
 
@@ -474,7 +479,8 @@ class Flight:
         for msg_id, hz in self.cfg.streams_hz:
             # A stream the autopilot will not set is not fatal: the sequence works at any position rate.
             result = yield from self.command(v, cmds.set_message_interval(msg_id, hz), accept=(0, 1, 2, 3, 4))
-            if result != 0 and hz > 0:
+            # PX4 answers FAILED for HEARTBEAT, which it sends at 1 Hz whatever is asked: nothing is missing.
+            if result != 0 and hz > 0 and msg_id != MSG_HEARTBEAT:
                 self.event("stream_unsupported", v, kind="warning", message_id=msg_id)
         params = self.cfg.failsafe_params if v.failsafe_params is None else v.failsafe_params
         for name, value in params:
@@ -681,6 +687,12 @@ class Flight:
         stale = now - v.position_t
         if stale > cfg.telemetry_timeout_s and v.heard_t > v.position_t:  # heartbeats, but no positions
             return f"no position for {stale:.1f} s", True, False
+        gap = self.formation.odometry_gap(v.index)
+        if gap > cfg.telemetry_timeout_s:
+            # Positions arrive, but not around its epochs (its clock and ours disagree): its agent would fly
+            # open loop. It holds where it is and may rejoin.
+            self._hold_here(v)
+            return f"no odometry at its epochs for {gap:.1f} s", False, True
         texts = v.tel.statustexts
         for wall, text in texts[v.texts_seen :]:
             if wall >= v.offboard_wall and text.severity <= 2:  # CRITICAL and worse: reported, not parsed
@@ -725,10 +737,17 @@ class Flight:
             return "operator"
         return "geofence" if self.formation.outside_fence(v.index) else "link"
 
+    @staticmethod
+    def _hold_here(v: VehicleIO) -> None:
+        if v.tel.positions:
+            ned = v.tel.positions[-1].ned
+            v.hold = (ned[0], ned[1], v.z_down_m)
+
     def _leave(self, v: VehicleIO, why: str, land: bool, may_rejoin: bool) -> None:
+        held = v.hold if v.member == "active" else None  # a hold set by _problem stays: it streams in place
         v.member, v.why, v.may_rejoin = "lost", why, may_rejoin
-        v.hold = None
-        v.rejoin_after = self.flight_time()
+        v.hold = held
+        v.rejoin_after = self.flight_time() + (self.cfg.rejoin_retry_s if held is not None else 0.0)
         self.event("vehicle_lost", v, kind="warning", reason=why, land=land, rejoin=may_rejoin and self.cfg.rejoin)
         if land and v.link.sysid is not None and not v.muted:
             v.outbox.append(cmds.command_long(v.address, v.autopilot.land()))  # once: it lands only if it hears

@@ -36,25 +36,28 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from sitl.mavlink.config import EmulatorConfig
 
+from .. import mavlink as swarm_mavlink
 from ..config.loader import LoadedMission
 from ..config.mission import HEADLESS_ONLY
 from ..config.vehicle import VehicleProfile
 from ..core.agent import AgentParams, Measurements
 from ..dashboard import DashboardOptions
-from ..errors import ConfigError, LinkError, LinkTimeout, SwarmctlError
+from ..errors import ConfigError, FlightAborted, LinkError, LinkTimeout, SwarmctlError
 from ..link import commands as cmds
 from ..link import history, mavsdk_backend
 from ..link.autopilot import PX4, Autopilot, for_profile
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
 from ..link.crazyflie import open_fleet
-from ..link.decode import local_offset_m
+from ..link.feed import WithFeed
 from ..link.mavlink_link import MavlinkLink, open_link
 from ..link.network import NetworkTransport
 from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
+from ..truth.bridge import SensorBridge, open_bridge
 from .clock import Clock, MonotonicClock
 from .crazyflie_child import CrazyflieProcess
 from .flight import Flight, FlightConfig, VehicleIO, preflight_problems, stream_plan
@@ -69,6 +72,9 @@ HEARTBEAT_S = 1.0
 """Wall seconds between this process's HEARTBEATs."""
 LOCKSTEP_STEP_TIMEOUT_S = 10.0
 """Wall seconds without a lockstep tick before the link counts as lost."""
+SENSOR_GRACE_STEPS = 30
+"""Formation steps (3 s at T = 0.1 s) after which a swarm that has received no range and no detection at all
+is an error, not a flight: it would fly its odometry alone, every error figure unknown."""
 REALTIME_MARGIN_S = 0.025
 """Real time: ticks run this long after the vehicles' sensor epoch, so the epoch's data has arrived
 (and before the next position burst, half a period later at REALTIME_POSITION_HZ)."""
@@ -454,6 +460,9 @@ class RealtimeLoop(_Loop):
         self.phase_of_tick: list[str] = []
         self.realign: float | None = None
         """Set by the formation: wall time of the next tick (aligns the ticks to the sensor epochs)."""
+        self.sense: Callable[[], object] | None = None
+        """Run at the start of every tick, before the links are read (the sensor bridge's measurements, which
+        then arrive on the vehicles' feeds before the formation samples them)."""
 
     def flight_time(self) -> float:
         return self.clock.now() - self.t0
@@ -468,7 +477,11 @@ class RealtimeLoop(_Loop):
                 self.wait(remaining)  # drains the links that have data (all of them when polled)
             start = self.clock.now()
             self.lateness.append(start - t_next)
-            self.poll(0.0)
+            if self.sense is not None:
+                self.sense()
+                self.ingest()  # every link: the feeds have no socket of their own in the selector
+            else:
+                self.poll(0.0)
             try:
                 next(flight)
             except StopIteration:
@@ -565,6 +578,13 @@ class Formation:
         self._turn = 0
         self._peers = np.full(self.nbr.shape, -1, dtype=np.int64)
         """Per vehicle and neighbour slot, the sysid whose range the agents take (-1: none); set by start()."""
+        self.last_epochs: list[int] = []
+        self.odometry_gap_s = np.zeros(n)
+        """Per vehicle, s since its odometry was last there at its epoch (a vehicle without leaves: never open loop)."""
+        self.sensed_start = 0
+        """Ranging rounds and detections the swarm had when the formation started."""
+        self.on_start: Callable[[], object] | None = None
+        """Called when the formation starts (the sensor bridge starts its mission clock)."""
 
     def start(self) -> None:
         n = len(self.vehicles)
@@ -572,7 +592,8 @@ class Formation:
         ref = self.reference or ((homes[0].lat_deg, homes[0].lon_deg) if homes[0] is not None else None)
         for i, home in enumerate(homes):
             if home is not None and ref is not None:
-                self.home_ne[i] = local_offset_m(home.lat_deg, home.lon_deg, *ref)
+                # The local frame's origin, not the home: ArduCopter moves its home to every arming place.
+                self.home_ne[i] = home.origin_offset_m(*ref)
         self.peer = [
             [self.sysid_of(int(self.nbr[i, d])) if self.used[i, d] else None for d in range(self.nbr.shape[1])]
             for i in range(n)
@@ -597,6 +618,9 @@ class Formation:
                 self.loop.realign = (
                     self.epoch0[0] + self.period_us + tel.clock_offset_us
                 ) * 1e-6 + REALTIME_MARGIN_S
+        self.sensed_start = self._sensed()
+        if self.on_start is not None:
+            self.on_start()
         self.wall_start = self.clock.now()
         self.waited_start = self.waited_end = getattr(self.loop, "waited_s", math.nan)
         self.cpu_start = time.process_time()
@@ -654,10 +678,49 @@ class Formation:
         return Measurements(delta=delta, ranges=ranges, target=target, target_valid=valid,
                             proximity=prox if self.proximity else None)
 
+    def _newest(self, ring: int) -> NDArray[np.float64]:
+        """(n,) the newest sample time of ``ring`` per vehicle, its µs (-inf: none)."""
+        if self._history is not None:
+            return history.newest_times(self._history, self._rows, ring)
+        return np.concatenate([history.newest_times(v.tel.history.f, np.array([v.tel.row]), ring)
+                               for v in self.vehicles])
+
+    def _sensed(self) -> int:
+        """Ranging rounds and detections the swarm's histories ever took."""
+        if self._history is not None:
+            f, rows = self._history, self._rows
+            return int(history.taken(f, rows, history.RNG).sum() + history.taken(f, rows, history.DET).sum())
+        return sum(int(history.taken(v.tel.history.f, np.array([v.tel.row]), ring).sum())
+                   for v in self.vehicles for ring in (history.RNG, history.DET))
+
+    def _epochs(self, k: int) -> list[int]:
+        """Each vehicle's epoch of step ``k``, its own µs. Lockstep: the emulator's step boundaries. Real time:
+        the stamp of its newest sensor round, when it is about one period after the last epoch, else the last
+        epoch plus a period. The sensors are stamped on the vehicle's clock (by its own modules, the emulator or
+        the sensor bridge), which need not run at the wall clock's rate (PX4 SIH's lockstep clock ran 0.4-1.4 %
+        slow on a loaded host): epochs of epoch0 + k T would then run ahead of the data and every measurement
+        would go missing."""
+        if k == 0 or not self.last_epochs or isinstance(self.loop, LockstepLoop):
+            out = [t0 + k * self.period_us for t0 in self.epoch0]
+        else:
+            T = self.period_us
+            out = []
+            for last, t in zip(self.last_epochs, self._newest(history.RNG).tolist(), strict=True):
+                out.append(int(t) if last + T // 2 < t <= last + T + T // 2 else last + T)
+        self.last_epochs = out
+        return out
+
     def step(self, k: int, active: Sequence[bool]) -> None:
-        epochs = [t0 + k * self.period_us for t0 in self.epoch0]
+        epochs = self._epochs(k)
         alive = np.asarray(active, dtype=bool)
         meas = self.measurements(epochs, alive)
+        odometry = np.isfinite(meas.delta).all(axis=1)
+        self.odometry_gap_s = np.where(odometry | ~alive, 0.0, self.odometry_gap_s + self.period_us * 1e-6)
+        if k == SENSOR_GRACE_STEPS and self._sensed() == self.sensed_start:
+            raise FlightAborted(
+                f"no swarm sensors: no UWB range and no target detection reached any vehicle in the first "
+                f"{SENSOR_GRACE_STEPS * self.period_us * 1e-6:g} s of the formation (real PX4 and ArduPilot make "
+                "none: set sensors.source to px4_sih, ardupilot_sitl or give each vehicle a feed, docs/flying.md)")
         cmd = self.agents.step(meas, None if alive.all() else alive, visible=meas.target_valid, p=self._pos,
                                v=self._vel, alt=self._alt, p0=np.nan, v0=np.nan, wall=self.clock.wall())
         self.epochs.append(epochs[0])
@@ -696,6 +759,9 @@ class Formation:
 
     def closest(self) -> tuple[float, int, int] | None:
         return closest_pair(np.column_stack([self._pos, self._alt]))  # the vehicles' own reports
+
+    def odometry_gap(self, i: int) -> float:
+        return float(self.odometry_gap_s[self._row[i]])
 
     def outside_fence(self, i: int) -> bool:
         pos, alt = self._pos[i], float(self._alt[i])
@@ -741,41 +807,76 @@ def idle_measurements(params: AgentParams, proximity: bool) -> Measurements:
 def _fill_truth(
     agents: SwarmAgents, truth: dict[str, np.ndarray], epochs: Sequence[int], period_us: int
 ) -> dict[str, Any]:
-    """Copy the world's truth at the recorded steps' epochs into the recorder; returns alignment facts."""
+    """Copy the world's truth at the recorded steps' epochs into the recorder; returns alignment facts.
+
+    The emulator's truth has a row at every step boundary of its clock (``step``), which a lockstep epoch is.
+    The sensor bridge's has a row per tick, stamped on vehicle 1's clock (``t_us``), which need not fall on
+    the epochs (a tick it skipped, a clock that drifts): its positions and velocities are interpolated at each
+    epoch, the rest taken from the nearest row within half a period."""
     rec = agents.rec
     count = rec.count
-    index = {int(s): r for r, s in enumerate(truth["step"])}
-    rows = [index.get(int(round(t / period_us))) for t in epochs[:count]]
-    if count == 0 or any(r is None for r in rows):
-        return {"ground_truth": False, "missing_steps": sum(r is None for r in rows)}
-    r = np.array(rows, dtype=np.int64)
-    p = truth["p"][r]
+    at = np.asarray(epochs[:count], dtype=np.float64)
+    if "t_us" in truth:
+        stamps = np.asarray(truth["t_us"], dtype=np.float64)
+        if count == 0 or len(stamps) < 2 or at[0] < stamps[0] - period_us / 2 or at[-1] > stamps[-1] + period_us / 2:
+            return {"ground_truth": False, "missing_steps": count}
+        after = np.clip(np.searchsorted(stamps, at), 1, len(stamps) - 1)
+        r = np.where(at - stamps[after - 1] <= stamps[after] - at, after - 1, after)
+        far = int((np.abs(stamps[r] - at) > period_us / 2).sum())
+
+        def interp(name: str) -> NDArray[np.float64]:
+            x = np.asarray(truth[name], dtype=np.float64)
+            flat = x.reshape(len(stamps), -1)
+            out = np.column_stack([np.interp(at, stamps, flat[:, c]) for c in range(flat.shape[1])])
+            return out.reshape((count, *x.shape[1:]))
+
+        p, v, p0, v0 = interp("p"), interp("v"), interp("p0"), interp("v0")
+        extra: dict[str, Any] = {"steps_without_a_truth_row": far}
+    else:  # the emulator's: by its step, every period_us of its clock
+        index = {int(s): row for row, s in enumerate(truth["step"])}
+        rows = [index.get(int(round(t / period_us))) for t in epochs[:count]]
+        if count == 0 or any(row is None for row in rows):
+            return {"ground_truth": False, "missing_steps": sum(row is None for row in rows)}
+        r = np.array(rows, dtype=np.int64)
+        p, v, p0, v0 = truth["p"][r], truth["v"][r], truth["p0"][r], truth["v0"][r]
+        extra = {}
     rec.arrays["p"][:count] = p[..., :2]  # world x = north, y = east
     rec.arrays["alt"][:count] = -p[..., 2]
-    rec.arrays["v"][:count] = truth["v"][r][..., :2]
-    rec.arrays["p0"][:count] = truth["p0"][r]
-    rec.arrays["v0"][:count] = truth["v0"][r]
+    rec.arrays["v"][:count] = v[..., :2]
+    rec.arrays["p0"][:count] = p0
+    rec.arrays["v0"][:count] = v0
     offset = truth["mission_step"][r] - np.arange(count)
     seen = rec.arrays["visible"][:count] > 0.5
     return {
         "ground_truth": True,
         "target_clock_offset_steps": sorted({int(x) for x in offset}),
         "visibility_mismatches": int((seen != truth["visible"][r]).sum()),
+        **extra,
     }
 
 
 def _links_of(loaded: LoadedMission, run_dir: Path | None, clock: Clock) -> list[Link]:
-    urls = [(v.url, v.sysid) for v in loaded.fleet]
+    """Every vehicle's link (its ``vehicles.fleet`` url), with its sensor feed beside it where it has one."""
     signing = mission_signing(loaded.mission.security, loaded.path)  # MAVLink 2 signing (docs/safety.md)
     links: list[Link] = []
     try:
-        for i, (url, sysid) in enumerate(urls):
-            assert url is not None  # an external mission has a URL for every vehicle (checked on load)
+        for i, v in enumerate(loaded.fleet):
+            if v.url is None:
+                raise ConfigError("an external vehicle needs a url", source=str(loaded.path), key="vehicles.fleet")
             tlog = None if run_dir is None else run_dir / f"vehicle{i + 1}.tlog"
-            links.append(open_link(url, sysid=sysid, tlog=tlog, wall_clock=clock.wall, signing=signing))
+            link = open_link(v.url, sysid=v.sysid, tlog=tlog, wall_clock=clock.wall, signing=signing)
+            if v.feed is not None:
+                try:
+                    feed = open_link(v.feed, sysid=v.sysid, wall_clock=clock.wall)
+                except LinkError:
+                    link.close()
+                    raise
+                links.append(WithFeed(link, feed))
+            else:
+                links.append(link)
     except LinkError as exc:
-        for link in links:
-            link.close()
+        for done in links:
+            done.close()
         raise LinkError(str(exc), vehicle=len(links) + 1) from None
     return links
 
@@ -821,6 +922,22 @@ def _type_counts(vehicles: Sequence[VehicleIO]) -> dict[str, int]:
         for kind, count in v.tel.counts.items():
             out[kind] = out.get(kind, 0) + count
     return dict(sorted(out.items()))
+
+
+EXPECTED_UNASKED = frozenset({
+    "HEARTBEAT", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE", "HOME_POSITION", "AUTOPILOT_VERSION", "UWB_RANGE",
+    "UWB_RANGE_SET", "TARGET_DETECTION", "OBSTACLE_DISTANCE", "SWARM_STEP", "SWARM_STEP_ACK"})
+"""Messages that come without a stream request: answers, texts, the swarm sensors, the lockstep clock."""
+
+
+def _unrequested(by_type: dict[str, int], streams_hz: Sequence[tuple[int, float]], wall_s: float) -> dict[str, Any]:
+    """The telemetry the vehicles sent though the stream plan did not ask for it (PX4 keeps about 95 messages/s of
+    streams that SET_MESSAGE_INTERVAL does not turn off), counted: ``unrequested_by_type`` and its rate."""
+    dialect = swarm_mavlink.load()
+    asked = {dialect.mavlink_map[mid].msgname for mid, hz in streams_hz if hz > 0 and mid in dialect.mavlink_map}
+    extra = {k: c for k, c in by_type.items() if k not in asked and k not in EXPECTED_UNASKED}
+    return {"unrequested_by_type": extra,
+            "unrequested_per_s": round(sum(extra.values()) / wall_s, 1) if wall_s > 0 else None}
 
 
 def _merge_events(
@@ -924,6 +1041,7 @@ def run_fly(
     agents.warm_up(idle_measurements(agents.params, m.controller.collision is not None))
     history.warm_up()  # the measurements' sampling (Formation.measurements)
     child: EmulatorProcess | None = None
+    bridge: SensorBridge | None = None
     wall_start = clock.now()
     try:
         if cflib:
@@ -932,6 +1050,8 @@ def run_fly(
                 run_dir=run_dir, wall_clock=clock.wall)
         elif external:
             links = _links_of(loaded, run_dir, clock)
+            if m.sensors.source != "world":
+                bridge = open_bridge(loaded, [v.sysid or v.id for v in loaded.fleet], clock.wall)
         else:
             child = EmulatorProcess(loaded, work, lockstep=not realtime, rng=port_rng, shared_port=shared_port)
             links = child.start(open_child_link(run_dir, clock.wall))
@@ -939,6 +1059,8 @@ def run_fly(
         out.close()
         raise
     closers: list[Callable[[], None]] = [link.close for link in links]
+    if bridge is not None:
+        closers.append(bridge.close)
     vehicles: list[VehicleIO] = []
     for link in links:
         out.add_flusher(link.flush)
@@ -965,13 +1087,19 @@ def run_fly(
         loop: LockstepLoop | RealtimeLoop
         if realtime:
             loop = RealtimeLoop(vehicles, clock, m.period)
+            if bridge is not None:
+                loop.sense = lambda: bridge.step(clock.wall())
         else:
             loop = LockstepLoop(vehicles, clock, alive=child.alive if child is not None else None)
         closers.append(loop.close)
+        origin = m.sensors.origin
         formation = Formation(
             loaded, vehicles, agents, loop, clock, child_cpu=child.cpu_now if child else None,
-            reference=None if external else (EmulatorConfig.ref_lat_deg, EmulatorConfig.ref_lon_deg),
+            reference=(EmulatorConfig.ref_lat_deg, EmulatorConfig.ref_lon_deg) if not external
+            else (origin.lat, origin.lon) if bridge is not None and origin is not None else None,
         )
+        if bridge is not None:
+            formation.on_start = bridge.start_mission
         flight = Flight(vehicles, clock, loop.flight_time, formation, stop, cfg, on_event=out.event)
         sim0: list[float] = []
         wall0: list[float] = []
@@ -1025,6 +1153,14 @@ def run_fly(
         from sitl.mavlink.world_sensors import load_truth
 
         truth_info = _fill_truth(agents, load_truth(child.truth_path), formation.epochs, formation.period_us)
+    elif bridge is not None:
+        truth = bridge.truth()
+        if run_dir is not None:
+            (run_dir / "sitl").mkdir(exist_ok=True)
+            bridge.save_truth(run_dir / "sitl" / "truth.npz")
+        truth_info = _fill_truth(agents, truth, formation.epochs, formation.period_us)
+        truth_info["sensor_bridge"] = {"source": m.sensors.source, "ticks": bridge.k, "skipped": bridge.skipped,
+                                       "messages": bridge.sent}
     if tmp is not None:
         tmp.cleanup()
     steps = agents.rec.count
@@ -1060,6 +1196,7 @@ def run_fly(
         else None,
         "foreign_dropped": sum(v.link.stats.foreign for v in vehicles),
         "by_type": _type_counts(vehicles),
+        **_unrequested(_type_counts(vehicles), cfg.streams_hz, wall_total),
     }
     child_cpu = None
     if formation.child_cpu_start is not None and formation.child_cpu_end is not None:

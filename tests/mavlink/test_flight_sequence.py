@@ -258,6 +258,9 @@ class StubFormation:
     def outside_fence(self, i: int) -> bool:
         return i in self.outside
 
+    def odometry_gap(self, i: int) -> float:
+        return 0.0
+
 
 def fly(
     pxs_kw: list[dict[str, Any]],

@@ -178,8 +178,8 @@ def test_agents_in_real_time_keep_the_10_hz_loop(swarm: Any) -> None:
 def test_a_local_sensor_feed_joins_the_autopilot_link() -> None:
     """``vehicles.fleet[].feed``: a UWB module's or camera's bridge sends the dialect's messages with the
     vehicle's system id to a local port; the agent's link drains them with the autopilot's."""
+    from swarmctl.link.feed import WithFeed
     from swarmctl.link.mavlink_link import open_link
-    from swarmctl.runtime.companion import WithFeed
 
     base = free_port_block(2)
     autopilot = open_link(f"udpin:127.0.0.1:{base}", sysid=2)

@@ -150,16 +150,24 @@ def test_data_link_loss_lands_within_the_timeout_and_not_while_gcs_heartbeats_ar
         assert mode() == "HOLD"
         pump(12.0, heartbeat_every=1.0)  # heartbeats every second: the link is alive
         assert mode() == "HOLD" and not emu.vehicle(0).failsafe
+        assert emu.params.get(0, "COM_FAIL_ACT_T") == 5.0  # PX4's default failsafe-action delay
+        got.clear()
         for _ in range(80):  # from now on silence
+            pump(PERIOD)
+            if emu.vehicle(0).failsafe:
+                break
+        held_at = emu.time_s
+        delay = held_at - last_hb[0]
+        assert 5.0 < delay <= 5.0 + 1.0, delay  # COM_DL_LOSS_T, checked once per step period
+        assert mode() == "HOLD"  # PX4 holds for COM_FAIL_ACT_T first ...
+        for _ in range(80):
             pump(PERIOD)
             if mode() == "LAND":
                 break
-        landed_at = emu.time_s
-        delay = landed_at - last_hb[0]
-        assert 5.0 < delay <= 5.0 + 1.0, delay  # COM_DL_LOSS_T, checked once per step period
+        assert emu.time_s - held_at == pytest.approx(5.0, abs=PERIOD + 1e-6)  # ... then lands
         texts = [(m.severity, m.text) for _, m in got if m.get_type() == "STATUSTEXT"]
-        assert (SEV_CRITICAL, "Failsafe: no connection to GCS, Land") in texts
-        assert sum("no connection to GCS" in t for _, t in texts) == 1  # once
+        assert texts == [(SEV_CRITICAL, "Failsafe activated: entering Hold for 5 seconds\t"),
+                         (SEV_CRITICAL, "Failsafe activated\t")]  # PX4's texts, each once
         pump(8.0)  # 2.5 m at MPC_LAND_SPEED 0.7 m/s, land detection, COM_DISARM_LAND 2 s
         assert emu.vehicle(0).landed and not emu.vehicle(0).armed  # landed and disarmed itself
         master.mav.heartbeat_send(6, 8, 0, 0, 4)
@@ -196,8 +204,8 @@ def test_gcs_heartbeats_through_a_cut_uplink_do_not_keep_the_link_alive(
             fired_at = emu.time_s
     assert emu.stats.cut_in >= 8 and emu.stats.cut_out == 0
     assert fired_at is not None and 5.0 < fired_at - last_delivered <= 5.0 + 1.0, (fired_at, last_delivered)
-    assert emu.vehicle(0).mode == Mode.HOLD  # NAV_DLL_ACT 1: Hold
-    assert statustexts(log, SEV_CRITICAL) == ["Failsafe: no connection to GCS, Hold"]
+    assert emu.vehicle(0).mode == Mode.HOLD  # NAV_DLL_ACT 1: Hold (COM_FAIL_ACT_T's Hold is the action itself)
+    assert statustexts(log, SEV_CRITICAL) == ["Failsafe activated: entering Hold for 5 seconds\t"]
 
 
 # ---------------------------------------------------------------------------------------------- geofence
@@ -405,7 +413,7 @@ def test_a_cut_link_holds_that_vehicle_only_and_offboard_resumes_after_it(
         assert emu.stats.cut_out > 0
     else:
         assert {"HEARTBEAT", "LOCAL_POSITION_NED"} <= names and emu.stats.cut_out == 0
-        assert "Failsafe: offboard signal lost, Hold" in statustexts(during, SEV_CRITICAL)
+        assert statustexts(during, SEV_CRITICAL) == ["Failsafe activated\t"]  # PX4's text
     assert (emu.stats.cut_in > 0) == up
     # After the cut the client hears its vehicle again and takes it back into Offboard.
     assert emu.link_cut(0) == (False, False) and emu.time_s - heard[0] < 1.5
@@ -529,12 +537,13 @@ def test_a_lost_vehicle_leaves_link_and_sensors_flies_its_failsafe_and_comes_bac
     visible2 = truth["visible"][:, 1]
     during = (k * PERIOD >= lost_at - 1e-9) & (k * PERIOD < back_at - 1e-9)
     assert not visible2[during].any() and visible2[(k >= 0) & ~during].all()
-    # Its autopilot flies on: offboard loss after COM_OF_LOSS_T (1 s), Hold, armed, in the air.
-    hold = k[(mode2 == "HOLD") & during]
+    # Its autopilot flies on: offboard loss after COM_OF_LOSS_T (1 s), Position mode (COM_OBL_RC_ACT 0, PX4's
+    # default), armed, in the air.
+    hold = k[(mode2 == "POSCTL") & during]
     # The last setpoint reached it in the step before lost_at.
     assert len(hold) and lost_at - PERIOD + 1.0 < hold.min() * PERIOD <= lost_at + 1.0 + 0.2
     assert truth["armed"][during].all() and (names[truth["mode"][:, [0, 2, 3]]][k >= 0] == "OFFBOARD").all()
     ws.save_truth(tmp_path / "truth.npz")
     back = load_truth(tmp_path / "truth.npz")
     assert np.array_equal(back["mode"], truth["mode"]) and np.array_equal(back["armed"], truth["armed"])
-    assert list(back["mode_names"][back["mode"][-1]]) == ["OFFBOARD", "HOLD", "OFFBOARD", "OFFBOARD"]
+    assert list(back["mode_names"][back["mode"][-1]]) == ["OFFBOARD", "POSCTL", "OFFBOARD", "OFFBOARD"]

@@ -195,7 +195,7 @@ def test_wrong_target_is_ignored_and_zero_targets_accepted(
     acks = command(emu, client, 400, 1.0, target=0, comp=0)  # mavutil sends target_component 0
     assert [a.fields["result"] for a in acks] == [ACCEPTED]
     assert emu.vehicle(0).armed and not emu.vehicle(1).armed
-    # Setpoints for another system do not count as proof of life.
+    # Setpoints for another system do not count as proof of life (armed, Offboard needs them).
     setpoint(client, target=9, vx=1.0, vy=0.0, vz=0.0)
     exchange(emu, client)
     assert set_mode(emu, client, Mode.OFFBOARD) == TEMP_REJECTED
@@ -276,7 +276,7 @@ def test_takeoff_ends_in_hold_and_landing_disarms_and_restores_hold(
         if not state.armed:
             break
     assert t_landed is not None
-    assert "Landing detected" in texts and "Disarmed by landing" in texts
+    assert "Landing detected\t" in texts and "Disarmed by landing\t" in texts  # PX4's texts end in a tab
     assert emu.time_s - t_landed == pytest.approx(1.5, abs=0.15)  # COM_DISARM_LAND
     state = emu.vehicle(0)
     assert state.mode == Mode.HOLD  # Land prevents arming: the user's Hold comes back on disarm
@@ -291,7 +291,7 @@ def test_preflight_auto_disarm(make_emulator: MakeEmu, make_client: MakeClient) 
     assert emu.vehicle(0).armed
     emu.advance(0.4)  # COM_DISARM_PRFLT = 10 s
     assert not emu.vehicle(0).armed
-    assert "Disarmed by auto preflight disarming" in statustexts(client.drain())
+    assert "Disarmed by auto preflight disarming\t" in statustexts(client.drain())
 
 
 def test_prevent_arming_modes(make_emulator: MakeEmu, make_client: MakeClient) -> None:
@@ -310,10 +310,36 @@ def test_prevent_arming_modes(make_emulator: MakeEmu, make_client: MakeClient) -
 
 
 def test_offboard_requires_a_fresh_setpoint_stream(make_emulator: MakeEmu, make_client: MakeClient) -> None:
+    """As PX4 c7e78c92ee: disarmed, Offboard is taken without setpoints, but arming in it is refused (and
+    HEARTBEAT says UNINIT: the pre-flight checks fail); armed, Offboard needs a setpoint younger than
+    COM_OF_LOSS_T."""
     emu = lockstep(make_emulator)
     client = make_client()
-    assert set_mode(emu, client, Mode.OFFBOARD) == TEMP_REJECTED
+    assert set_mode(emu, client, Mode.OFFBOARD) == ACCEPTED
+    assert emu.vehicle(0).mode == Mode.OFFBOARD
+    client.drain()
+    client.command_long(1, 400, 1.0)
+    msgs = exchange(emu, client)
+    assert [m.fields["result"] for m in msgs if m.name == "COMMAND_ACK"] == [TEMP_REJECTED]
+    # 52 characters: two chunks of one id, as PX4 sends it.
+    chunks = [m.fields for m in msgs if m.name == "STATUSTEXT"]
+    assert [(c["severity"], c["chunk_seq"]) for c in chunks] == [(2, 0), (2, 1)] and chunks[0]["id"] != 0
+    assert chunks[0]["id"] == chunks[1]["id"]
+    assert "".join(c["text"] for c in chunks) == "Arming denied: Resolve system health failures first\t"
+    emu.advance(1.0)
+    hb = [m for m in client.drain() if m.name == "HEARTBEAT"][-1].fields
+    assert (hb["custom_mode"], hb["base_mode"], hb["system_status"]) == (Mode.OFFBOARD.value, 17, 0)  # UNINIT
+    assert set_mode(emu, client, Mode.HOLD) == ACCEPTED
+    emu.advance(1.0)
+    assert [m for m in client.drain() if m.name == "HEARTBEAT"][-1].fields["system_status"] == 3  # STANDBY
+    take_off(emu, client)
+    client.drain()
+    client.command_long(1, 176, 1.0, 6.0, 0.0)  # armed, in the air, no setpoints
+    msgs = exchange(emu, client)
+    assert [m.fields["result"] for m in msgs if m.name == "COMMAND_ACK"] == [TEMP_REJECTED]
     assert emu.vehicle(0).mode == Mode.HOLD
+    texts = [(m.fields["severity"], m.fields["text"]) for m in msgs if m.name == "STATUSTEXT"]
+    assert texts == [(2, "Switching to Offboard is currently not available\t")]  # CRITICAL, as PX4
     setpoint(client, vx=0.0, vy=0.0, vz=0.0)
     exchange(emu, client)
     emu.advance(0.9)
@@ -365,10 +391,11 @@ def test_non_finite_and_absurd_setpoints_are_rejected(
     assert any("invalid" in t for t in texts)
     assert any("frame unsupported" in t for t in texts)
     assert any("force" in t for t in texts)
-    assert set_mode(emu, client, Mode.OFFBOARD) == TEMP_REJECTED  # none of them was proof of life
+    assert set_mode(emu, client, Mode.OFFBOARD) == ACCEPTED  # disarmed: PX4 takes the mode without setpoints
+    assert one_ack(emu, client, 400, 1.0) == TEMP_REJECTED  # but none of them was proof of life
     setpoint(client, vx=NAN, vy=0.0, vz=0.0, type_mask=TM_VEL_ONLY | 8)  # NaN but ignored: fine
     exchange(emu, client)
-    assert set_mode(emu, client, Mode.OFFBOARD) == ACCEPTED
+    assert one_ack(emu, client, 400, 1.0) == ACCEPTED
 
 
 def test_body_ned_velocity_rotates_with_yaw(make_emulator: MakeEmu, make_client: MakeClient) -> None:
@@ -417,12 +444,16 @@ def test_offboard_loss_failsafe_and_param_changes_it(make_emulator: MakeEmu, mak
     assert lost_at[0] - t_last == pytest.approx(1.0, abs=0.11)
     assert lost_at[1] - t_last == pytest.approx(3.0, abs=0.11)
     s0, s1 = emu.vehicle(0), emu.vehicle(1)
-    assert (s0.mode, s0.failsafe) == (Mode.HOLD, True)
+    # COM_OBL_RC_ACT 0 (PX4's default): Position mode, which holds without sticks, as PX4 SIH does.
+    assert (s0.mode, s0.failsafe) == (Mode.POSCTL, True)
     assert s1.mode == Mode.LAND
     msgs = clients[0].drain()
     hb = [m for m in msgs if m.name == "HEARTBEAT"][-1]
-    assert hb.fields["system_status"] == 5  # CRITICAL
-    assert any("offboard signal lost" in t for t in statustexts(msgs))
+    assert (hb.fields["custom_mode"], hb.fields["base_mode"], hb.fields["system_status"]) == (
+        custom_mode(3, 0), 209, 5)  # armed in Position mode, CRITICAL
+    assert [(m.fields["severity"], m.fields["text"]) for m in msgs if m.name == "STATUSTEXT"] == [
+        (2, "Failsafe activated\t")]
+    assert emu.vehicle(0).position_local[2] == pytest.approx(-2.5, abs=0.1)  # it held where it was
 
 
 # ---------------------------------------------------------------------------------------------- parameters
