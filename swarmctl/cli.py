@@ -370,6 +370,23 @@ def cmd_sitl(args: argparse.Namespace) -> int:
                       out=lambda line: print(line, flush=True))
 
 
+def cmd_sensors(args: argparse.Namespace) -> int:
+    from .config.loader import load_mission
+    from .truth.bridge import run_bridge
+
+    overrides = _overrides(args)
+    overrides.pop("duration", None)  # --duration is the bridge's, not the mission's
+    loaded = load_mission(args.mission, overrides)
+    if loaded.mission.sensors.source == "world":
+        raise ConfigError("is world: the built-in world makes the sensors; the bridge needs "
+                          "px4_sih or ardupilot_sitl", source=str(args.mission), key="sensors.source")
+    try:
+        run_bridge(loaded, duration_s=args.duration, truth=args.truth, out=lambda line: print(line, flush=True))
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
 def _int_in(low: int, high: int, what: str) -> Callable[[str], int]:
     """An argparse type: a whole number in low..high (``what`` names it in the error)."""
 
@@ -604,6 +621,18 @@ def parser() -> argparse.ArgumentParser:
                     help="the tuned mission (default <mission>-tuned.yaml in the current directory)")
     tu.add_argument("--quiet", action="store_true", help="no progress line per candidate")
     tu.set_defaults(func=cmd_tune)
+
+    se = sub.add_parser("sensors", help="run the sensor bridge alone: swarm sensors from a truth source",
+                        description="Make every vehicle's UWB ranges and target detections from the mission's "
+                                    "truth source (sensors.source: px4_sih, ardupilot_sitl) with its noise "
+                                    "models, at T, and send them to each vehicle's feed (vehicles.fleet[].feed, "
+                                    "else 127.0.0.1:sensors.feed_base_port + i), for 'swarmctl agent' next to "
+                                    "each autopilot. Runs until Ctrl-C or --duration (docs/flying.md).")
+    se.add_argument("mission", type=Path, help="mission file (YAML)")
+    _set_arg(se)
+    se.add_argument("--duration", type=_positive_float, metavar="S", help="stop after S seconds")
+    se.add_argument("--truth", type=Path, metavar="FILE", help="write the ground truth (.npz) on exit")
+    se.set_defaults(func=cmd_sensors)
 
     t = sub.add_parser("sitl", help="run the built-in PX4-compatible emulator alone",
                        description="Serve a MISSION's vehicles (spawned at its initial positions, with its "

@@ -2906,9 +2906,9 @@ class Emulator:
         self._status = status
 
     def _refresh_derived(self) -> None:
-        """Per-tick quantities shared by several encoders (all vehicles at once)."""
+        """Per-tick quantities shared by several encoders (all vehicles at once). The status part (landed
+        state, MAV_STATE) is apart (:meth:`_ensure_status`): only HEARTBEAT and EXTENDED_SYS_STATE read it."""
         self._derived_dirty = False
-        self._refresh_status()
         p = self.phys.p
         world = p + self.spawn
         self._lat = self.config.ref_lat_deg + world[:, 0] / self._m_per_deg_lat

@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from .types import Int, Num, Pos, Section, Str
+from .types import Int, NonNeg, Num, Pos, Section, Str
 
 
 class FailsafeConfig(Section):
@@ -53,6 +53,13 @@ class VehicleProfile(Section):
     velocity_time_constant: Pos
     setpoint: Literal["acceleration", "velocity"]
     altitude: Pos
+    accel_lag: Annotated[NonNeg, Field(le=5)] = 0.0
+    """s: how late a PX4 vehicle realises an acceleration (its tilt takes time); its velocity targets are led
+    by this much (swarmctl.link.autopilot.Px4). 0: at once (the built-in emulator's feed-forward)."""
+    linear_drag: Annotated[NonNeg, Field(le=10)] = 0.0
+    """1/s: the airframe's linear drag per unit mass (deceleration per m/s of speed), added to a PX4 vehicle's
+    acceleration feed-forward so that its velocity loop need not integrate it away (PX4 SIH: SIH_KDV / SIH_MASS
+    = 1 /s; the built-in emulator: 0)."""
     description: Str | None = None
     link: Literal["pymavlink", "mavsdk"] = "pymavlink"
     """How ``swarmctl fly`` drives arming, takeoff, Offboard and landing: swarmctl's own COMMAND_LONGs, or

@@ -26,7 +26,7 @@ first-order velocity loop of time constant ``velocity_time_constant``.
 from __future__ import annotations
 
 import math
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -115,7 +115,17 @@ class Autopilot(Protocol):
 
 
 class Px4:
-    """PX4: Offboard after the takeoff, takeoff altitude AMSL, z held by a position in the setpoint."""
+    """PX4: Offboard after the takeoff, takeoff altitude AMSL, z held by a position in the setpoint.
+
+    An acceleration u is flown as PX4 flies it best: a velocity target v_t that integrates u, led by the
+    vehicle's lag in realising an acceleration (``lag_s``, the profile's ``accel_lag``) and half a period,
+    ``v_t = v_ref + (lag + T/2) u``, with ``u + drag v_t`` as feed-forward (3331; ``drag_per_s`` the profile's
+    ``linear_drag``). PX4's velocity loop then closes on the vehicle's own velocity. An acceleration alone
+    (3387) is open loop there: on PX4 SIH (drag 1 N per m/s on 1 kg) the swarm fell 60 m behind a target at
+    1 m/s in 100 s; without the drag term its P-only velocity loop reached 64 % of each target (v lags v_t by
+    drag v / MPC_XY_VEL_P_ACC). This is what ArduCopter does with an acceleration in GUIDED. ``max_speed``
+    (m/s) bounds the velocity target. One instance per vehicle: the target is that vehicle's.
+    """
 
     name = "px4"
     mav_autopilot = MAV_AUTOPILOT_PX4
@@ -126,6 +136,13 @@ class Px4:
     streams_on_request = False
     arm_until_armable = False
     param_bytewise = True
+
+    def __init__(self, max_speed: float = math.inf, lag_s: float = 0.0, drag_per_s: float = 0.0) -> None:
+        self.max_speed = float(max_speed)
+        self.lag_s = float(lag_s)
+        self.drag_per_s = float(drag_per_s)
+        self._ref: tuple[int, tuple[float, float]] | None = None
+        """(time_boot_ms, velocity target north/east m/s) at the start of the previous period."""
 
     def mode_name(self, custom_mode: int) -> str:
         return cmds.px4_mode_name(custom_mode)
@@ -157,7 +174,21 @@ class Px4:
         time_boot_ms: int,
         target: VehicleAddress,
     ) -> MessageSpec:
-        return sp.acceleration_setpoint(accel_xy, z_down_m, time_boot_ms, target)
+        u = (float(accel_xy[0]), float(accel_xy[1]))
+        last = self._ref
+        v0 = (0.0, 0.0)  # a vehicle handed over (or back) hovers
+        dt = 0.0
+        if last is not None:
+            dt = (int(time_boot_ms) - last[0]) * 1e-3
+            if 0.0 < dt <= MAX_LEAD_GAP_S:
+                v0 = _bounded((last[1][0] + u[0] * dt, last[1][1] + u[1] * dt), self.max_speed)
+            else:
+                dt = 0.0
+        self._ref = (int(time_boot_ms), v0)
+        lead = self.lag_s + 0.5 * (dt if dt > 0.0 else DEFAULT_PERIOD_S)
+        v = _bounded((v0[0] + u[0] * lead, v0[1] + u[1] * lead), self.max_speed)
+        d = self.drag_per_s
+        return sp.velocity_accel_setpoint(v, (u[0] + d * v[0], u[1] + d * v[1]), z_down_m, time_boot_ms, target)
 
     def failsafe_params(self, failsafe: FailsafeSection) -> dict[str, int | float]:
         return failsafe.px4_params()
@@ -210,6 +241,8 @@ ALT_KD = 2.0
 """1/s: vertical acceleration per m/s of vertical speed (with ALT_KP: critically damped at 1 rad/s)."""
 ALT_ACCEL_MAX = 1.0
 """m/s^2: the largest vertical correction (ArduCopter's default WPNAV_ACCEL_Z is 1 m/s^2)."""
+DEFAULT_PERIOD_S = 0.1
+"""s: the period assumed for the first setpoint of a run of them (before a second one gives it)."""
 MAX_LEAD_GAP_S = 0.5
 """s: acceleration setpoints further apart than this get no lead (the previous one is stale)."""
 
@@ -309,6 +342,12 @@ class ArduCopter:
         return float(value)
 
 
+def _bounded(v: tuple[float, float], limit: float) -> tuple[float, float]:
+    """``v`` scaled down to at most ``limit`` in norm."""
+    norm = math.hypot(*v)
+    return v if norm <= limit else (v[0] * limit / norm, v[1] * limit / norm)
+
+
 def _clip(x: float, limit: float) -> float:
     return min(max(x, -limit), limit) if math.isfinite(x) else 0.0
 
@@ -318,13 +357,23 @@ ARDUCOPTER = ArduCopter()
 """An ArduCopter adapter without the acceleration lead (modes, encodings, parameters)."""
 
 
-def for_profile(autopilot: str, accel_lag_s: float = 0.0) -> Autopilot:
+def for_profile(autopilot: str, accel_lag_s: float = 0.0, max_speed: float = math.inf,
+                drag_per_s: float = 0.0) -> Autopilot:
     """A vehicle's adapter from its profile's ``autopilot`` (``crazyflie`` flies the built-in emulator as
-    PX4) and, for ArduCopter, the lag its acceleration targets are led by (s, the profile's
-    ``velocity_time_constant``): a new instance, since the lead keeps that vehicle's state."""
+    PX4), the lag its acceleration targets are led by (s: ArduCopter's is the profile's
+    ``velocity_time_constant``, PX4's its ``accel_lag``) and for PX4 the bound of its velocity target and the
+    airframe's drag (the profile's ``max_speed`` and ``linear_drag``): a new instance, since each keeps that
+    vehicle's state. :func:`for_vehicle` takes them from a profile."""
     if autopilot == "ardupilot":
         return ArduCopter(accel_lag_s)
-    return PX4
+    return Px4(max_speed, accel_lag_s, drag_per_s)
+
+
+def for_vehicle(profile: Any) -> Autopilot:
+    """A vehicle's adapter from its profile (:class:`swarmctl.config.vehicle.VehicleProfile`)."""
+    if profile.autopilot == "ardupilot":
+        return ArduCopter(profile.velocity_time_constant)
+    return Px4(profile.max_speed, profile.accel_lag, profile.linear_drag)
 
 
 __all__ = [
@@ -335,4 +384,5 @@ __all__ = [
     "Autopilot",
     "Px4",
     "for_profile",
+    "for_vehicle",
 ]

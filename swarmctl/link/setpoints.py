@@ -35,6 +35,8 @@ ACCEL_XY_HOLD_Z = IGNORE_XY | IGNORE_VELOCITY | IGNORE_AZ | KEEP_HEADING
 """3387: north/east acceleration, z position; position x/y and velocity ignored, heading kept."""
 VELOCITY_XY_HOLD_Z = IGNORE_XY | IGNORE_ACCEL | KEEP_HEADING
 """3523: north/east velocity, z position with vz = 0 as feed-forward (MAVSDK's 3527 plus the z position)."""
+VELOCITY_ACCEL_XY_HOLD_Z = IGNORE_XY | IGNORE_AZ | KEEP_HEADING
+"""3331: north/east velocity with an acceleration feed-forward, z position with vz = 0 as feed-forward."""
 POSITION_HOLD = IGNORE_VELOCITY | IGNORE_ACCEL | KEEP_HEADING
 """3576: a full position setpoint (streamed before Offboard and while waiting)."""
 VELOCITY_ONLY = IGNORE_X | IGNORE_Y | IGNORE_Z | IGNORE_ACCEL | KEEP_HEADING
@@ -88,6 +90,18 @@ def acceleration_setpoint(
     an, ae = _finite(accel_xy, "acceleration")
     (z,) = _finite((z_down_m,), "altitude")
     return _spec(target, time_boot_ms, ACCEL_XY_HOLD_Z, (0.0, 0.0, z), (0.0, 0.0, 0.0), (an, ae, 0.0))
+
+
+def velocity_accel_setpoint(
+    velocity_xy: tuple[float, float], accel_xy: tuple[float, float], z_down_m: float, time_boot_ms: int,
+    target: VehicleAddress
+) -> MessageSpec:
+    """Horizontal velocity (2,) m/s with the acceleration (2,) m/s^2 as feed-forward, world x/y = north/east,
+    holding z = ``z_down_m`` (NED, m): :data:`VELOCITY_ACCEL_XY_HOLD_Z`."""
+    vn, ve = _finite(velocity_xy, "velocity")
+    an, ae = _finite(accel_xy, "acceleration")
+    (z,) = _finite((z_down_m,), "altitude")
+    return _spec(target, time_boot_ms, VELOCITY_ACCEL_XY_HOLD_Z, (0.0, 0.0, z), (vn, ve, 0.0), (an, ae, 0.0))
 
 
 def velocity_setpoint(

@@ -46,7 +46,7 @@ from ..core.agent import AgentParams
 from ..core.messages import SENDER, STAMP, AgentMessage, Inbox, empty_messages, plausible
 from ..errors import ConfigError, LinkTimeout, SwarmctlError
 from ..link import history
-from ..link.autopilot import for_profile
+from ..link.autopilot import for_vehicle
 from ..link.base import GROUND_COMPID, GROUND_SYSID
 from ..link.feed import WithFeed
 from ..link.mavlink_link import open_link
@@ -438,7 +438,7 @@ def run_agent(
         if part is not None:
             part.add_flusher(link.flush)
         profile = settings.profile
-        autopilot = for_profile(profile.autopilot, profile.velocity_time_constant)  # PX4 or ArduCopter, as fly
+        autopilot = for_vehicle(profile)  # PX4 or ArduCopter, as fly
         v = VehicleIO(me, link, VehicleTelemetry(f"vehicle {vehicle}", (GROUND_SYSID, GROUND_COMPID), autopilot),
                       settings.altitude_m, autopilot, own_failsafe(loaded, profile, autopilot))
         cfg = config or flight_config(loaded)

@@ -49,7 +49,7 @@ from ..dashboard import DashboardOptions
 from ..errors import ConfigError, FlightAborted, LinkError, LinkTimeout, SwarmctlError
 from ..link import commands as cmds
 from ..link import history, mavsdk_backend
-from ..link.autopilot import PX4, Autopilot, for_profile
+from ..link.autopilot import Autopilot, for_vehicle
 from ..link.base import GROUND_COMPID, GROUND_SYSID, Link, VehicleAddress
 from ..link.crazyflie import open_fleet
 from ..link.feed import WithFeed
@@ -978,7 +978,7 @@ def own_failsafe(
     loaded: LoadedMission, profile: VehicleProfile, autopilot: Autopilot
 ) -> tuple[tuple[str, int | float], ...] | None:
     """A vehicle's failsafe parameters when they are not the flight's (a PX4 of the mission's profile: None)."""
-    if autopilot is PX4 and profile is loaded.profile:
+    if autopilot.name == "px4" and profile is loaded.profile:
         return None
     return () if profile.failsafe is None else tuple(autopilot.failsafe_params(profile.failsafe).items())
 
@@ -1071,7 +1071,7 @@ def run_fly(
         own = (GROUND_SYSID, GROUND_COMPID)
         altitudes = m.altitudes(loaded.profile.altitude)
         profiles = vehicle_profiles(loaded)
-        autopilots = [for_profile(p.autopilot, p.velocity_time_constant) for p in profiles]
+        autopilots = [for_vehicle(p) for p in profiles]
         swarm_history = history.History(n)  # one array: the formation step samples the whole swarm in one call
         vehicles = [
             VehicleIO(i, links[i], VehicleTelemetry(f"vehicle {i + 1}", own, autopilots[i], swarm_history, i),

@@ -17,6 +17,7 @@ run directory gets the same truth and error figures as an emulator run.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -227,4 +228,31 @@ def open_bridge(loaded: LoadedMission, sysids: Sequence[int], wall: Callable[[],
     return SensorBridge(loaded, source, feeds, sysids)
 
 
-__all__ = ["SensorBridge", "open_bridge", "open_source"]
+def run_bridge(loaded: LoadedMission, *, duration_s: float | None = None, truth: Path | None = None,
+               stop: Callable[[], bool] = lambda: False, wall: Callable[[], float] = time.time,
+               sleep: Callable[[float], object] = time.sleep, out: Callable[[str], object] = print) -> SensorBridge:
+    """``swarmctl sensors``: the bridge alone, one tick every period on the wall clock (on its grid: ticks at
+    whole multiples of T of Unix time) until ``stop()`` or ``duration_s``; the mission clock starts once every
+    vehicle is airborne. Writes ``truth`` (``.npz``) at the end."""
+    sysids = [v.sysid or v.id for v in loaded.fleet]
+    bridge = open_bridge(loaded, sysids, wall)
+    bridge.auto_start = True
+    period = loaded.mission.period
+    started = wall()
+    out(f"sensor bridge: {loaded.mission.sensors.source} -> " + ", ".join(
+        f"vehicle {v.id}: {v.feed}" for v in loaded.fleet))
+    try:
+        while not stop() and (duration_s is None or wall() - started < duration_s):
+            now = wall()
+            sleep(max(0.0, (now // period + 1) * period - now))
+            bridge.step(wall())
+    finally:
+        bridge.close()
+        if truth is not None:
+            bridge.save_truth(truth)
+    out(f"sensor bridge: {bridge.k} ticks sensed, {bridge.skipped} without every vehicle's truth, "
+        f"{bridge.sent} messages sent")
+    return bridge
+
+
+__all__ = ["SensorBridge", "open_bridge", "open_source", "run_bridge"]

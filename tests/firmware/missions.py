@@ -38,11 +38,11 @@ def px4_mission(path: Path, api_urls: Sequence[str], truth_base_port: int, durat
                 **changes: Any) -> tuple[Path, list[Home]]:
     """track.yaml flown by PX4 SIH instances (their API links ``api_urls``), the sensors from SIH's truth."""
     doc = track_doc(duration=duration, **changes)
-    doc["vehicles"]["profile"] = str(ROOT / "vehicles" / "px4_x500.yaml")
+    doc["vehicles"]["profile"] = str(ROOT / "vehicles" / "px4_sih.yaml")
     doc["vehicles"]["fleet"] = [{"id": i + 1, "url": u, "sysid": i + 1} for i, u in enumerate(api_urls)]
     doc["sensors"].update(source="px4_sih", origin={"lat": PX4_HOME[0], "lon": PX4_HOME[1], "alt": PX4_HOME[2]},
                           truth_base_port=truth_base_port)
-    doc["controller"]["setpoint"] = None  # the profile's: velocity (PX4 closes the loop on SIH's drag)
+    doc["controller"]["setpoint"] = None  # the profile's
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path, homes(PX4_HOME, doc["vehicles"]["initial_positions"])
 

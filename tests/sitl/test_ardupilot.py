@@ -8,7 +8,9 @@ SITL 4.7 (/work/shared/docs/ardupilot-notes.md).
 
 from __future__ import annotations
 
+import logging
 import math
+from collections import Counter
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -21,7 +23,8 @@ from swarmctl.mavlink import dialect
 DELAY = 8.0  # s of sim time before the EKF allows arming (the real one: 42 s)
 ORIGIN = ORIGIN_FRACTION * DELAY  # s: the EKF origin, LOCAL_POSITION_NED and the home from here
 T = 0.1
-ACCEPTED, FAILED = 0, 4
+ACCEPTED, DENIED, FAILED = 0, 2, 4
+NAN = math.nan
 PREARM = 0x10000000
 VELOCITY, ACCELERATION = 3527, 3135
 LOCAL_NED = 1
@@ -294,4 +297,139 @@ def test_each_vehicle_is_local_to_its_own_home_and_personalities_mix(
         assert hb.autopilot == 12 and any(x.get_type() == "ATTITUDE" for x in seen)  # PX4 streams by default
     finally:
         second.close()
+        px4.close()
+
+
+def test_autopilot_version_in_both_personalities(make_drive: Callable[..., Drive], ports: PortLayout) -> None:
+    """REQUEST_MESSAGE(148) and REQUEST_AUTOPILOT_CAPABILITIES answer ACCEPTED, then AUTOPILOT_VERSION: the
+    ArduCopter one as ArduCopter 4.7.0-dev SITL sends it (capabilities 64495: MAVLink 2, local setpoints, no
+    PARAM_ENCODE bit), the PX4 one as before. (ArduCopter's used to die in its handler: an AttributeError.)"""
+    d = make_drive("ardupilot", "px4")
+    px4 = Drive(d.emu, dialect.mavlink_connection(f"udpin:127.0.0.1:{ports.api_remote(1)}", source_system=245), 2)
+    try:
+        px4.run(1.0)
+        d.pump()
+        versions = {}
+        for name, drive in (("ardupilot", d), ("px4", px4)):
+            for command, params in ((512, (148.0,)), (520, (1.0,))):
+                result, got = drive.command(command, *params)
+                kinds = [m.get_type() for m in got]
+                assert result == ACCEPTED and kinds.count("AUTOPILOT_VERSION") == 1, kinds
+                assert kinds.index("COMMAND_ACK") < kinds.index("AUTOPILOT_VERSION")  # the message follows its ACK
+                versions[name] = next(m for m in got if m.get_type() == "AUTOPILOT_VERSION")
+        apv, px4v = versions["ardupilot"], versions["px4"]
+        assert apv.capabilities == 64495
+        assert not apv.capabilities & (16 | 1 << 17)  # neither PARAM_ENCODE_BYTEWISE nor PARAM_ENCODE_C_CAST
+        assert apv.capabilities & 8192 and apv.capabilities & 128  # MAVLINK2, SET_POSITION_TARGET_LOCAL_NED
+        assert apv.flight_sw_version == (4 << 24 | 7 << 16 | 0 << 8 | 0)  # 4.7.0, FIRMWARE_VERSION_TYPE_DEV
+        assert bytes(apv.flight_custom_version) == b"90700977"
+        assert px4v.capabilities & 16 and px4v.flight_sw_version == (1 << 24 | 15 << 16 | 255)
+        assert d.command(520, 0.0)[0] == FAILED  # ArduPilot answers param 1 = 1 only
+        assert d.emu.stats.handler_errors == 0
+    finally:
+        px4.master.close()
+
+
+def test_a_nan_param_that_kills_arducopter_sitl_is_refused_and_logged(
+    make_drive: Callable[..., Drive], ports: PortLayout, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Real ArduCopter SITL dies of a floating point exception on a NaN in a command it compares or converts
+    (SET_MESSAGE_INTERVAL params 3-7, COMPONENT_ARM_DISARM param 2, params 5 and 6 of any COMMAND_LONG). The
+    personality refuses any NaN (DENIED, as hardware does) and logs it as the crash it would be; PX4 takes NaN
+    as "unused"."""
+    caplog.set_level(logging.ERROR, logger="sitl.mavlink.emulator")
+    d = make_drive("ardupilot", "px4")
+    px4 = Drive(d.emu, dialect.mavlink_connection(f"udpin:127.0.0.1:{ports.api_remote(1)}", source_system=245), 2)
+    try:
+        px4.run(1.0)
+        d.run(DELAY + 0.5 - d.emu.time_s)  # armable
+        d.master.set_mode("GUIDED")
+        d.emu.poll(0.0)
+        d.pump()
+        assert d.command(511, 32, 1e5, NAN, NAN, NAN, NAN, NAN)[0] == DENIED
+        assert d.command(400, 1, NAN)[0] == DENIED
+        d.master.mav.command_int_send(1, 1, 0, 176, 0, 0, 1.0, 4.0, NAN, 0.0, 0, 0, 0.0)  # DO_SET_MODE, param 3
+        d.emu.poll(0.0)
+        assert [(m.command, m.result) for m in d.pump() if m.get_type() == "COMMAND_ACK"] == [(176, DENIED)]
+        got = d.run(1.0)
+        assert not d.emu.vehicle(0).armed and "LOCAL_POSITION_NED" not in {m.get_type() for m in got}  # none took
+        crashes = [r for r in caplog.records if r.levelno == logging.ERROR and "floating point exception" in r.message]
+        assert len(crashes) == 3 and "COMMAND_LONG 511 param3" in crashes[0].message
+        assert "COMMAND_LONG 400 param2" in crashes[1].message and "COMMAND_INT 176 param3" in crashes[2].message
+        assert d.command(400, 1, NAN)[0] == DENIED  # again: counted, not logged again
+        assert d.emu.stats.would_crash_ardupilot == 4 and len(caplog.records) == 3
+        assert d.command(400, 1, 0)[0] == ACCEPTED  # the same command without the NaN
+        # PX4: NaN is "unused".
+        px4.pump()  # what its default streams queued meanwhile
+        assert px4.command(511, 32, 1e5, NAN, NAN, NAN, NAN, NAN)[0] == ACCEPTED
+        assert px4.command(400, 1, NAN)[0] == ACCEPTED and d.emu.vehicle(1).armed
+        assert d.emu.stats.would_crash_ardupilot == 4
+    finally:
+        px4.master.close()
+
+
+def test_message_intervals_as_arducopter(ardu: Drive) -> None:
+    """SET_MESSAGE_INTERVAL of a message ArduCopter has no ap_message for (ODOMETRY, ALTITUDE) is DENIED with
+    its STATUSTEXT; GET_MESSAGE_INTERVAL and REQUEST_MESSAGE answer as ArduPilot."""
+    d = ardu
+    for msgid in (331, 141):
+        result, got = d.command(511, msgid, 1e5)
+        assert result == DENIED
+        assert [(m.severity, m.text) for m in got if m.get_type() == "STATUSTEXT"] == [
+            (6, f"No ap_message for mavlink id ({msgid})")]
+    for msgid in (32, 1, 245, 0, 147, 242, 31):
+        assert d.command(511, msgid, 1e6)[0] == ACCEPTED
+    for msgid, interval in ((32, 1_000_000), (30, -1), (331, 0)):  # streamed, could be, cannot be
+        result, got = d.command(510, msgid)
+        answers = [(m.message_id, m.interval_us) for m in got if m.get_type() == "MESSAGE_INTERVAL"]
+        assert result == ACCEPTED and answers == [(msgid, interval)]
+    assert d.command(512, 331)[0] == FAILED  # REQUEST_MESSAGE: no ap_message either
+    assert d.command(512, 242)[0] == ACCEPTED
+
+
+def test_request_data_stream_turns_on_arducopters_stream_groups(
+    make_drive: Callable[..., Drive], ports: PortLayout
+) -> None:
+    """REQUEST_DATA_STREAM as ArduCopter takes it: a group (or ALL) at a rate, on that link, no answer; rate 0
+    or start_stop 0 stops it. The groups carry what the emulator can send of ArduCopter's (docs/sitl.md)."""
+    d = make_drive("ardupilot", "px4")
+    px4 = dialect.mavlink_connection(f"udpin:127.0.0.1:{ports.api_remote(1)}", source_system=245)
+    try:
+        d.run(ORIGIN + 0.5 - d.emu.time_s)  # the EKF origin is set: LOCAL_POSITION_NED can come
+        d.master.mav.request_data_stream_send(1, 1, 0, 4, 1)  # MAV_DATA_STREAM_ALL at 4 Hz
+        d.emu.poll(0.0)
+        counts = Counter(m.get_type() for m in d.run(5.0))
+        groups = {"SYS_STATUS", "GPS_RAW_INT",  # EXTENDED_STATUS
+                  "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED",  # POSITION
+                  "ATTITUDE", "VFR_HUD", "SYSTEM_TIME", "BATTERY_STATUS"}  # EXTRA1, EXTRA2, EXTRA3
+        assert set(counts) - {"HEARTBEAT", "STATUSTEXT"} == groups, counts
+        assert all(19 <= counts[name] <= 21 for name in groups), counts  # 4 Hz of sim time
+        d.master.mav.request_data_stream_send(1, 1, 6, 10, 1)  # POSITION at 10 Hz
+        d.emu.poll(0.0)
+        counts = Counter(m.get_type() for m in d.run(2.0))
+        assert 19 <= counts["LOCAL_POSITION_NED"] <= 21 and 19 <= counts["GLOBAL_POSITION_INT"] <= 21
+        assert 7 <= counts["ATTITUDE"] <= 9
+        d.master.mav.request_data_stream_send(1, 1, 0, 0, 1)  # rate 0: everything off
+        d.emu.poll(0.0)
+        d.run(0.5)
+        assert {m.get_type() for m in d.run(2.0)} <= {"HEARTBEAT", "STATUSTEXT"}
+        d.master.mav.request_data_stream_send(1, 1, 10, 5, 1)  # EXTRA1 at 5 Hz ...
+        d.emu.poll(0.0)
+        assert Counter(m.get_type() for m in d.run(2.0))["ATTITUDE"] in (9, 10, 11)
+        d.master.mav.request_data_stream_send(1, 1, 10, 5, 0)  # ... and stopped by start_stop 0
+        d.emu.poll(0.0)
+        d.run(0.5)
+        assert "ATTITUDE" not in {m.get_type() for m in d.run(2.0)}
+        assert not any(m.get_type() == "COMMAND_ACK" for m in d.seen)  # ArduPilot answers nothing
+        # PX4 ignores REQUEST_DATA_STREAM: its default rates stay.
+        px4.mav.request_data_stream_send(2, 1, 0, 1, 1)
+        d.emu.poll(0.0)
+        while px4.recv_match(blocking=False) is not None:
+            pass
+        d.emu.advance(1.0)
+        seen = []
+        while (msg := px4.recv_match(blocking=False)) is not None:
+            seen.append(msg.get_type())
+        assert 99 <= seen.count("ATTITUDE") <= 101
+    finally:
         px4.close()

@@ -208,6 +208,48 @@ def test_gcs_heartbeats_through_a_cut_uplink_do_not_keep_the_link_alive(
     assert statustexts(log, SEV_CRITICAL) == ["Failsafe activated: entering Hold for 5 seconds\t"]
 
 
+@pytest.mark.parametrize("fail_act_t", [0.0, 5.0, 3.0])
+def test_data_link_loss_holds_for_com_fail_act_t_then_acts_unless_the_user_takes_over(
+    make_emulator: MakeEmu, make_client: MakeClient, fail_act_t: float
+) -> None:
+    """PX4's failsafe-action delay: a data-link loss (NAV_DLL_ACT 2, Return) holds for COM_FAIL_ACT_T, saying
+    so, then returns; without a delay it returns at once; a mode change during the delay (of 3 s here: the
+    user, or swarmctl, takes over) cancels the action."""
+    emu = lockstep(make_emulator, vehicle_params=({"NAV_DLL_ACT": 2, "COM_DL_LOSS_T": 5,
+                                                   "COM_FAIL_ACT_T": fail_act_t},))
+    client = make_client()
+    take_off(emu, [client])
+    client.send("HEARTBEAT", type=6, autopilot=8, base_mode=0, custom_mode=0, system_status=4, mavlink_version=3)
+    emu.poll(0.0)
+    heard = emu.time_s  # the only GCS HEARTBEAT: silence from here on
+    log: list[Inbound] = []
+    fired = returned = None
+    for _ in range(int(round(14.0 / PERIOD))):
+        emu.step()
+        log.extend(client.drain())
+        state = emu.vehicle(0)
+        if fired is None and state.failsafe:
+            fired = emu.time_s
+            assert state.mode == (Mode.RTL if fail_act_t == 0.0 else Mode.HOLD)
+            if fail_act_t == 3.0:
+                result, msgs = command(emu, client, 1, 176, 1.0, 4.0, 3.0)  # Hold, selected by the user
+                assert result == ACCEPTED
+                log.extend(msgs)
+        if returned is None and state.mode == Mode.RTL:
+            returned = emu.time_s
+    assert fired is not None and 5.0 < fired - heard <= 5.0 + PERIOD + 1e-6  # COM_DL_LOSS_T, per step period
+    texts = statustexts(log, SEV_CRITICAL)
+    if fail_act_t == 0.0:
+        assert returned == fired and texts == ["Failsafe activated\t"]
+    elif fail_act_t == 5.0:
+        assert texts == ["Failsafe activated: entering Hold for 5 seconds\t", "Failsafe activated\t"]
+        assert returned is not None and returned - fired == pytest.approx(5.0, abs=PERIOD + 1e-6)
+    else:
+        assert texts == ["Failsafe activated: entering Hold for 3 seconds\t"]
+        state = emu.vehicle(0)
+        assert returned is None and state.mode == Mode.HOLD and not state.failsafe  # the action was cancelled
+
+
 # ---------------------------------------------------------------------------------------------- geofence
 
 

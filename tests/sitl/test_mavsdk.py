@@ -151,14 +151,15 @@ def test_offboard_loss_failsafe_after_mavsdk_stream_stops(make_emulator: MakeEmu
             time.sleep(0.01)
         delay = time.monotonic() - stopped
         state = emu.vehicle(0)
-        assert state.mode == Mode.HOLD and state.failsafe and state.armed
+        # COM_OBL_RC_ACT 0 (PX4's default): Position mode, as PX4 SIH does without RC; it holds.
+        assert state.mode == Mode.POSCTL and state.failsafe and state.armed
         assert loss_t - 0.15 <= delay <= loss_t + 0.5
-        # A second ground station sees the failsafe: Hold, system_status CRITICAL.
+        # A second ground station sees the failsafe: Position mode, system_status CRITICAL.
         observer.send(
             "HEARTBEAT", type=6, autopilot=8, base_mode=0, custom_mode=0, system_status=4, mavlink_version=3
         )
         hb = observer.wait_for("HEARTBEAT", timeout=3.0)
-        assert hb.fields["custom_mode"] == Mode.HOLD.value and hb.fields["system_status"] == 5
+        assert hb.fields["custom_mode"] == Mode.POSCTL.value and hb.fields["system_status"] == 5
     finally:
         observer.close()
 
@@ -237,3 +238,40 @@ def test_mavsdk_decodes_swarm_messages_with_the_flattened_xml(
     uwb, det = asyncio.run(listen())
     assert uwb["peer_sysid"] == 2 and uwb["range"] == pytest.approx(6.0) and uwb["flags"] == 1
     assert (det["x"], det["y"], det["z"]) == pytest.approx((2.0, 0.0, -1.0))
+
+
+@pytest.mark.parametrize(
+    ("autopilot", "version", "kind"),
+    [
+        ("px4", (1, 15, 0), "RELEASE"),  # v1.15.0, FIRMWARE_VERSION_TYPE_OFFICIAL (255)
+        ("ardupilot", (4, 7, 0), "DEV"),  # ArduCopter 4.7.0-dev
+    ],
+)
+def test_info_get_version_in_both_personalities(
+    make_emulator: MakeEmu, ports: PortLayout, autopilot: str, version: tuple[int, int, int], kind: str
+) -> None:
+    """MAVSDK asks for AUTOPILOT_VERSION on connecting; the ArduCopter personality answers it as ArduCopter
+    4.7.0-dev SITL (it used to fail with an AttributeError) and MAVSDK sends it no NaN that would kill one."""
+    from mavsdk.asyncio.plugins.info import InfoAsync, InfoError, Version
+
+    emu = realtime(make_emulator, autopilots=(autopilot,))
+
+    async def ask() -> Version:
+        async with ground_station() as gs:
+            await gs.add_any_connection(f"udpin://127.0.0.1:{ports.api_remote(0)}")
+            system = await gs.first_autopilot(timeout_s=5.0)
+            assert system is not None
+            info = InfoAsync(system)
+            deadline = time.monotonic() + 8.0
+            while True:
+                try:
+                    return await info.get_version()
+                except InfoError:  # INFORMATION_NOT_RECEIVED_YET
+                    if time.monotonic() > deadline:
+                        raise
+                    await asyncio.sleep(0.2)
+
+    got = asyncio.run(ask())
+    assert (got.flight_sw_major, got.flight_sw_minor, got.flight_sw_patch) == version
+    assert got.flight_sw_version_type == Version.FlightSoftwareVersionType[kind]
+    assert emu.stats.handler_errors == 0 and emu.stats.would_crash_ardupilot == 0

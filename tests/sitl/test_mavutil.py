@@ -57,9 +57,15 @@ def test_set_mode_and_arm(conn: tuple[Any, Emulator]) -> None:
     assert wait_mode(master, "LAND") == "LAND"
     master.set_mode("LOITER")
     assert wait_mode(master, "LOITER") == "LOITER"
-    master.set_mode("OFFBOARD")  # no setpoint stream: PX4 refuses
+    master.set_mode("OFFBOARD")  # no setpoint stream: disarmed, PX4 takes the mode ...
     ack = master.recv_match(type="COMMAND_ACK", blocking=True, timeout=2.0)
-    assert ack is not None and ack.result == 1  # TEMPORARILY_REJECTED
+    assert ack is not None and ack.command == 176 and ack.result == 0
+    assert wait_mode(master, "OFFBOARD") == "OFFBOARD"
+    master.arducopter_arm()  # ... but does not arm in it
+    ack = master.recv_match(type="COMMAND_ACK", blocking=True, timeout=2.0)
+    assert ack is not None and ack.command == 400 and ack.result == 1  # TEMPORARILY_REJECTED
+    master.set_mode("LOITER")
+    assert wait_mode(master, "LOITER") == "LOITER"
     for _ in range(3):
         master.mav.set_position_target_local_ned_send(0, 3, 1, 1, 3527, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     master.set_mode("OFFBOARD")

@@ -18,6 +18,7 @@ from sitl.mavlink.client import MavClient
 from sitl.mavlink.codec import Inbound
 from sitl.mavlink.params import PARAM_DEFS, int_to_wire, wire_to_int
 from sitl.mavlink.px4 import custom_mode
+from swarmctl.mavlink import dialect
 
 NAN = math.nan
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
@@ -636,3 +637,132 @@ def test_gcs_link_serves_every_vehicle_on_one_port(make_emulator: MakeEmu, ports
         assert not any(m.name == "ODOMETRY" for m in msgs)  # not streamed on the GCS link
         assert one_ack(emu, gcs, 400, 1.0, target=2) == ACCEPTED
     assert emu.vehicle(1).armed and not emu.vehicle(0).armed
+
+
+# ---------------------------------------------------------------------------------------------- as real PX4
+
+
+def test_heartbeat_rate_is_refused_and_get_message_interval_answers(
+    make_emulator: MakeEmu, make_client: MakeClient
+) -> None:
+    """PX4 c7e78c92ee answers SET_MESSAGE_INTERVAL of HEARTBEAT with FAILED (and keeps its 1 Hz), and
+    GET_MESSAGE_INTERVAL with ACCEPTED and a MESSAGE_INTERVAL (µs; 0 for what it does not stream)."""
+    emu = lockstep(make_emulator)
+    client = make_client()
+    assert one_ack(emu, client, 511, 0.0, 100000.0) == 4  # FAILED
+    emu.advance(3.0)
+    assert sum(m.name == "HEARTBEAT" for m in client.drain()) in (3, 4)  # still 1 Hz
+    assert one_ack(emu, client, 511, 32.0, 100000.0) == ACCEPTED
+    assert one_ack(emu, client, 511, 30.0, -1.0) == ACCEPTED
+
+    def interval(msgid: int) -> int:
+        client.drain()
+        client.command_long(1, 510, float(msgid))
+        msgs = exchange(emu, client)
+        names = [m.name for m in msgs if m.name in ("COMMAND_ACK", "MESSAGE_INTERVAL")]
+        assert names == ["COMMAND_ACK", "MESSAGE_INTERVAL"]
+        ack, answer = (next(m for m in msgs if m.name == name) for name in names)
+        assert (ack.fields["command"], ack.fields["result"]) == (510, ACCEPTED)
+        assert answer.fields["message_id"] == msgid
+        return int(answer.fields["interval_us"])
+
+    assert interval(0) == 1_000_000
+    assert interval(32) == 100_000
+    assert interval(331) == round(1e6 / 30)  # ODOMETRY at PX4's onboard rate
+    assert interval(30) == 0  # switched off
+    assert interval(397) == 0  # not a stream
+
+
+def test_after_a_landing_from_offboard_it_is_disarmed_in_offboard_and_uninit(
+    make_emulator: MakeEmu, make_client: MakeClient
+) -> None:
+    """PX4 c7e78c92ee: NAV_LAND says "Landing at current position"; after the auto-disarm the vehicle is back
+    in the Offboard it landed from (base_mode 17) and, without a setpoint stream, HEARTBEAT system_status is
+    UNINIT (0): its pre-flight checks fail there."""
+    emu = lockstep(make_emulator, params={"COM_DISARM_LAND": 1.0})
+    client = make_client()
+    take_off(emu, client)
+    setpoint(client, vx=0.0, vy=0.0, vz=0.0)
+    exchange(emu, client)
+    assert set_mode(emu, client, Mode.OFFBOARD) == ACCEPTED
+    client.drain()
+    client.command_long(1, 21)
+    msgs = exchange(emu, client)
+    assert [m.fields["result"] for m in msgs if m.name == "COMMAND_ACK"] == [ACCEPTED]
+    assert ("Landing at current position\t", 6) in [(m.fields["text"], m.fields["severity"])
+                                                   for m in msgs if m.name == "STATUSTEXT"]
+    for _ in range(100):  # the setpoints stop: 2.5 m at 0.7 m/s, land detection, COM_DISARM_LAND
+        emu.step()
+        if not emu.vehicle(0).armed:
+            break
+    emu.advance(1.0)
+    state = emu.vehicle(0)
+    assert not state.armed and state.landed and state.mode == Mode.OFFBOARD
+    hb = [m for m in client.drain() if m.name == "HEARTBEAT"][-1].fields
+    assert (hb["custom_mode"], hb["base_mode"], hb["system_status"]) == (Mode.OFFBOARD.value, 17, 0)
+    setpoint(client, vx=0.0, vy=0.0, vz=0.0)  # a setpoint stream again: the checks pass
+    exchange(emu, client)
+    emu.advance(1.0)
+    assert [m for m in client.drain() if m.name == "HEARTBEAT"][-1].fields["system_status"] == 3  # STANDBY
+
+
+@pytest.mark.parametrize("shared", [False, True], ids=["own ports", "shared port"])
+def test_sequence_numbers_go_out_in_order(make_emulator: MakeEmu, ports: PortLayout, shared: bool) -> None:
+    """Every packet of a vehicle leaves in the order of its sequence number: over an arm, a refused command
+    (its STATUSTEXT used to go out after the COMMAND_ACK with an earlier number: MAVProxy then counts 255
+    lost packets), a takeoff and a landing, pymavlink sees each vehicle's numbers go up by 1 (mod 256)."""
+    layout = replace(ports, shared=True) if shared else ports
+    emu = lockstep(make_emulator, ((0.0, 0.0), (0.0, 4.0)), ports=layout, params={"COM_DISARM_LAND": 1.0})
+    masters = [dialect.mavlink_connection(f"udpin:127.0.0.1:{layout.api_remote(i)}", source_system=245)
+               for i in range(1 if shared else 2)]
+    seqs: dict[int, list[tuple[int, str]]] = {1: [], 2: []}
+    acks: dict[int, list[int]] = {1: [], 2: []}
+
+    def pump() -> None:
+        for master in masters:
+            while (m := master.recv_match(blocking=False)) is not None:
+                assert m.get_type() != "BAD_DATA", m
+                seqs[m.get_srcSystem()].append((m.get_seq(), m.get_type()))
+                if m.get_type() == "COMMAND_ACK":
+                    acks[m.get_srcSystem()].append(m.result)
+
+    def command(sysid: int, cmd: int, *params: float) -> int:
+        master = masters[0 if shared else sysid - 1]
+        p = list(params) + [0.0] * (7 - len(params))
+        master.mav.command_long_send(sysid, 1, cmd, 0, *p)
+        emu.poll(0.0)
+        before = len(acks[sysid])
+        pump()
+        assert len(acks[sysid]) == before + 1
+        return acks[sysid][-1]
+
+    try:
+        emu.advance(1.0)
+        pump()
+        for sysid in (1, 2):
+            assert command(sysid, 400, 1.0) == ACCEPTED
+            assert command(sysid, 176, 1.0, 6.0, 0.0) == TEMP_REJECTED  # armed, no setpoints: refused + text
+            assert command(sysid, 22, 0.0, 0.0, 0.0, NAN, NAN, NAN, NAN) == ACCEPTED
+        for _ in range(60):
+            emu.step()
+            pump()
+        for sysid in (1, 2):
+            assert command(sysid, 400, 0.0) == TEMP_REJECTED  # not landed: refused + text
+            assert command(sysid, 21) == ACCEPTED
+        for _ in range(80):
+            emu.step()
+            pump()
+            if not (emu.vehicle(0).armed or emu.vehicle(1).armed):
+                break
+        emu.advance(1.0)
+        pump()
+    finally:
+        for master in masters:
+            master.close()
+    assert not emu.vehicle(0).armed and not emu.vehicle(1).armed
+    for sysid, got in seqs.items():
+        kinds = {name for _, name in got}
+        assert {"STATUSTEXT", "COMMAND_ACK", "HEARTBEAT", "ATTITUDE", "SWARM_STEP"} <= kinds
+        gaps = [(a, b) for (a, _), (b, _) in zip(got, got[1:], strict=False) if b != (a + 1) % 256]
+        assert len(got) > 1000 and gaps == [], (sysid, gaps[:5])
+    assert all(master.mav_loss == 0 for master in masters)
