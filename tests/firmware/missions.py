@@ -29,8 +29,13 @@ def homes(origin: Home, positions: Sequence[Sequence[float]]) -> list[Home]:
 
 
 def track_doc(**changes: Any) -> dict[str, Any]:
+    """``missions/track.yaml`` with ``changes`` merged in (a dict merges into the section of its name)."""
     doc: dict[str, Any] = yaml.safe_load((ROOT / "missions" / "track.yaml").read_text())
-    doc.update(changes)
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(doc.get(key), dict):
+            doc[key].update(value)
+        else:
+            doc[key] = value
     return doc
 
 
