@@ -97,6 +97,8 @@ class VehicleTelemetry:
         """Wall time (s) of the last message of any kind."""
         self.landed_state: str | None = None
         self.sys_status: dec.SysStatus | None = None
+        self.sys_status_wall = -1.0
+        """Wall time (s) of the latest SYS_STATUS."""
         self.home: dec.HomePosition | None = None
         self.battery: dec.BatteryStatus | None = None
         self.positions = hist.Ring(self._f, row, hist.POS)
@@ -304,6 +306,7 @@ class VehicleTelemetry:
 
     def _on_sys_status(self, msg: Any) -> None:
         self.sys_status = dec.decode_sys_status(msg)
+        self.sys_status_wall = self._wall
 
     def _on_home(self, msg: Any) -> None:
         home = dec.decode_home_position(msg)

@@ -538,6 +538,7 @@ class Flight:
                 sent = self.clock.now()
 
     def _preflight(self, v: VehicleIO) -> Tick:
+        yield from self._hold_on_the_ground(v)
         # The statuses stream at 1 Hz: give them one period to arrive after the configuration.
         start = self.flight_time()
         while v.tel.sys_status is None or v.tel.landed_state is None:
@@ -553,13 +554,23 @@ class Flight:
         battery = v.tel.battery.remaining_pct if v.tel.battery is not None else v.tel.sys_status.remaining_pct
         self.event("preflight_ok", v, battery_pct=battery)
 
-    def _arm(self, v: VehicleIO) -> Tick:
+    def _hold_on_the_ground(self, v: VehicleIO) -> Tick:
+        """PX4 stays in Offboard after a landing's auto-disarm (and after a failsafe landing); there its pre-arm
+        check fails and arming is refused without a setpoint stream: put it in Hold, as on a fresh boot, before
+        the checks."""
         ap = v.autopilot
-        if not ap.control_before_arm and v.tel.mode == ap.external_mode:
-            # PX4 stays in Offboard after a landing's auto-disarm (and after a failsafe landing), and refuses to
-            # arm there without a setpoint stream: arm in Hold, as on a fresh boot.
+        if not ap.control_before_arm and v.tel.mode == ap.external_mode and not v.tel.armed:
             yield from self.command(v, ap.set_mode(ap.hold_mode))
             self.event("mode", v, mode=ap.hold_mode)
+            start = self.flight_time()
+            while v.tel.mode == ap.external_mode or v.tel.sys_status_wall < v.tel.heartbeat_wall:
+                self._check_link(v)  # its next HEARTBEAT and SYS_STATUS show the new mode's checks
+                if self.flight_time() - start > 3.0:
+                    break
+                yield
+
+    def _arm(self, v: VehicleIO) -> Tick:
+        ap = v.autopilot
         if ap.control_before_arm and v.tel.mode != ap.external_mode:
             yield from self.command(v, ap.set_mode(ap.external_mode))  # ArduCopter takes off in GUIDED only
             self.event("mode", v, mode=ap.external_mode)
@@ -801,6 +812,7 @@ class Flight:
                 lambda: not tel.armed and tel.landed_state == "ON_GROUND",
                 40.0 + v.altitude_m / self.cfg.land_speed_m_s,
             )
+            yield from self._hold_on_the_ground(v)
             problems = preflight_problems(tel, self.cfg, v.autopilot)
             if problems:
                 raise PreflightError(f"cannot rejoin: {problems[0][1]}", vehicle=v.vid, check=problems[0][0])

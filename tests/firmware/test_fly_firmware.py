@@ -27,9 +27,12 @@ pytestmark = pytest.mark.firmware
 
 N = 4
 FORMATION_S = 90.0
-# Collision avoidance on (issue 18 makes it every mission's default): without it the start can pass two
-# vehicles within centimetres while the relative estimates converge.
-SAFE = {"controller": {"collision": {"k1": 30, "k2": 5, "d_safe": 2.0, "u_max": 1.5}}}
+# Collision avoidance on, and k_v 1 (inside Theorem 2's interval, 0.09 < k_v < 34): without the collision term
+# the start passes two vehicles within centimetres while the relative estimates converge; with the paper's
+# k_v 0.5 the slowest formation mode keeps 17 deg of phase margin, which a real autopilot's latency (about
+# 0.15 s here) nearly takes (PX4 SIH: tracking 0.52 m, formation 0.81 m against 0.43 m and 0.69 m with 1.0).
+SAFE = {"controller": {"kv": 1.0, "collision": {"k1": 30, "k2": 5, "d_safe": 2.5, "u_max": 1.0,
+                                                 "yield_distance": 1.0}}}
 FLEETS: dict[str, Callable[..., Any]] = {"px4": px4_fleet, "arducopter": arducopter_fleet}
 
 

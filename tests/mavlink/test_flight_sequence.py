@@ -58,6 +58,8 @@ class ScriptedPx4:
     """(at s, new mode, STATUSTEXT of severity 2 or None): the vehicle changes mode by itself; with a text it
     is a failsafe (HEARTBEAT system_status CRITICAL from then on, as PX4 reports one)."""
     failsafe: bool = False
+    offboard_blocks_arming: bool = False
+    """As PX4 left in Offboard after a landing: its pre-arm check fails there and ARM is refused."""
     positions_until: float = math.inf
     """From this time (s of its own clock) on it sends no LOCAL_POSITION_NED (heartbeats go on)."""
 
@@ -80,6 +82,8 @@ class ScriptedPx4:
                     (kind, (msg.command, msg.param1, msg.param2, msg.param7, msg.confirmation))
                 )
                 result = self.results.get(msg.command, 0)
+                if self.offboard_blocks_arming and self.mode == "OFFBOARD" and msg.command == 400:
+                    result = 1
                 if result is None:
                     continue
                 if result == 0:
@@ -173,7 +177,8 @@ class ScriptedPx4:
         base = 1 | (128 if self.armed else 0)
         # As PX4 reports it: the pre-arm check only in `health`, never in `present`.
         present = 0x1 | 0x2 | 0x200000
-        health = present | (0x10000000 if self.prearm_ok else 0)
+        prearm = self.prearm_ok and not (self.offboard_blocks_arming and self.mode == "OFFBOARD")
+        health = present | (0x10000000 if prearm else 0)
         landed = 1 if self.z == 0.0 else 2
         return [
             (
@@ -258,8 +263,12 @@ class StubFormation:
     def outside_fence(self, i: int) -> bool:
         return i in self.outside
 
+    gap_from: dict[int, int] = {}
+    """Vehicle index -> the step from which its odometry is missing at its epochs."""
+
     def odometry_gap(self, i: int) -> float:
-        return 0.0
+        start = self.gap_from.get(i)
+        return 0.0 if start is None or self.ran < start else (self.ran - start) * T
 
 
 def fly(
@@ -427,6 +436,51 @@ def test_ctrl_c_during_the_takeoff_lands_everyone() -> None:
     for i, px in enumerate(pxs):
         assert 21 in px.commands() and not px.armed and px.z == 0.0
         assert events(flight, i + 1)[-3:] == ["land", "landed", "disarmed"]
+
+
+def test_a_vehicle_without_odometry_at_its_epochs_holds_out_of_the_formation() -> None:
+    """Positions arrive, but not around its epochs (a vehicle clock that drifted from the ground's): its agent
+    would fly open loop. It leaves, holds where it is (position setpoints), and may rejoin."""
+    clock = ManualClock()
+    swarm, vehicle = memory_link_pair(1, wall_clock=clock.wall)
+    px = ScriptedPx4(vehicle, 1)
+    v = VehicleIO(0, swarm, VehicleTelemetry("vehicle 1", (245, 190)), altitude_m=6.0)
+    two_swarm, two_vehicle = memory_link_pair(2, wall_clock=clock.wall)
+    px2 = ScriptedPx4(two_vehicle, 2)
+    v2 = VehicleIO(1, two_swarm, VehicleTelemetry("vehicle 2", (245, 190)), altitude_m=6.0)
+    drive = StubFormation([v, v2], 60)
+    drive.gap_from = {1: 10}
+    flight = Flight([v, v2], clock, clock.now, drive, threading.Event(), FlightConfig(streams_hz=(), rejoin=False))
+    gen = flight.run()
+    holds = []
+    for _ in range(2000):
+        clock.advance(T)
+        for p, x in ((px, v), (px2, v2)):
+            p.tick()
+            x.tel.ingest(x.link.drain(), clock.now())
+        try:
+            next(gen)
+        except StopIteration:
+            break
+        if v2.member == "lost" and flight.phase == "formation":
+            holds.append(v2.hold)
+        for x in (v, v2):
+            x.link.send(x.outbox)
+            x.outbox = []
+    lost = next(e for e in flight.events if e["event"] == "vehicle_lost")
+    assert lost["vehicle"] == 2 and "no odometry at its epochs" in lost["reason"]
+    assert lost["rejoin"] is False and lost["land"] is False  # rejoin off in this flight; it holds, not lands
+    assert holds and all(h is not None and h[2] == -6.0 for h in holds)  # held in place at its altitude
+    assert flight.error is None and drive.ran == 60
+
+
+def test_a_second_flight_from_offboard_arms_in_hold() -> None:
+    """PX4 stays in OFFBOARD after a landing's auto-disarm; there its pre-arm check fails and ARM is refused
+    (real PX4 refused swarmctl's second flight): the preflight puts it in Hold first."""
+    flight, (px,), drive = fly([{"mode": "OFFBOARD", "offboard_blocks_arming": True}])
+    assert flight.error is None and drive.ran == 5
+    assert events(flight, 1)[:4] == ["connected", "mode", "preflight_ok", "arm"]
+    assert next(e for e in flight.events if e["event"] == "mode")["mode"] == "HOLD"
 
 
 def test_a_vehicle_whose_positions_stop_leaves_the_formation() -> None:

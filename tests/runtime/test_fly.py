@@ -431,3 +431,26 @@ def test_fly_an_external_lockstep_emulator_by_base_port(tmp_path: Path) -> None:
     assert r.metrics["ground_truth"] is False and r.metrics["errors"] is None  # the truth is the emulator's
     assert r.metrics["flight"]["formation_steps"] == 100 and (tmp_path / "t.npz").is_file()
     assert (tmp_path / "run" / "timeseries.csv").read_text().count("\n") == 101
+
+
+def test_a_swarm_without_swarm_sensors_is_an_error_not_a_flight(tmp_path: Path) -> None:
+    """Real PX4 and ArduPilot send no UWB ranges or detections: 4 vehicles of ``swarmctl sitl --vehicles 4``
+    (no mission: no target, no sensors) fly the formation's first 3 s, then the flight ends with an error,
+    every vehicle lands and nothing is reported as completed (a user once got "flight completed" and null
+    error figures)."""
+    base = free_port_block(4)
+    doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())
+    doc["vehicles"]["base_port"] = base
+    doc["duration"] = 10
+    sitl = _swarmctl("sitl", "--vehicles", "4", "--lockstep", "--base-port", str(base))
+    try:
+        assert sitl.stdout is not None and "lockstep" in sitl.stdout.readline()
+        r = run_fly(mission("track", duration=10, vehicles={**doc["vehicles"]}), tmp_path / "run")
+        sitl.send_signal(signal.SIGINT)
+        sitl.communicate(timeout=20)
+    finally:
+        sitl.kill()
+    assert r.error is not None and "no swarm sensors" in str(r.error)
+    assert r.metrics["flight"]["completed"] is False and r.metrics["flight"]["formation_steps"] == 30
+    landed = {e["vehicle"] for e in r.events if e["event"] == "disarmed"}
+    assert landed == {1, 2, 3, 4}
