@@ -34,6 +34,24 @@ def test_check_prints_the_derived_quantities(capsys):
             "NAV_DLL_ACT 3, COM_LOW_BAT_ACT 2, GF_ACTION 2") in out
 
 
+def test_check_names_the_autopilots_own_failsafe_parameters(capsys):
+    """An ArduCopter mission's failsafes are ArduCopter parameters (check once printed PX4's names for it)."""
+    assert main(["check", str(MISSIONS / "track_ardupilot.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert ("vehicle failsafes (set before arming): GUID_TIMEOUT 1, MAV_GCS_SYSID 245, FS_GCS_ENABLE 5, "
+            "FS_GCS_TIMEOUT 5, BATT_FS_CRT_ACT 1, FENCE_ACTION 4") in out
+    assert "COM_OF_LOSS_T" not in out
+
+
+def test_sensors_refuses_a_world_mission_and_needs_an_origin(tmp_path, capsys):
+    """swarmctl sensors runs the bridge only for a truth source; a SITL source needs the world's origin."""
+    assert main(["sensors", str(MISSIONS / "track.yaml")]) == 2
+    assert "sensors.source: is world" in capsys.readouterr().err
+    assert main(["check", str(MISSIONS / "track.yaml"), "--set", "sensors.source=px4_sih"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "sensors.origin: required for sensors.source: px4_sih" in err
+
+
 def test_check_prints_the_geofence_and_the_emergency_stop(tmp_path, capsys):
     import yaml
 

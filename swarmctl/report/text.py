@@ -86,9 +86,12 @@ def check_lines(lm: LoadedMission) -> list[str]:
         + ", graph re-wiring " + ("on" if m.topology.rewire else "off")
     )
     fs = prof.failsafe
+    from ..link.autopilot import for_vehicle  # the profile's autopilot names its own parameters
+
+    params = {} if fs is None else for_vehicle(prof).failsafe_params(fs)
     lines.append(
         "vehicle failsafes (set before arming): "
-        + ("left as they are" if fs is None else ", ".join(f"{k} {v:g}" for k, v in fs.px4_params().items()))
+        + ("left as they are" if fs is None else ", ".join(f"{k} {v:g}" for k, v in params.items()))
     )
     if m.geofence is not None:
         g = m.geofence

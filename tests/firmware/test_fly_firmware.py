@@ -64,8 +64,9 @@ def test_track_twice_on_one_boot(kind: str, autopilots: Path, fw_work: Path) -> 
     assert second.metrics["ground_truth"] is True
     if kind == "px4":
         assert second.vehicle_events("mode") == [1, 2, 3, 4], "PX4 left in OFFBOARD must be put in Hold"
-    # ArduCopter moves its home to each arming place; the positions stay in the world frame (within GPS noise).
-    assert second.metrics["errors"]["target_position"]["final"] < 1.0
+    # (The mission's target starts again at the world origin, 90 m behind where the swarm landed: the second
+    # flight shows the sequence, not the tracking. ArduCopter's re-homing is tests/mavlink/test_link_decode.py.)
+    assert second.metrics["flight"]["formation_steps"] == 150
     print(json.dumps({kind: {k: v["tail_mean"] for k, v in m["errors"].items()}, "min_sep": m["min_separation_m"]}))
 
 
@@ -108,7 +109,7 @@ def test_offboard_and_data_link_loss_on_real_firmware(kind: str, autopilots: Pat
 
     with FLEETS[kind](autopilots, fw_work, N, 110.0, **SAFE) as fleet:
         doc = yaml.safe_load(fleet.mission.read_text())
-        base = free_port_block(N, offset=0)
+        base = free_port_block(N)
         for i, entry in enumerate(doc["vehicles"]["fleet"]):
             if entry["id"] in (2, 3):
                 vehicle_port = int(entry["url"].rsplit(":", 1)[1])
