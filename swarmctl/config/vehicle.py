@@ -53,6 +53,11 @@ class VehicleProfile(Section):
     velocity_time_constant: Pos
     setpoint: Literal["acceleration", "velocity"]
     altitude: Pos
+    px4_acceleration: Literal["raw", "velocity_target"] = "raw"
+    """How a PX4 vehicle is sent an acceleration: ``raw``, the acceleration alone as PX4's feed-forward (3387:
+    what the built-in emulator flies exactly, a double integrator), or ``velocity_target``, a velocity target
+    integrating it with the acceleration (and ``linear_drag``) as feed-forward, closed by PX4's velocity loop
+    (3331: real airframes, whose drag an acceleration alone leaves uncorrected; swarmctl.link.autopilot.Px4)."""
     accel_lag: Annotated[NonNeg, Field(le=5)] = 0.0
     """s: how late a PX4 vehicle realises an acceleration (its tilt takes time); its velocity targets are led
     by this much (swarmctl.link.autopilot.Px4). 0: at once (the built-in emulator's feed-forward)."""

@@ -117,14 +117,16 @@ class Autopilot(Protocol):
 class Px4:
     """PX4: Offboard after the takeoff, takeoff altitude AMSL, z held by a position in the setpoint.
 
-    An acceleration u is flown as PX4 flies it best: a velocity target v_t that integrates u, led by the
+    With ``velocity_target`` (the profile's ``px4_acceleration: velocity_target``) an acceleration u is flown as
+    a real PX4 flies it best: a velocity target v_t that integrates u, led by the
     vehicle's lag in realising an acceleration (``lag_s``, the profile's ``accel_lag``) and half a period,
     ``v_t = v_ref + (lag + T/2) u``, with ``u + drag v_t`` as feed-forward (3331; ``drag_per_s`` the profile's
     ``linear_drag``). PX4's velocity loop then closes on the vehicle's own velocity. An acceleration alone
     (3387) is open loop there: on PX4 SIH (drag 1 N per m/s on 1 kg) the swarm fell 60 m behind a target at
     1 m/s in 100 s; without the drag term its P-only velocity loop reached 64 % of each target (v lags v_t by
     drag v / MPC_XY_VEL_P_ACC). This is what ArduCopter does with an acceleration in GUIDED. ``max_speed``
-    (m/s) bounds the velocity target. One instance per vehicle: the target is that vehicle's.
+    (m/s) bounds the velocity target. Without it (``raw``, the default) u goes alone (3387): the built-in
+    emulator's PX4 flies that exactly as the paper's double integrator. One instance per vehicle.
     """
 
     name = "px4"
@@ -137,7 +139,10 @@ class Px4:
     arm_until_armable = False
     param_bytewise = True
 
-    def __init__(self, max_speed: float = math.inf, lag_s: float = 0.0, drag_per_s: float = 0.0) -> None:
+    def __init__(self, max_speed: float = math.inf, lag_s: float = 0.0, drag_per_s: float = 0.0,
+                 velocity_target: bool = True) -> None:
+        self.velocity_target = velocity_target
+        """False: an acceleration goes alone, as PX4's feed-forward (3387), as the built-in emulator flies it."""
         self.max_speed = float(max_speed)
         self.lag_s = float(lag_s)
         self.drag_per_s = float(drag_per_s)
@@ -174,6 +179,8 @@ class Px4:
         time_boot_ms: int,
         target: VehicleAddress,
     ) -> MessageSpec:
+        if not self.velocity_target:
+            return sp.acceleration_setpoint(accel_xy, z_down_m, time_boot_ms, target)
         u = (float(accel_xy[0]), float(accel_xy[1]))
         last = self._ref
         v0 = (0.0, 0.0)  # a vehicle handed over (or back) hovers
@@ -358,7 +365,7 @@ ARDUCOPTER = ArduCopter()
 
 
 def for_profile(autopilot: str, accel_lag_s: float = 0.0, max_speed: float = math.inf,
-                drag_per_s: float = 0.0) -> Autopilot:
+                drag_per_s: float = 0.0, velocity_target: bool = False) -> Autopilot:
     """A vehicle's adapter from its profile's ``autopilot`` (``crazyflie`` flies the built-in emulator as
     PX4), the lag its acceleration targets are led by (s: ArduCopter's is the profile's
     ``velocity_time_constant``, PX4's its ``accel_lag``) and for PX4 the bound of its velocity target and the
@@ -366,14 +373,15 @@ def for_profile(autopilot: str, accel_lag_s: float = 0.0, max_speed: float = mat
     vehicle's state. :func:`for_vehicle` takes them from a profile."""
     if autopilot == "ardupilot":
         return ArduCopter(accel_lag_s)
-    return Px4(max_speed, accel_lag_s, drag_per_s)
+    return Px4(max_speed, accel_lag_s, drag_per_s, velocity_target)
 
 
 def for_vehicle(profile: Any) -> Autopilot:
     """A vehicle's adapter from its profile (:class:`swarmctl.config.vehicle.VehicleProfile`)."""
     if profile.autopilot == "ardupilot":
         return ArduCopter(profile.velocity_time_constant)
-    return Px4(profile.max_speed, profile.accel_lag, profile.linear_drag)
+    return Px4(profile.max_speed, profile.accel_lag, profile.linear_drag,
+               profile.px4_acceleration == "velocity_target")
 
 
 __all__ = [

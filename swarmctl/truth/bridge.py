@@ -1,7 +1,7 @@
 """The sensor bridge: the swarm sensors of vehicles that have none, made from a truth source.
 
 Real PX4 and ArduPilot send no UWB_RANGE_SET or TARGET_DETECTION. For vehicles flown in a simulator (PX4 SIH,
-ArduPilot SITL) or tracked by motion capture, swarmctl makes those measurements itself, as the paper's own
+ArduPilot SITL), swarmctl makes those measurements itself, as the paper's own
 experiment made them from OptiTrack: every tick it reads where each vehicle truly is (:mod:`.sources`), applies
 the mission's sensor models with the mission's seed (the emulator's provider, :class:`WorldSensors`: the same
 ranges, camera, occlusions, faults and noise streams), stamps each vehicle's measurements with that vehicle's own

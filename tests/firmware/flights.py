@@ -11,7 +11,7 @@ import contextlib
 import json
 import subprocess
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,16 +51,10 @@ def px4_fleet(root: Path, work: Path, n: int, duration: float, **changes: Any) -
     offset = pick_px4_offset(n)
     api = [f"udpin:127.0.0.1:{14540 + offset + i}" for i in range(n)]
     mission, homes = px4_mission(work / "mission.yaml", api, 19410 + offset, duration, **_sized(n, changes))
-    started: list[FirmwareInstance] = []
     try:
-        for i in range(n):
-            started.append(start_px4(root, work, i, offset, homes[i]))
-        for inst in started:
-            wait_ready(inst, 60.0)
-        yield Fleet("px4", started, mission)
+        with _running([lambda i=i: start_px4(root, work, i, offset, homes[i]) for i in range(n)]) as started:
+            yield Fleet("px4", started, mission)
     finally:
-        for inst in started:
-            inst.stop()
         release(offsets=[offset])
 
 
@@ -74,17 +68,27 @@ def arducopter_fleet(root: Path, work: Path, n: int, duration: float, **changes:
     api = [f"udpin:127.0.0.1:{p}" for p in ports]
     truth = [f"tcp:127.0.0.1:{5762 + 10 * k}" for k in numbers]
     mission, homes = ardupilot_mission(work / "mission.yaml", api, truth, duration, **_sized(n, changes))
+    try:
+        with _running([lambda i=i: start_arducopter(root, work, i, ports[i], homes[i], numbers[i])
+                       for i in range(n)]) as started:
+            yield Fleet("arducopter", started, mission)
+    finally:
+        release(udp_ports=ports, instances=numbers)
+
+
+@contextlib.contextmanager
+def _running(starters: Sequence[Callable[[], FirmwareInstance]]) -> Iterator[list[FirmwareInstance]]:
+    """Start every instance, wait until each is up, and stop them all on the way out, whatever happens."""
     started: list[FirmwareInstance] = []
     try:
-        for i in range(n):
-            started.append(start_arducopter(root, work, i, ports[i], homes[i], numbers[i]))
+        for start in starters:
+            started.append(start())
         for inst in started:
             wait_ready(inst, 60.0)
-        yield Fleet("arducopter", started, mission)
+        yield started
     finally:
         for inst in started:
             inst.stop()
-        release(udp_ports=ports, instances=numbers)
 
 
 def _sized(n: int, changes: dict[str, Any]) -> dict[str, Any]:

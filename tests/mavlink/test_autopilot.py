@@ -29,6 +29,7 @@ def test_px4_adapter_is_the_px4_encoding() -> None:
     assert px4.takeoff(488.0, 15.0) == cmds.takeoff(503.0)  # AMSL
     assert px4.land() == cmds.land()
     a = np.array([0.3, -0.2])
+    assert px4.acceleration_setpoint(a, -15.0, (-14.0, 0.5), 7, TARGET) == sp.acceleration_setpoint(a, -15.0, 7, TARGET)
     assert px4.velocity_setpoint(a, -15.0, None, 7, TARGET) == sp.velocity_setpoint(a, -15.0, 7, TARGET)
     assert px4.failsafe_params(FailsafeConfig()) == FailsafeConfig().px4_params()
     assert px4.param_set(TARGET, "NAV_DLL_ACT", 3) == cmds.param_set(TARGET, "NAV_DLL_ACT", 3)
@@ -39,7 +40,7 @@ def test_px4_adapter_is_the_px4_encoding() -> None:
 def test_px4_accelerations_are_integrated_velocity_targets_with_feed_forward() -> None:
     """PX4 flies u as v_t = v_ref + (lag + T/2) u with u + drag v_t as feed-forward (3331): its velocity loop closes on
     the vehicle; v_ref integrates u from the hover at the hand-over, and starts afresh after a gap."""
-    px4 = ap.Px4(max_speed=5.0, lag_s=0.2, drag_per_s=1.0)
+    px4 = ap.Px4(max_speed=5.0, lag_s=0.2, drag_per_s=1.0, velocity_target=True)
     u = np.array([1.0, -0.5])
     name, f = px4.acceleration_setpoint(u, -15.0, None, 1000, TARGET)
     assert name == "SET_POSITION_TARGET_LOCAL_NED" and f["type_mask"] == sp.VELOCITY_ACCEL_XY_HOLD_Z == 3331
@@ -51,7 +52,7 @@ def test_px4_accelerations_are_integrated_velocity_targets_with_feed_forward() -
     assert f["vx"] == pytest.approx(v_ref + (0.2 + 0.05) * 1.0)
     _, f = px4.acceleration_setpoint(u, -15.0, None, 5000, TARGET)  # after a gap: from the hover again
     assert f["vx"] == pytest.approx(0.25)
-    fast = ap.Px4(max_speed=1.0)
+    fast = ap.Px4(max_speed=1.0, velocity_target=True)
     for k in range(100):
         _, f = fast.acceleration_setpoint(np.array([3.0, 0.0]), -15.0, None, 100 * k, TARGET)
     assert math.hypot(f["vx"], f["vy"]) == pytest.approx(1.0)  # bounded by the profile's max_speed

@@ -21,9 +21,9 @@ N = 4
 HOLD_WITHIN_S = 1.5
 """Every vehicle holds (or lands) this soon after the kill: COM_OF_LOSS_T (1 s) and a margin."""
 ALTITUDE_M = 3.0
-LAND_WITHIN_S = 5.0 + ALTITUDE_M / 0.7 + 2.0 + 3.0
-"""Disarmed on the ground this soon: COM_DL_LOSS_T (the profile's failsafe: 5 s), the descent at 0.7 m/s
-(MPC_LAND_SPEED), COM_DISARM_LAND (2 s) and a margin."""
+LAND_WITHIN_S = 5.0 + 5.0 + ALTITUDE_M / 0.7 + 2.0 + 3.0
+"""Disarmed on the ground this soon: COM_DL_LOSS_T (the profile's failsafe: 5 s), then Hold for COM_FAIL_ACT_T
+(5 s, as real PX4), the descent at 0.7 m/s (MPC_LAND_SPEED), COM_DISARM_LAND (2 s) and a margin."""
 
 
 def _popen(*args: str) -> subprocess.Popen[str]:
@@ -75,7 +75,7 @@ def test_swarmctl_killed_mid_flight_every_vehicle_holds_then_lands(tmp_path: Pat
                 while (msg := conn.recv_match(blocking=False)) is not None:
                     now = time.monotonic() - killed
                     kind = msg.get_type()
-                    if kind == "STATUSTEXT" and "offboard signal lost" in msg.text.lower():
+                    if kind == "STATUSTEXT" and "failsafe activated" in msg.text.lower():  # PX4's only words
                         held.setdefault(i, now)
                     elif kind == "HEARTBEAT" and msg.autopilot == 12:
                         mode = cmds.px4_mode_name(msg.custom_mode)

@@ -408,16 +408,10 @@ def test_sitl_serves_n_vehicles_until_ctrl_c() -> None:
     assert proc.returncode == 0
 
 
-def test_fly_an_external_lockstep_emulator_by_base_port(tmp_path: Path) -> None:
-    base = free_port_block(4)
-    doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())
-    doc["vehicles"]["base_port"] = base
-    doc["duration"] = 10
-    path = tmp_path / "external.yaml"
-    path.write_text(yaml.safe_dump(doc))
-    sitl = _swarmctl(
-        "sitl", str(path), "--lockstep", "--base-port", str(base), "--truth", str(tmp_path / "t.npz")
-    )
+def _fly_external_sitl(doc: dict[str, Any], tmp_path: Path, *sitl_args: str) -> Any:
+    """``swarmctl sitl SITL_ARGS --lockstep`` on the mission's base port, flown 10 s by run_fly from this process."""
+    base = doc["vehicles"]["base_port"]
+    sitl = _swarmctl("sitl", *sitl_args, "--lockstep", "--base-port", str(base))
     try:
         assert sitl.stdout is not None and "lockstep" in sitl.stdout.readline()
         r = run_fly(mission("track", duration=10, vehicles={**doc["vehicles"]}), tmp_path / "run")
@@ -425,6 +419,17 @@ def test_fly_an_external_lockstep_emulator_by_base_port(tmp_path: Path) -> None:
         sitl.communicate(timeout=20)
     finally:
         sitl.kill()
+    return r
+
+
+def test_fly_an_external_lockstep_emulator_by_base_port(tmp_path: Path) -> None:
+    base = free_port_block(4)
+    doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())
+    doc["vehicles"]["base_port"] = base
+    doc["duration"] = 10
+    path = tmp_path / "external.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    r = _fly_external_sitl(doc, tmp_path, str(path), "--truth", str(tmp_path / "t.npz"))
     assert (
         r.error is None and r.metrics["flight"]["completed"] and r.metrics["transport"] == "mavlink-lockstep"
     )
@@ -442,14 +447,7 @@ def test_a_swarm_without_swarm_sensors_is_an_error_not_a_flight(tmp_path: Path) 
     doc = yaml.safe_load((MISSIONS / "track.yaml").read_text())
     doc["vehicles"]["base_port"] = base
     doc["duration"] = 10
-    sitl = _swarmctl("sitl", "--vehicles", "4", "--lockstep", "--base-port", str(base))
-    try:
-        assert sitl.stdout is not None and "lockstep" in sitl.stdout.readline()
-        r = run_fly(mission("track", duration=10, vehicles={**doc["vehicles"]}), tmp_path / "run")
-        sitl.send_signal(signal.SIGINT)
-        sitl.communicate(timeout=20)
-    finally:
-        sitl.kill()
+    r = _fly_external_sitl(doc, tmp_path, "--vehicles", "4")
     assert r.error is not None and "no swarm sensors" in str(r.error)
     assert r.metrics["flight"]["completed"] is False and r.metrics["flight"]["formation_steps"] == 30
     landed = {e["vehicle"] for e in r.events if e["event"] == "disarmed"}

@@ -70,10 +70,11 @@ def test_a_vehicle_lost_over_mavlink_leaves_lands_by_its_failsafe_and_rejoins(tm
     assert r.error is None and r.metrics["flight"]["completed"], r.metrics["flight"]
     t, mode = _modes(truth, 240.0)
     gone = (t >= 60.0) & (t < 120.0)
-    # Its autopilot flies on alone: Hold after the offboard timeout, Land after the link-loss timeout (5 s).
+    # Its autopilot flies on alone: Hold after the offboard timeout, Land after the link-loss timeout (5 s) and
+    # PX4's failsafe-action delay (COM_FAIL_ACT_T, 5 s).
     assert "HOLD" in mode[gone, 1] and "LAND" in mode[gone, 1]
     land = t[gone & (mode[:, 1] == "LAND")][0]
-    assert 60.0 + 5.0 - 1.0 <= land <= 60.0 + 5.0 + 0.5, land  # the last 1 Hz heartbeat came before the cut
+    assert 60.0 + 10.0 - 1.0 <= land <= 60.0 + 10.0 + 0.5, land  # the last 1 Hz heartbeat came before the cut
     assert (mode[:, [0, 2, 3]] == "OFFBOARD").all()
     rejoined = _events(r, "vehicle_rejoined", 2)
     assert len(rejoined) == 1 and any(e["event"] == "arm" for e in _events(r, "arm", 2)[1:])  # re-armed
@@ -103,11 +104,11 @@ def test_a_stopped_controller_and_a_low_battery(tmp_path: Path) -> None:
     r, truth = _fly(tmp_path, "stopped", 180.0, faults)
     assert r.error is None and r.metrics["flight"]["completed"], r.metrics["flight"]
     t, mode = _modes(truth, 180.0)
-    # Vehicle 3 hears nothing more: Hold after COM_OF_LOSS_T, Land after COM_DL_LOSS_T (5 s).
+    # Vehicle 3 hears nothing more: Hold after COM_OF_LOSS_T, Land after COM_DL_LOSS_T (5 s) and COM_FAIL_ACT_T (5 s).
     v3 = mode[:, 2]
     hold = t[(t >= 30.0) & (v3 == "HOLD")][0]
     land = t[(t >= 30.0) & (v3 == "LAND")][0]
-    assert hold - 30.0 <= 1.5 and 34.0 <= land <= 35.5, (hold, land)  # the last heartbeat: up to 1 s before
+    assert hold - 30.0 <= 1.5 and 39.0 <= land <= 40.5, (hold, land)  # the last heartbeat: up to 1 s before
     # Vehicle 4's battery is critical: it lands at once and stays out (the preflight refuses it).
     v4 = mode[:, 3]
     assert t[(t >= 30.0) & (v4 == "LAND")][0] - 30.0 <= 0.2
