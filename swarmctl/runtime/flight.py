@@ -115,8 +115,8 @@ def stream_plan(position_hz: float) -> tuple[tuple[int, float], ...]:
         (1, 1.0),  # SYS_STATUS: preflight health and battery
         (245, 1.0),  # EXTENDED_SYS_STATE: landed state
         (147, 0.5),  # BATTERY_STATUS
-        # Asked for at their usual rates, so that every vehicle sends them at the same instants
-        # (fewer, larger batches for the emulator; harmless for PX4).
+        # Asked for at their usual rates, so that every vehicle sends them at the same instants (fewer, larger
+        # batches for the emulator). PX4 answers FAILED for HEARTBEAT and keeps its own phase; ArduCopter takes it.
         (0, 1.0),  # HEARTBEAT
         (242, 0.5),  # HOME_POSITION
     )

@@ -49,9 +49,18 @@ def test_mavsdk_and_pymavlink_fly_the_same_formation_in_lockstep(track: dict[str
     a, b = track["mavsdk"].metrics, track["pymavlink"].metrics
     for key in ("errors", "tail_min_separation_m", "phase_spread_error_rad", "occluded_steps"):
         assert a.get(key) == b.get(key), key  # exactly: the commands act at the same instants
-    flight = ("sim_s", "formation_steps", "target_clock_offset_steps", "missing_measurements")
+    flight = ("formation_steps", "target_clock_offset_steps", "missing_measurements")
     assert {k: a["flight"][k] for k in flight} == {k: b["flight"][k] for k in flight}
-    assert _events(track["mavsdk"]) == _events(track["pymavlink"])
+    # Up to the formation's end the events are the same to the microsecond. The landing's are seen through the
+    # 1 Hz HEARTBEAT (armed, landed), whose phase PX4 will not set (SET_MESSAGE_INTERVAL for HEARTBEAT is FAILED
+    # on real PX4, and so on the emulator): they agree within one heartbeat period.
+    ea, eb = _events(track["mavsdk"]), _events(track["pymavlink"])
+    end = next(k for k, e in enumerate(ea) if e[1] == "formation_end") + 1
+    assert ea[:end] == eb[:end]
+    after_a, after_b = ({e[1:]: e[0] for e in ev[end:]} for ev in (ea, eb))
+    assert sorted(after_a, key=str) == sorted(after_b, key=str)
+    assert max(abs(after_a[k] - after_b[k]) for k in after_a) <= 1.0
+    assert abs(a["flight"]["sim_s"] - b["flight"]["sim_s"]) <= 1.0
     assert (track["mavsdk"].series["tracking"] == track["pymavlink"].series["tracking"]).all()
 
 
