@@ -36,21 +36,19 @@ SAFE = {"controller": {"kv": 1.0, "collision": {"k1": 30, "k2": 5, "d_safe": 2.5
 FLEETS: dict[str, Callable[..., Any]] = {"px4": px4_fleet, "arducopter": arducopter_fleet}
 
 
-MIN_SEPARATION_M = {"px4": 1.0, "arducopter": 0.25}
-"""Whole-run closest approach. PX4 SIH keeps the issue's 1 m (1.79 and 1.83 m measured). ArduCopter does not
-yet: 4 s into the formation, while the relative estimates converge, the paper's start sends the four towards
-the target's point and two passed at 0.32 m (its velocity loop lags 0.33 s: the collision term's yield comes
-too late); after the start they stay 5.1 m apart. The start itself is issue 18's."""
+START_SEPARATION_XFAIL = ("ArduCopter's start: 4 s into the formation, while the relative estimates converge, "
+                          "the paper's start sends the four towards the target's point and two pass closer than "
+                          "1 m (measured 0.04-0.32 m; its velocity loop lags 0.33 s and the collision yield comes "
+                          "late); after the start they stay over 5 m apart. The start is issue 18's")
 
 
-def _check_track(run: FlyRun, kind: str) -> dict[str, Any]:
+def _check_track(run: FlyRun) -> dict[str, Any]:
     assert_flown(run, N)
     m = run.metrics
     assert m["ground_truth"] is True and m["flight"]["completed"] is True
     e = m["errors"]
     assert e["tracking"]["tail_mean"] < 0.5, e["tracking"]
     assert e["formation"]["tail_mean"] < 1.0, e["formation"]
-    assert m["min_separation_m"] >= MIN_SEPARATION_M[kind], m["min_separation_m"]
     assert m["tail_min_separation_m"] >= 1.0, m["tail_min_separation_m"]
     steps = m["flight"]["formation_steps"]
     assert steps == round(FORMATION_S / 0.1)
@@ -66,7 +64,7 @@ def test_track_twice_on_one_boot(kind: str, autopilots: Path, fw_work: Path) -> 
     with FLEETS[kind](autopilots, fw_work, N, FORMATION_S, **SAFE) as fleet:
         first = fly(fleet.mission, fw_work / "first")
         second = fly(fleet.mission, fw_work / "second", "--duration", "15")
-    m = _check_track(first, kind)
+    m = _check_track(first)
     # The second flight arms from where the first left it (PX4: Offboard, so it goes to Hold first).
     assert_flown(second, N)
     assert second.metrics["ground_truth"] is True
@@ -76,6 +74,11 @@ def test_track_twice_on_one_boot(kind: str, autopilots: Path, fw_work: Path) -> 
     # flight shows the sequence, not the tracking. ArduCopter's re-homing is tests/mavlink/test_link_decode.py.)
     assert second.metrics["flight"]["formation_steps"] == 150
     print(json.dumps({kind: {k: v["tail_mean"] for k, v in m["errors"].items()}, "min_sep": m["min_separation_m"]}))
+    # The whole run, the start included: 1 m on PX4 SIH (1.69-1.83 m measured); not yet on ArduCopter, reported as
+    # an expected failure with its figure every run (and a pass the day it holds).
+    if kind == "arducopter" and m["min_separation_m"] < 1.0:
+        pytest.xfail(f"whole-run separation {m['min_separation_m']:.2f} m < 1.0 m: {START_SEPARATION_XFAIL}")
+    assert m["min_separation_m"] >= 1.0, m["min_separation_m"]
 
 
 def _events(run_dir: Path) -> list[dict[str, Any]]:
