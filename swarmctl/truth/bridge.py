@@ -84,7 +84,8 @@ def _sending_url(loaded: LoadedMission, i: int) -> str:
 def open_source(loaded: LoadedMission, sysids: Sequence[int], wall: Callable[[], float]) -> TruthSource:
     """The mission's truth source (``sensors.source``)."""
     s = loaded.mission.sensors
-    assert s.origin is not None  # the schema requires it for these sources
+    if s.origin is None:  # the schema requires it for these sources: a mission built in code may lack it
+        raise ConfigError(f"required for sensors.source: {s.source}", source=str(loaded.path), key="sensors.origin")
     if s.source == "px4_sih":
         return Px4SihTruth(s.truth_base_port, sysids, s.origin, wall)
     if s.source == "ardupilot_sitl":
@@ -144,8 +145,9 @@ class SensorBridge:
         vehicle is not known (nothing is sent then)."""
         self.source.poll(wall)
         p, v, known = self.source.at(wall)
-        stamps = [self.source.vehicle_us(i, wall) for i in range(self.n)]
-        if not known.all() or any(t is None for t in stamps):
+        clocks = [self.source.vehicle_us(i, wall) for i in range(self.n)]
+        stamps = [t for t in clocks if t is not None]
+        if not known.all() or len(stamps) < self.n:
             self.skipped += 1
             return False
         if self.auto_start and not self._control.in_control.all():
@@ -154,14 +156,14 @@ class SensorBridge:
         self._control.v = v
         frame = self.sensors.sense(self.k, p)
         self.walls.append(wall)
-        self.stamps.append([int(t) for t in stamps])  # type: ignore[arg-type]
+        self.stamps.append(stamps)
         self.k += 1
         reach = frame.proximity_reach
         distances = None
         if frame.proximity is not None:
             distances = obstacle_distances(frame.proximity, max(1, int(reach * 100.0 + 1e-6)))
         for i, feed in enumerate(self.feeds):
-            t_us = int(stamps[i])  # type: ignore[arg-type]
+            t_us = stamps[i]
             specs: list[MessageSpec] = []
             meas = list(frame.ranges[i])
             for start in range(0, len(meas), RANGE_SET_SIZE):
