@@ -23,8 +23,14 @@ estimator:
   dkf: {consensus_gain: 0.1, p0: 1.0, target_process_noise: 0.04, vehicle_process_noise: 0.001}
 controller:
   kp: 0.9
-  kv: 0.5
+  # The paper's k_v is 0.5. With the collision term on, a start that the term pushes apart can leave the
+  # saturated k_v = 0.5 loop in a large circling oscillation (seed 19: formation tail 4.8 m); k_v = 1.0,
+  # well inside Theorem 2's interval, damps it, and its tails are lower on every seed (docs/safety.md).
+  kv: 1.0
   u_max: 0.7                    # U_trac, m/s^2
+  # The vector-field term of the paper's experiments, with the yield (docs/algorithm.md): without it the
+  # unconverged start sends all four through one point (0.006 m apart at t = 2.8 s, seed 2).
+  collision: {k1: 30, k2: 5, d_safe: 2.5, u_max: 1.0, yield_distance: 1.0}
   setpoint: acceleration
 sensors:
   odometry_noise: 0.01          # std, m per step (R_i = 1e-4 I)

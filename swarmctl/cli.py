@@ -1,6 +1,7 @@
 """The ``swarmctl`` command: a thin shell over library functions.
 
 Exit codes: 0 success, 1 a flight or link failed, 2 invalid input (one line on stderr, never a traceback),
+3 the run ended but two vehicles came closer than ``safety.min_separation`` (``sim``, ``fly``),
 130 interrupted (Ctrl-C), 143 stopped by SIGTERM (``fly`` lands every vehicle first).
 """
 
@@ -18,7 +19,12 @@ from typing import Any
 from . import __version__
 from .errors import ConfigError, SwarmctlError
 
-EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_UNSAFE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+def _unsafe(metrics: dict[str, Any]) -> bool:
+    """Two vehicles came closer than safety.min_separation (the run went on; the exit status says so)."""
+    return bool(metrics.get("unsafe_passes"))
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -129,7 +135,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         _serve_until_interrupted(viewers, term)
     finally:
         viewers.close()
-    return EXIT_OK
+    return EXIT_UNSAFE if _unsafe(result.metrics) else EXIT_OK
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -146,7 +152,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = args.out or Path("sweeps") / f"{lm.mission.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     seeds = tuple(range(lm.mission.seed, lm.mission.seed + args.seeds))
     sweep = Sweep(args.mission, settings, seeds, out, workers=args.workers, transport=args.transport,
-                  engine=args.engine, scheduler=args.scheduler)
+                  engine=args.engine, scheduler=args.scheduler, new_series=args.new_series)
 
     def progress(done: int, total: int) -> None:
         if not args.quiet:
@@ -155,14 +161,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     rows = sweep.run(progress)
     from .sweep import summarize
 
-    failed = sum(r["status"] != "ok" for r in rows)
-    print(f"{len(rows)} runs ({failed} failed) in {out}/runs.csv; summary in {out}/summary.csv")
+    failed = sum(r["status"] not in ("ok", "unsafe") for r in rows)
+    unsafe = sum(r["status"] == "unsafe" for r in rows)
+    print(f"{len(rows)} runs ({failed} failed, {unsafe} unsafe) in {out}/runs.csv; summary in {out}/summary.csv")
     for line in summarize(rows, settings):
         point = ", ".join(f"{s.key}={line[s.key]}" for s in settings) or lm.mission.name
         print(f"  {point}: tracking median {line['tracking_median']:.3g} m (p95 {line['tracking_p95']:.3g}), "
-              f"formation {line['formation_median']:.3g} m, settle median {line['tracking_settle_median_s']:.3g} s"
-              + (f", {line['failed']} failed" if line["failed"] else ""))
-    return EXIT_OK if failed == 0 else 1
+              f"formation {line['formation_median']:.3g} m, settle median {line['tracking_settle_median_s']:.3g} s, "
+              f"closest {line['min_separation_min_m']:.3g} m"
+              + (f", {line['failed']} failed" if line["failed"] else "")
+              + (f", {line['unsafe']} unsafe" if line["unsafe"] else ""))
+    return EXIT_FAILED if failed else EXIT_UNSAFE if unsafe else EXIT_OK
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -240,7 +249,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if result.error is not None:
         print(f"swarmctl: error: {result.error}", file=sys.stderr)
         return EXIT_FAILED
-    return EXIT_OK
+    return EXIT_UNSAFE if _unsafe(result.metrics) else EXIT_OK
 
 
 def _mesh_address(text: str) -> tuple[str, int]:
@@ -590,6 +599,9 @@ def parser() -> argparse.ArgumentParser:
                          "swarmctl and the mission file at the same path); --workers is then ignored")
     sw.add_argument("--out", type=Path, metavar="DIR",
                     help="sweep directory (default sweeps/<mission>-<time>; an existing one is resumed)")
+    sw.add_argument("--new-series", action="store_true",
+                    help="resume on an --out whose runs are of another version of the mission (refused "
+                         "without it): run this version beside them, its summary of its own runs")
     sw.add_argument("--quiet", action="store_true", help="print only the summary")
     sw.set_defaults(func=cmd_sweep)
 

@@ -4,12 +4,14 @@ cluster (headless, or over MAVLink against the built-in emulator).
 ``swarmctl sweep MISSION --seeds 100 --set controller.kp=0.5,0.9,1.5 --workers 2`` runs every
 (grid point, seed) once and writes, in its directory:
 
-* ``runs.csv``: one row per run (the settings, the seed, each error's tail mean and settle time, the
-  tail's minimum separation, the wall time, ``ok`` or the error), appended and flushed as each run
-  ends. A sweep started again on the same directory reads it and runs only what is missing, so an
-  interrupted sweep goes on where it stopped and a finished run is never run twice.
-* ``summary.csv``: per grid point, the median and the 95th percentile of every error's tail mean, and
-  the median settle time of the tracking error.
+* ``runs.csv``: one row per run (its key: the mission's version, the settings and the seed; each error's
+  tail mean and settle time, the whole-run and tail minimum separations, the passes inside
+  ``safety.min_separation``, the wall time, and ``ok``, ``unsafe`` or the error), appended and flushed as
+  each run ends. A sweep started again on the same directory reads it and runs only what is missing, so
+  an interrupted sweep goes on where it stopped and a finished run is never run twice; one whose mission
+  changed since is refused (``--new-series`` runs the new version beside the old rows).
+* ``summary.csv``: per grid point, the median and the 95th percentile of every error's tail mean, the
+  median settle times of the tracking and formation errors, the smallest separation and the unsafe runs.
 * ``errors.png``: the distributions of the tail means per grid point (box plots).
 * ``runs.parquet``: the rows of ``runs.csv`` as a typed table, rewritten when the sweep ends (only when
   pyarrow is installed; rerun-sdk brings it). ``runs.csv`` stays the table a resumed sweep reads.
@@ -124,9 +126,29 @@ def overrides_for(raw: dict[str, Any], point: dict[str, Any], seed: int) -> dict
     return out
 
 
-def run_key(point: dict[str, Any], seed: int) -> str:
-    """What identifies a run in ``runs.csv`` (the settings, sorted, and the seed)."""
-    return json.dumps({"settings": point, "seed": seed}, sort_keys=True)
+def run_key(point: dict[str, Any], seed: int, mission: str) -> str:
+    """What identifies a run in ``runs.csv``: the version of the mission (:func:`mission_hash`), the
+    settings, sorted, and the seed."""
+    return json.dumps({"mission": mission, "settings": point, "seed": seed}, sort_keys=True)
+
+
+def key_mission(key: str) -> str | None:
+    """The mission version a ``runs.csv`` key was run with (None: a key of an older swarmctl, without it)."""
+    try:
+        return json.loads(key).get("mission")
+    except (ValueError, AttributeError):
+        return None
+
+
+def mission_hash(path: str | os.PathLike[str]) -> str:
+    """12 hex digits that change with anything that changes a run of the mission at ``path``: the resolved
+    mission (defaults filled in) and every vehicle's profile, the seed left out (each run sets its own)."""
+    import hashlib
+
+    lm = load_mission(path)
+    doc = {"mission": lm.mission.model_dump(mode="json", exclude={"seed"}),
+           "profiles": [v.profile.model_dump(mode="json") for v in lm.fleet]}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def one_run(mission: str, overrides: dict[str, Any], transport: str = "headless") -> dict[str, Any]:
@@ -156,16 +178,21 @@ def one_run(mission: str, overrides: dict[str, Any], transport: str = "headless"
         row[f"{name}_settle_s"] = e.get("settle_s")
     row["min_separation_m"] = m.get("min_separation_m")
     row["tail_min_separation_m"] = m.get("tail_min_separation_m")
+    row["unsafe_passes"] = m.get("unsafe_passes")
     row["wall_s"] = m.get("wall_s")
-    row["status"] = "ok"
+    row["status"] = "unsafe" if m.get("unsafe_passes") else "ok"
     return row
 
 
 def columns(settings: Sequence[Setting]) -> list[str]:
     """The columns of ``runs.csv``."""
     errs = [f"{n}_{k}" for n in ERRORS for k in ("tail_mean", "settle_s")]
-    return ["key", *[s.key for s in settings], "seed", *errs, "min_separation_m", "tail_min_separation_m", "wall_s",
-            "status"]
+    return ["key", *[s.key for s in settings], "seed", *errs, "min_separation_m", "tail_min_separation_m",
+            "unsafe_passes", "wall_s", "status"]
+
+
+FINISHED = ("ok", "unsafe")
+"""The statuses of a run that flew to its end (its figures count; ``unsafe``: closer than safety.min_separation)."""
 
 
 def read_runs(path: Path) -> list[dict[str, str]]:
@@ -314,7 +341,10 @@ class RunPool:
         try:
             for fut, row in as_completed(futures, with_results=True):
                 left.discard(fut)
-                yield futures[fut], row
+                # Released at once: a result held on its worker would be computed again if the worker were lost.
+                index = futures.pop(fut)
+                fut.release()
+                yield index, row
         except Exception as exc:  # KilledWorker, a lost scheduler: one_run itself never raises
             raise EngineError(f"dask engine: {type(exc).__name__}: {exc}".replace("\n", " ")) from exc
         finally:
@@ -341,14 +371,17 @@ class Sweep:
     """``local`` (``workers`` processes) or ``dask`` (a Dask distributed cluster; see :class:`RunPool`)."""
     scheduler: str | None = None
     """The Dask scheduler's address (engine ``dask``); None: a LocalCluster of ``workers`` on loopback."""
+    new_series: bool = False
+    """Resume on an ``out`` that holds runs of another version of the mission: keep them, apart (else refused)."""
 
     def plan(self) -> list[Job]:
         """(key, grid point, seed, overrides) of every run, validated (a bad setting raises ConfigError)."""
         raw = read_yaml(self.mission)
+        version = mission_hash(self.mission)
         runs = []
         for point in grid(self.settings):
             for seed in self.seeds:
-                runs.append((run_key(point, seed), point, seed, overrides_for(raw, point, seed)))
+                runs.append((run_key(point, seed, version), point, seed, overrides_for(raw, point, seed)))
         for point in grid(self.settings):  # fail before starting anything: one load per grid point
             load_mission(self.mission, overrides_for(raw, point, self.seeds[0]))
         return runs
@@ -371,6 +404,13 @@ class Sweep:
         existing = read_runs(path)
         if existing and list(existing[0].keys()) != cols:
             raise ConfigError("holds another sweep (its columns differ); use another --out", source=str(path))
+        version = key_mission(plan[0][0]) if plan else None
+        versions = {str(key_mission(r["key"])) for r in existing}
+        others = sorted(versions - {str(version)})
+        if others and str(version) not in versions and not self.new_series:  # a series of this version resumes
+            raise ConfigError(f"holds runs of another version of {self.mission} (mission {', '.join(others)}; now "
+                              f"{version}), which a resume would pool with this one's; --new-series runs this "
+                              "version beside them, or use another --out", source=str(path))
         if existing:
             text = path.read_text()
             if not text.endswith("\n"):  # a row cut by a kill: drop it, it is run again
@@ -391,7 +431,9 @@ class Sweep:
                 if progress is not None:
                     progress(count, len(plan))
         order = {job[0]: i for i, job in enumerate(plan)}
-        rows = sorted(read_runs(path), key=lambda r: order.get(r["key"], len(order)))  # stable: others last
+        # This version's runs only: another version's rows (a --new-series) stay in runs.csv, out of the summary.
+        rows = sorted((r for r in read_runs(path) if key_mission(r["key"]) == version),
+                      key=lambda r: order.get(r["key"], len(order)))  # stable: runs off the plan last
         write_summary(rows, self.settings, self.out)
         write_parquet(rows, self.settings, self.out / "runs.parquet")
         return rows
@@ -440,26 +482,37 @@ def _number(text: str | None) -> float:
         return math.nan
 
 
+def _settle_median(values: Sequence[float]) -> float:
+    """The median settle time (s) of runs; a run that never settled (NaN) counts as the longest."""
+    v = np.array(values, dtype=float)
+    if not v.size:
+        return math.nan
+    return float(np.median(np.where(np.isnan(v), math.inf, v)))
+
+
 def summarize(rows: Sequence[dict[str, str]], settings: Sequence[Setting]) -> list[dict[str, Any]]:
-    """Per grid point (in the order first seen): runs, failures, median and p95 of each error's tail
-    mean, the median tracking settle time (NaN runs that never settled count as not settled)."""
+    """Per grid point (in the order first seen): runs, failures, unsafe runs, median and p95 of each error's
+    tail mean, the median settle times of the tracking and formation errors (a run that never settled counts
+    as the longest) and the smallest whole-run separation."""
     keys = [s.key for s in settings]
     groups: dict[tuple[str, ...], list[dict[str, str]]] = {}
     for row in rows:
         groups.setdefault(tuple(row[k] for k in keys), []).append(row)
     out = []
     for point, group in groups.items():
-        ok = [r for r in group if r["status"] == "ok"]
+        ok = [r for r in group if r["status"] in FINISHED]
         line: dict[str, Any] = dict(zip(keys, point, strict=True))
         line["runs"], line["failed"] = len(group), len(group) - len(ok)
+        line["unsafe"] = sum(r["status"] == "unsafe" for r in ok)
         for name in ERRORS:
             v = np.array([_number(r[f"{name}_tail_mean"]) for r in ok])
             v = v[np.isfinite(v)]
             line[f"{name}_median"] = float(np.median(v)) if v.size else math.nan
             line[f"{name}_p95"] = float(np.percentile(v, 95)) if v.size else math.nan
-        settle = np.array([_number(r["tracking_settle_s"]) for r in ok])
-        line["tracking_settle_median_s"] = float(np.median(settle)) if settle.size and np.isfinite(settle).all() \
-            else (math.inf if settle.size else math.nan)
+        for name in ("tracking", "formation"):
+            line[f"{name}_settle_median_s"] = _settle_median([_number(r[f"{name}_settle_s"]) for r in ok])
+        sep = np.array([_number(r["min_separation_m"]) for r in ok])
+        line["min_separation_min_m"] = float(np.nanmin(sep)) if np.isfinite(sep).any() else math.nan
         out.append(line)
     return out
 
@@ -485,7 +538,7 @@ def _figure(rows: Sequence[dict[str, str]], settings: Sequence[Setting], path: P
     keys = [s.key for s in settings]
     labels, groups = [], {}
     for row in rows:
-        if row["status"] != "ok":
+        if row["status"] not in FINISHED:
             continue
         point = tuple(row[k] for k in keys)
         if point not in groups:

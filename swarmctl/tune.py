@@ -36,7 +36,7 @@ import yaml
 from .config.loader import LoadedMission, load_mission, load_profile, read_yaml
 from .core import graph, pattern
 from .errors import ConfigError, SwarmctlError
-from .sweep import RunPool, overrides_for
+from .sweep import FINISHED, RunPool, overrides_for
 
 OBJECTIVES = ("settle", "tail", "both")
 """``settle``: the median settle time; ``tail``: the median tracking tail mean; ``both``: their sum, each
@@ -193,7 +193,7 @@ class Evaluation:
 
     @property
     def failed(self) -> int:
-        return sum(r.get("status") != "ok" for r in self.rows)
+        return sum(r.get("status") not in FINISHED for r in self.rows)
 
     @property
     def settle(self) -> np.ndarray:
@@ -383,7 +383,7 @@ def tune(mission: str | os.PathLike[str], *, objective: str = "settle", budget: 
             evaluate = _Evaluator(pool, raw, run_seeds, m.duration, extra)
             baseline = evaluate([base])[0]
             if baseline.failed:
-                why = next(r["status"] for r in baseline.rows if r.get("status") != "ok")
+                why = next(r["status"] for r in baseline.rows if r.get("status") not in FINISHED)
                 raise SwarmctlError(f"{path}: the mission's own gains fail to fly: {why}")
             limits = Limits.of(baseline, objective, m.safe_distance())
             candidates: list[Candidate] = []

@@ -29,7 +29,8 @@ def test_check_prints_the_derived_quantities(capsys):
     assert "k_p T = 0.09 < k_v < 4/(lambda_n T U_trac) = 34.29" in out
     assert "circling speed v_c = 2 rho sin(dtheta/2) / T = 2 m/s" in out
     assert "needed speed v_max0 + v_c = 1 + 2 = 3 m/s; profile max_speed 10 m/s: OK" in out
-    assert "safety: lost after 1.5 s without a heartbeat, rejoin on, emergency stop off, graph re-wiring on" in out
+    assert ("safety: lost after 1.5 s without a heartbeat, rejoin on, unsafe below 1 m (twice the airframe span), "
+            "emergency stop off, graph re-wiring on") in out
     assert ("vehicle failsafes (set before arming): COM_OF_LOSS_T 1, COM_OBL_RC_ACT 5, COM_DL_LOSS_T 5, "
             "NAV_DLL_ACT 3, COM_LOW_BAT_ACT 2, GF_ACTION 2") in out
 

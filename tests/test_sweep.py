@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -129,3 +130,36 @@ def test_the_local_path_never_imports_dask(tmp_path: Path) -> None:
     p = subprocess.run([sys.executable, "-m", "swarmctl", "sweep", str(LAB), "--scheduler", "tcp://127.0.0.1:8786",
                         "--out", str(tmp_path / "x")], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2 and p.stderr.strip() == "swarmctl: error: --scheduler needs --engine dask"
+
+
+def test_a_resume_with_a_changed_mission_is_refused_unless_a_new_series(tmp_path: Path) -> None:
+    """Edited between two starts on one --out, the mission's runs would pool two versions (issue 18)."""
+    mission_file = tmp_path / "lab.yaml"
+    mission_file.write_text(LAB.read_text().replace("duration: 120 ", "duration: 5   "))
+    out = tmp_path / "s"
+    first = Sweep(mission_file, (), (1, 2), out).run()
+    assert len(first) == 2
+    mission_file.write_text(mission_file.read_text().replace("kv: ", "kv: 0.1 #", 1))
+    cmd = [sys.executable, "-m", "swarmctl", "sweep", str(mission_file), "--seeds", "2", "--out", str(out), "--quiet"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "runs.csv: holds runs of another version of" in p.stderr and "--new-series" in p.stderr
+    p = subprocess.run([*cmd, "--new-series"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    rows = list(csv.DictReader((out / "runs.csv").read_text().splitlines()))
+    assert len(rows) == 4 and len({json.loads(r["key"])["mission"] for r in rows}) == 2  # both kept, apart
+    summary = list(csv.DictReader((out / "summary.csv").read_text().splitlines()))
+    assert [s["runs"] for s in summary] == ["2"]  # the new version's own runs
+    assert float(summary[0]["min_separation_min_m"]) > 0 and summary[0]["formation_settle_median_s"]
+    # this version's series resumes without the flag (nothing left to run); the first is not pooled with it
+    assert len(Sweep(mission_file, (), (1, 2), out).run()) == 2
+
+
+def test_a_run_closer_than_the_limit_is_an_unsafe_row_counted_in_the_summary(tmp_path: Path) -> None:
+    settings = (Setting("duration", (5,)), Setting("safety.min_separation", (0, 5.0)))
+    rows = Sweep(LAB, settings, (1,), tmp_path / "s").run()
+    assert [(r["safety.min_separation"], r["status"]) for r in rows] == [("0", "ok"), ("5.0", "unsafe")]
+    assert int(rows[1]["unsafe_passes"]) >= 1
+    summary = list(csv.DictReader((tmp_path / "s" / "summary.csv").read_text().splitlines()))
+    assert [(s["unsafe"], s["failed"]) for s in summary] == [("0", "0"), ("1", "0")]
+    assert summary[1]["tracking_median"] == summary[0]["tracking_median"]  # an unsafe run's figures still count

@@ -31,22 +31,23 @@ TRACK = MISSIONS / "track.yaml"
 
 def test_every_point_of_the_box_is_a_valid_mission_within_the_acceleration_limit() -> None:
     lm = load_mission(TRACK)
-    box = search_box(lm, 2.0)
+    box = search_box(lm, 3.0)
     u_star = circling_accel(lm)
     assert u_star == pytest.approx(4 * (2 * np.sin(0.025) / 0.1) ** 2)  # rho (2 sin(dtheta / 2) / T)^2, ~1 m/s^2
-    assert box.u_limit == pytest.approx(2.0 - u_star) and box.contains(Gains(0.9, 0.5, 0.7, 0.3333))
+    u_safe = lm.mission.controller.collision.u_max  # the collision term's share of the budget
+    assert box.u_limit == pytest.approx(3.0 - u_star - u_safe) and box.contains(Gains(0.9, 1.0, 0.7, 0.3333))
     raw = read_yaml(TRACK)
     eig = graph.eigenvalues_f(lm.mission.adjacency(), lm.mission.target_weights())
     rng = np.random.default_rng(7)
     for x in [np.zeros(4), np.ones(4), *rng.random((40, 4))]:
         g = box.gains(x)
-        assert g.u_max + u_star <= 2.0 + 1e-9
+        assert g.u_max + u_star + u_safe <= 3.0 + 1e-9
         chk = graph.theorem2(g.kp, g.kv, 0.1, g.u_max, eig)
         assert chk.ok and chk.spectral_radius < 1.0, g
         load_mission(TRACK, overrides_for(raw, g.point(), 1))  # the mission's own validation agrees
         assert np.allclose(box.unit(g), x, atol=2e-3)  # rounding to 4 digits moves a point but little
-    with pytest.raises(ConfigError, match=r"--max-accel: max_accel: 1 m/s\^2 leaves no room for U_trac"):
-        search_box(lm, 1.0, source="--max-accel")
+    with pytest.raises(ConfigError, match=r"--max-accel: max_accel: 2 m/s\^2 leaves no room for U_trac"):
+        search_box(lm, 2.0, source="--max-accel")
 
 
 def test_the_tuned_file_is_the_mission_with_its_keys_replaced() -> None:
@@ -65,9 +66,9 @@ def test_a_small_search_beats_the_missions_gains_within_the_constraints(tmp_path
     short = tmp_path / "short.yaml"
     short.write_text(TRACK.read_text().replace("duration: 150 ", "duration: 40  "))
     profile = tmp_path / "short-tuned-profile.yaml"
-    r = tune(short, budget=10, seeds=2, workers=2, max_accel=2.0, profile_out=profile)
+    r = tune(short, budget=16, seeds=2, workers=2, max_accel=3.0, profile_out=profile)  # 5 x 3 generations
     g, ev = r.best.evaluation.gains, r.best.evaluation
-    assert r.improved and len(r.candidates) == 10 and r.box.contains(g)
+    assert r.improved and len(r.candidates) == 15 and r.box.contains(g)
     assert not r.limits.violations(ev) and r.best.score == ev.median("settle")  # feasible: scored by settle time
     assert ev.median("settle") < r.baseline.median("settle") - 5.0
     assert ev.median("tracking_tail_mean") <= max(r.baseline.median("tracking_tail_mean"), 0.03)
@@ -75,7 +76,7 @@ def test_a_small_search_beats_the_missions_gains_within_the_constraints(tmp_path
     lm = load_mission(out)  # Theorem 2 and the rest of the validation
     c = lm.mission.controller
     assert (c.kp, c.kv, c.u_max, lm.mission.formation.phase_weight) == g.values()
-    assert lm.profile.max_accel == 2.0 and c.u_max + circling_accel(lm) <= 2.0
+    assert lm.profile.max_accel == 3.0 and c.u_max + circling_accel(lm) + c.collision.u_max <= 3.0
     text = out.read_text()
     assert "# U_trac, m/s^2" in text and "# rho, m" in text and text.count("\n") >= short.read_text().count("\n")
     again = one_run(str(out), {"seed": r.seeds[0]})  # the file flies as the candidate did

@@ -9,6 +9,7 @@ max_accel: 2.5                # m/s^2: WPNAV_ACCEL 250 cm/s/s
 velocity_time_constant: 0.33  # s: the lag of GUIDED targets in SITL (1 m/s^2 for 3 s gave 2.6-2.7 m/s)
 setpoint: velocity            # 3527 (velocity) in GUIDED; missions may ask for acceleration (3135, integrated)
 altitude: 15.0                # m above home (NAV_TAKEOFF param 7 is relative; climb at WPNAV_SPEED_UP 250 cm/s)
+span: 0.5                     # m tip to tip: a 450-class quad (safety.min_separation defaults to twice it)
 failsafe:                     # set by swarmctl fly before arming, as ArduCopter parameters (docs/flying.md):
   offboard_loss_timeout: 1.0  # s: GUID_TIMEOUT (ArduCopter's default 3 s); then the vehicle stops and holds
   offboard_loss_action: hold  # the only action ArduCopter's guided timeout has (it stays in GUIDED)

@@ -11,3 +11,4 @@ max_accel: 2.0                # m/s^2: below the 20 deg tilt limit's 3.6, for a 
 velocity_time_constant: 0.25  # s: the velocity PID (0.23 s) plus the attitude loop
 setpoint: velocity
 altitude: 1.0                 # m
+span: 0.092                   # m: 92 mm motor to motor (safety.min_separation defaults to twice it)

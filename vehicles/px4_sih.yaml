@@ -9,5 +9,6 @@ velocity_time_constant: 0.55  # s: 1 / MPC_XY_VEL_P_ACC (1.8), with velocity set
 setpoint: acceleration
 px4_acceleration: velocity_target  # integrated velocity targets with a feed-forward (swarmctl.link.autopilot.Px4)
 altitude: 15.0                # m
+span: 0.5                     # m tip to tip: SIH's default quadrotor, 450-class (safety.min_separation defaults to twice it)
 accel_lag: 0.2                # s: its tilt realises an acceleration this late (0.35 s tracked worse)
 linear_drag: 1.0              # 1/s: SIH_KDV / SIH_MASS

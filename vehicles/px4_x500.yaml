@@ -7,3 +7,4 @@ max_accel: 5.0                # m/s^2 (MPC_ACC_HOR_MAX)
 velocity_time_constant: 0.3   # s
 setpoint: velocity
 altitude: 15.0                # m
+span: 0.75                    # m tip to tip: 0.5 m motor to motor plus 10-inch propellers (safety.min_separation: twice it)

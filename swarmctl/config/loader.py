@@ -70,6 +70,13 @@ class LoadedMission:
     warnings: tuple[Problem, ...]
     fleet: tuple[VehicleSettings, ...]
 
+    def separation_limit(self) -> float:
+        """m: ``safety.min_separation``, else twice the largest airframe span in the fleet (0: no limit)."""
+        limit = self.mission.safety.min_separation
+        if limit is not None:
+            return limit
+        return 2.0 * max((v.profile.span for v in self.fleet), default=self.profile.span)
+
 
 MAX_DEPTH = 32
 """Deepest nesting of lists and mappings a file may have (the schemas need 4)."""

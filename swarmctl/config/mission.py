@@ -481,6 +481,9 @@ class SafetyConfig(Section):
     """s without a position while heartbeats arrive: the vehicle is unhealthy, leaves and is landed."""
     rejoin: Bool = True
     """A vehicle lost by silence rejoins when it is heard again (after a preflight; re-armed if needed)."""
+    min_separation: NonNeg | None = None
+    """m: two vehicles closer than this make an ``unsafe`` event, a line in the summary and a non-zero exit
+    status (the run goes on); null: twice the largest airframe ``span`` of the fleet's profiles; 0: off."""
     hard_separation: NonNeg | None = None
     """m: two vehicles closer than this stop everything (all hold, then land); null: no emergency stop."""
     max_covariance: Annotated[Pos, Field(le=1e12)] = 1e4

@@ -43,7 +43,7 @@ class VehicleProfile(Section):
 
     ``max_speed`` (m/s) and ``max_accel`` (m/s^2) are horizontal; ``velocity_time_constant`` (s) is
     the first-order time constant of the autopilot's velocity loop; ``setpoint`` the preferred
-    setpoint kind; ``altitude`` (m) the default flight altitude.
+    setpoint kind; ``altitude`` (m) the default flight altitude; ``span`` (m) the airframe's size.
     """
 
     name: Str
@@ -53,6 +53,9 @@ class VehicleProfile(Section):
     velocity_time_constant: Pos
     setpoint: Literal["acceleration", "velocity"]
     altitude: Pos
+    span: Annotated[Pos, Field(le=20)] = 0.5
+    """m: the airframe's largest size, propeller tip to tip; two vehicles whose centres come closer than this
+    touch. ``safety.min_separation`` defaults to twice it (docs/safety.md)."""
     px4_acceleration: Literal["raw", "velocity_target"] = "raw"
     """How a PX4 vehicle is sent an acceleration: ``raw``, the acceleration alone as PX4's feed-forward (3387:
     what the built-in emulator flies exactly, a double integrator), or ``velocity_target``, a velocity target

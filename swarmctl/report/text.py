@@ -81,7 +81,9 @@ def check_lines(lm: LoadedMission) -> list[str]:
     sf = m.safety
     lines.append(
         f"safety: lost after {sf.heartbeat_timeout:g} s without a heartbeat, rejoin "
-        + ("on" if sf.rejoin else "off") + ", emergency stop "
+        + ("on" if sf.rejoin else "off") + ", unsafe below "
+        + (f"{lm.separation_limit():.3g} m" if lm.separation_limit() > 0 else "off (min_separation 0)")
+        + ("" if sf.min_separation is not None else " (twice the airframe span)") + ", emergency stop "
         + (f"below {sf.hard_separation:g} m" if sf.hard_separation is not None else "off")
         + ", graph re-wiring " + ("on" if m.topology.rewire else "off")
     )
@@ -131,6 +133,15 @@ def fleet_lines(lm: LoadedMission) -> list[str]:
     return out
 
 
+def _closest(m: dict[str, Any]) -> str:
+    """The closest approach of metrics.json: distance, and when and between whom where known."""
+    text = f"{m['min_separation_m']:.3f} m"
+    if m.get("min_separation_t_s") is not None and m.get("min_separation_vehicles"):
+        a, b = m["min_separation_vehicles"]
+        text += f" at t = {m['min_separation_t_s']:.1f} s (vehicles {a} and {b})"
+    return text
+
+
 def metrics_lines(metrics: dict[str, Any]) -> list[str]:
     """A one-screen summary of metrics.json."""
     m = metrics
@@ -146,9 +157,12 @@ def metrics_lines(metrics: dict[str, Any]) -> list[str]:
             f"{_fmt(e['settle_s'], ' s'):>10s}"
         )
     lines.append(
-        f"min separation {m['min_separation_m']:.3f} m (tail {m['tail_min_separation_m']:.3f} m), "
+        f"min separation {_closest(m)} (tail {m['tail_min_separation_m']:.3f} m), "
         f"phase spread error {m['phase_spread_error_rad']:.2e} rad, occluded steps {m['occluded_steps']}"
     )
+    if m.get("unsafe_passes"):
+        lines.append(f"error: unsafe: {m['unsafe_passes']} pass(es) closer than safety.min_separation "
+                     f"{m['min_separation_limit_m']:g} m, the closest {_closest(m)}; see events.jsonl")
     if m.get("desired_separation_warnings"):
         lines.append(
             f"warning: desired positions came closer than the safe distance "

@@ -943,7 +943,7 @@ def _unrequested(by_type: dict[str, int], streams_hz: Sequence[tuple[int, float]
 def _merge_events(
     flight: Flight, monitor: list[dict[str, Any]], formation: Formation
 ) -> list[dict[str, Any]]:
-    """Flight events and the desired-separation monitor (its ``t`` becomes ``mission_t``), by flight time."""
+    """Flight events and the monitors' (their ``t`` becomes ``mission_t``), by flight time."""
     out = list(flight.events)
     for ev in monitor:
         k = int(ev["step"])
@@ -1166,10 +1166,11 @@ def run_fly(
     steps = agents.rec.count
     formation_wall = formation.wall_end - formation.wall_start if steps else 0.0
     transport = "crazyflie-realtime" if cflib else "mavlink-realtime" if realtime else "mavlink-lockstep"
-    metrics, series, arrays, _ = run_metrics(
+    metrics, series, arrays, monitor = run_metrics(
         loaded, agents, transport=transport, wall_s=formation_wall, ground_truth=truth_info["ground_truth"]
     )
-    events = _merge_events(flight, out.monitor, formation)
+    # The live monitor sent its events as they happened; the separation's need the truth, known only now.
+    events = _merge_events(flight, out.monitor + [ev for ev in monitor if ev["event"] == "unsafe"], formation)
     sim_total = sim_end - (sim0[0] if sim0 else sim_end)
     wall_total = wall_end - (wall0[0] if wall0 else wall_start)
     packets_in = sum(v.link.stats.packets_in for v in vehicles)

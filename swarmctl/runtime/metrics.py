@@ -6,6 +6,8 @@ The recorder stores raw per-step arrays; the series are computed once, vectorise
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -181,6 +183,50 @@ def closest_pair(p3: FloatArray) -> tuple[float, int, int] | None:
     np.fill_diagonal(dist, np.inf)
     a, b = np.unravel_index(int(np.argmin(dist)), dist.shape)
     return float(dist[a, b]), int(ok[a]), int(ok[b])
+
+
+def _positions(a: dict[str, FloatArray], k: int) -> FloatArray:
+    """Step k's vehicle positions (n, 3), m, the vehicles out of the world (lost) as NaN."""
+    p3 = np.column_stack([a["p"][k], a["alt"][k]])
+    alive = a.get("alive")
+    if alive is not None:
+        p3[alive[k] < 0.5] = np.nan
+    return p3
+
+
+def separation_safety(a: dict[str, FloatArray], separation: FloatArray, limit_m: float, period_s: float
+                      ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The whole run's closest approach (its time and pair) and one ``unsafe`` event per pass of two
+    vehicles inside ``limit_m`` (0: no limit), from the recorded truth ``a`` and its ``separation`` (steps,).
+
+    A pass is a run of steps below the limit; its event is stamped where it starts and names the closest
+    distance within it, when and between whom (vehicle ids from 1). docs/safety.md, "Separation".
+    """
+    finite = np.isfinite(separation)
+    figures: dict[str, Any] = {"min_separation_t_s": None, "min_separation_vehicles": None,
+                               "min_separation_limit_m": limit_m, "unsafe_passes": 0}
+    if not finite.any():
+        return figures, []
+
+    def closest(k: int) -> tuple[float, list[int]]:
+        found = closest_pair(_positions(a, k))  # a finite separation has its pair
+        return (math.inf, []) if found is None else (found[0], [found[1] + 1, found[2] + 1])
+
+    k_min = int(np.argmin(np.where(finite, separation, np.inf)))
+    figures["min_separation_t_s"] = round(k_min * period_s, 6)
+    figures["min_separation_vehicles"] = closest(k_min)[1]
+    events = []
+    if limit_m > 0:
+        inside = np.concatenate([[0], (separation < limit_m).astype(np.int8), [0]])
+        edges = np.flatnonzero(np.diff(inside))
+        for start, end in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
+            k = start + int(np.argmin(separation[start:end]))
+            d, pair = closest(k)
+            events.append({"t": round(start * period_s, 6), "step": start, "kind": "error", "event": "unsafe",
+                           "distance_m": round(d, 4), "closest_t": round(k * period_s, 6), "vehicles": pair,
+                           "duration_s": round((end - start) * period_s, 6), "limit_m": limit_m})
+    figures["unsafe_passes"] = len(events)
+    return figures, events
 
 
 def settle_time(series: FloatArray, threshold: float, period_s: float) -> float | None:

@@ -221,11 +221,15 @@ def run_metrics(
             settle_threshold=m.settle_threshold(),
             period_s=m.period,
         )
+        safety, unsafe = mx.separation_safety(arrays, series["min_separation"], loaded.separation_limit(), m.period)
+        summary.update(safety)
+        events = sorted(events + unsafe, key=lambda ev: ev["step"])
     else:
         # Nobody knows the truth: keep the columns, as NaN, so the run directory has its usual shape.
         series = {name: np.full(steps, np.nan) for name in (*mx.SERIES, "min_separation")}
         arrays = {k: np.full_like(v, np.nan) if k in TRUTH else v for k, v in arrays.items()}
-        summary = {"errors": None, "min_separation_m": None, "tail_min_separation_m": None}
+        summary = {"errors": None, "min_separation_m": None, "tail_min_separation_m": None,
+                   "min_separation_limit_m": loaded.separation_limit(), "unsafe_passes": None}
     sim_s = steps * m.period
     metrics: dict[str, Any] = {
         "mission": m.name,

@@ -106,6 +106,9 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
             k += 1
         wall = time.perf_counter() - start
         metrics, series, arrays, events = run_metrics(loaded, agents, transport="headless", wall_s=wall)
+        for ev in events:
+            if ev["event"] == "unsafe":  # the other monitors' went out live
+                out.event(ev)
         if stop is not None:
             events.append(stop)
         out.finish(metrics)
