@@ -1,8 +1,9 @@
 """The ``swarmctl`` command: a thin shell over library functions.
 
 Exit codes: 0 success, 1 a flight or link failed, 2 invalid input (one line on stderr, never a traceback),
-3 the run ended but two vehicles came closer than ``safety.min_separation`` (``sim``, ``fly``),
-130 interrupted (Ctrl-C), 143 stopped by SIGTERM (``fly`` lands every vehicle first).
+3 the run ended but two vehicles came closer than ``safety.min_separation`` (``sim``, ``fly``), 4 the run
+ended but a file of its run directory could not be written (a full disk; named on stderr), 130 interrupted
+(Ctrl-C), 143 stopped by SIGTERM (``fly`` lands every vehicle first).
 """
 
 from __future__ import annotations
@@ -19,7 +20,22 @@ from typing import Any
 from . import __version__
 from .errors import ConfigError, SwarmctlError
 
-EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_UNSAFE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_UNSAFE, EXIT_OUTPUT_LOST, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
+
+
+def _output_failed(path: Path, exc: OSError) -> None:
+    """The first failed write of a run-directory file, on stderr (the run goes on: docs/safety.md)."""
+    print(f"swarmctl: error: cannot write {path}: {exc.strerror or exc} (what it holds is kept in memory and "
+          "written again when the run ends; docs/safety.md, safety.on_output_failure)", file=sys.stderr, flush=True)
+
+
+def _finished(result: Any) -> int:
+    """The exit status of a run that flew to its end: what was lost to a failed write, then separation."""
+    if result.outputs_lost:
+        for path, why in result.outputs_lost.items():
+            print(f"swarmctl: error: not written: {path} ({why})", file=sys.stderr)
+        return EXIT_OUTPUT_LOST
+    return EXIT_UNSAFE if _unsafe(result.metrics) else EXIT_OK
 
 
 def _unsafe(metrics: dict[str, Any]) -> bool:
@@ -130,12 +146,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
     try:
         with term.sim_progress(lm.mission.name, lm.mission.duration) as progress:
             result = run_headless(lm, run_dir, overrides=overrides, progress=progress, engine=args.engine,
-                                  dashboard=_dashboard_options(args, viewers))
+                                  dashboard=_dashboard_options(args, viewers), on_output_failure=_output_failed)
         term.summary(result.metrics, run_dir)
         _serve_until_interrupted(viewers, term)
     finally:
         viewers.close()
-    return EXIT_UNSAFE if _unsafe(result.metrics) else EXIT_OK
+    return _finished(result)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -234,7 +250,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         with term.fly_progress(lm.mission.name) as progress:
             result = run_fly(lm, run_dir, overrides=overrides, realtime=args.realtime, stop=stop,
                              progress=progress, engine=args.engine, dashboard=_dashboard_options(args, viewers),
-                             shared_port=args.shared_port)
+                             shared_port=args.shared_port, on_output_failure=_output_failed)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         term.summary(result.metrics, run_dir, fly=True)
@@ -249,7 +265,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if result.error is not None:
         print(f"swarmctl: error: {result.error}", file=sys.stderr)
         return EXIT_FAILED
-    return EXIT_UNSAFE if _unsafe(result.metrics) else EXIT_OK
+    return _finished(result)
 
 
 def _mesh_address(text: str) -> tuple[str, int]:
@@ -683,6 +699,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if not sys.stderr.isatty():
+        # rerun's log lines (Rust's tracing) are coloured unless NO_COLOR is set: plain in a log file or pipe.
+        os.environ.setdefault("NO_COLOR", "1")
     args = parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
     try:

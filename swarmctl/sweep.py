@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .config.loader import load_mission, read_yaml
+from .config.loader import load_mission, read_yaml, yaml_value
 from .errors import ConfigError, SwarmctlError
 
 ERRORS = ("tracking", "formation", "relative_localization", "target_position", "target_velocity")
@@ -73,7 +73,7 @@ class Setting:
         values = []
         for part in _top_level(rest):
             try:
-                values.append(yaml.safe_load(part))
+                values.append(yaml_value(part))
             except yaml.YAMLError:
                 raise ValueError(f"--set {key}: {part!r} is not a YAML value (a list is written [1, 4])") from None
         return Setting(key, tuple(values))

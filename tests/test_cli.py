@@ -8,7 +8,7 @@ import pytest
 
 from swarmctl import __version__
 from swarmctl.cli import main
-from tests.conftest import MISSIONS
+from tests.conftest import MISSIONS, free_port_block
 
 
 def test_version_and_help(capsys):
@@ -238,3 +238,15 @@ def test_set_overrides_dotted_mission_keys(capsys):
         assert main(["check", path, *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and fragment in err, err
+
+
+def test_an_unreachable_live_viewer_is_a_plain_warning_not_a_traceback(tmp_path):
+    """rerun logs with ANSI colours and its flush raised once the viewer never answered (issue 18)."""
+    port = free_port_block(1)  # nobody listens there
+    p = subprocess.run([sys.executable, "-m", "swarmctl", "sim", str(MISSIONS / "track.yaml"), "--duration", "3",
+                        "--out", str(tmp_path / "r"), "--connect", f"rerun+http://127.0.0.1:{port}/proxy"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "Traceback" not in p.stderr and "\x1b[" not in p.stderr
+    assert "swarmctl: warning: the live dashboard got nothing" in p.stderr
+    assert (tmp_path / "r" / "metrics.json").is_file() and (tmp_path / "r" / "dashboard.rrd").stat().st_size > 0

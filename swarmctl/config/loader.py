@@ -7,6 +7,7 @@ Every problem becomes a :class:`~swarmctl.errors.ConfigError` whose text is one 
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,6 +79,8 @@ class LoadedMission:
         return 2.0 * max((v.profile.span for v in self.fleet), default=self.profile.span)
 
 
+MAX_BYTES = 1_000_000
+"""Largest mission or profile file read (a 4096-vehicle mission with its positions is about 100 kB)."""
 MAX_DEPTH = 32
 """Deepest nesting of lists and mappings a file may have (the schemas need 4)."""
 MAX_VALUES = 1_000_000
@@ -186,6 +189,11 @@ def _mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
 
 
 _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+# PyYAML reads YAML 1.1, whose floats need a dot and a signed exponent: 1e-1 and 1.0e7 would be strings.
+# YAML 1.2's notation is what every other reader (and a user) takes for a number; resolved after 1.1's.
+_StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?$"),
+    list("-+0123456789."))
 
 
 def _one_line(text: str) -> str:
@@ -205,10 +213,18 @@ def _load(text: str) -> Any:
         loader.dispose()
 
 
+def yaml_value(text: str) -> Any:
+    """One YAML value read as mission files are (``--set``): the same numbers, limits and refusals."""
+    return _load(text)
+
+
 def read_yaml(path: Path) -> dict[str, Any]:
     """The top-level mapping of a YAML file."""
     src = str(path)
     try:
+        if path.stat().st_size > MAX_BYTES:
+            raise ConfigError(f"larger than {MAX_BYTES // 1_000_000} MB: a mission or profile is a few kB "
+                              "(is this the right file?)", source=src)
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError("no such file", source=src) from None

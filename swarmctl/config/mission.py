@@ -486,6 +486,10 @@ class SafetyConfig(Section):
     status (the run goes on); null: twice the largest airframe ``span`` of the fleet's profiles; 0: off."""
     hard_separation: NonNeg | None = None
     """m: two vehicles closer than this stop everything (all hold, then land); null: no emergency stop."""
+    on_output_failure: Literal["continue", "land"] = "continue"
+    """A file of the run directory that cannot be written (a full disk): ``continue`` the flight, what the file
+    would hold kept in memory and written again at the end; or ``land`` every vehicle. Either way it is
+    reported once, with the file's name, and the exit status is 4 if it is still lost at the end."""
     max_covariance: Annotated[Pos, Field(le=1e12)] = 1e4
     """m^2: a target covariance trace above this (or a non-finite estimate) marks the estimator insane."""
 
@@ -722,6 +726,10 @@ def consistency(m: Mission) -> tuple[list[Problem], list[Problem]]:
         warnings.append(
             ("security.require_signing", "needs a key (signing_key, signing_key_file or signing_key_env) to fly")
         )
+    host = m.comms.mesh.host
+    if not m.security.has_key and host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("127."):
+        warnings.append(("comms.mesh.host", f"{host} takes the swarm's messages from the network unsigned: anyone who "
+                         "reaches the port can feed the agents (give security.signing_key_file; docs/deploy.md)"))
     n = m.vehicles.count
     if len(m.vehicles.initial_positions) != n:
         errors.append(

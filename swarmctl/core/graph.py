@@ -43,14 +43,24 @@ def laplacian_f(adjacency: FloatArray, target_weights: FloatArray) -> FloatArray
 
 
 def eigenvalues_f(adjacency: FloatArray, target_weights: FloatArray) -> FloatArray:
-    """Eigenvalues (n,) of L_f in ascending order (Lemma 1: all > 0 under Assumption 1)."""
+    """Eigenvalues (n,) of L_f in ascending order (Lemma 1: all > 0 under Assumption 1), of its symmetric
+    part for a directed graph.
+
+    With a circulant graph and one target weight L_f is circulant, and its eigenvalues are the real part of
+    the discrete Fourier transform of its first row: O(n log n) instead of the O(n^3) of a dense solver
+    (a 4096-vehicle ring: 4.5 s).
+    """
     lf = laplacian_f(adjacency, target_weights)
+    w = np.asarray(target_weights)
+    if w.size > 1 and np.all(w == w[0]) and is_circulant(adjacency):
+        return np.sort(np.fft.fft(lf[0]).real)
     return np.sort(np.linalg.eigvalsh(0.5 * (lf + lf.T)))
 
 
 def is_symmetric(adjacency: FloatArray) -> bool:
     """True if a_ij == a_ji (undirected)."""
-    return bool(np.allclose(adjacency, adjacency.T, atol=1e-12))
+    a = np.asarray(adjacency)
+    return bool(np.abs(a - a.T).max(initial=0.0) <= 1e-12)
 
 
 def is_connected(adjacency: FloatArray) -> bool:
@@ -100,7 +110,9 @@ def is_circulant(adjacency: FloatArray) -> bool:
     cols = np.arange(n)
     for start in range(0, n, 256):  # row i should be np.roll(a[0], i): a[0][(j - i) % n]; 256 rows at a time
         rows = np.arange(start, min(start + 256, n))
-        if not np.allclose(a[0][(cols[None, :] - rows[:, None]) % n], a[rows]):
+        # |x - y| <= 1e-8 + 1e-5 |y|, np.allclose's test, without its generality's cost (4096 rows: 2 s)
+        shifted, actual = a[0][(cols[None, :] - rows[:, None]) % n], a[rows]
+        if (np.abs(shifted - actual) > 1e-8 + 1e-5 * np.abs(actual)).any():
             return False
     return True
 

@@ -12,6 +12,7 @@ Timelines: ``step`` (the control step k), ``sim_time`` (k T, s) and, for real-ti
 from __future__ import annotations
 
 import math
+import sys
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -331,5 +332,8 @@ class Dashboard:
     def close(self) -> None:
         """Finish the file (its footer) and hand the rest to live viewers without waiting long for them."""
         if self.live:
-            self.rec.flush(timeout_sec=2.0)  # with nobody listening, flush would block for its full timeout
+            try:
+                self.rec.flush(timeout_sec=2.0)  # with nobody listening, flush would block for its full timeout
+            except RuntimeError as exc:  # a viewer that never answered: the run and its file are not lost
+                print(f"swarmctl: warning: the live dashboard got nothing: {exc}", file=sys.stderr)
         self.rec.disconnect()

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
+
+if TYPE_CHECKING:
+    from .tlog import TlogWriter
 
 MessageSpec = tuple[str, dict[str, Any]]
 """A message to send: its MAVLink name and every field value (nothing sent yet)."""
@@ -53,6 +56,8 @@ class Link(Protocol):
 
     sysid: int | None
     stats: LinkStats
+    tlog: TlogWriter | None
+    """The packet log (None: not logged); its ``on_failure`` hears of a write that failed."""
 
     def send(self, specs: Sequence[MessageSpec]) -> None:
         """Encode and send messages, in order (one datagram where the transport allows)."""

@@ -72,7 +72,7 @@ from . import commands as cmds
 from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, MessageSpec
 from .intake import HotFrame
 from .mavlink_link import MavlinkLink, open_link
-from .tlog import TlogWriter
+from .tlog import TlogWriter, tlog_writer
 
 _log = logging.getLogger(__name__)
 
@@ -264,7 +264,7 @@ class CrazyflieLink:
         *,
         sysid: int,
         feed: str | None = None,
-        tlog: Path | None = None,
+        tlog: Path | TlogWriter | None = None,
         wall_clock: Callable[[], float] = time.time,
         settings: CrazyflieSettings | None = None,
     ) -> None:
@@ -286,7 +286,7 @@ class CrazyflieLink:
         dialect = swarm_mavlink.load()
         self._mav = dialect.MAVLink(None, srcSystem=sysid, srcComponent=AUTOPILOT_COMPID)
         self._ground = dialect.MAVLink(None, srcSystem=GROUND_SYSID, srcComponent=GROUND_COMPID)
-        self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
+        self.tlog = tlog_writer(tlog, wall_clock)
         self._feed: MavlinkLink | None = open_link(feed, sysid=sysid) if feed is not None else None
         clock = self.settings.feed_clock or ("vehicle" if uri.startswith("udp://") else "arrival")
         self._feed_arrival = clock == "arrival"
@@ -398,8 +398,8 @@ class CrazyflieLink:
             self._inbox.extend(msgs)
             self.stats.packets_in += len(bufs)
             self.stats.bytes_in += sum(map(len, bufs))
-            if self._tlog is not None and bufs:
-                self._tlog.write_many(bufs)
+            if self.tlog is not None and bufs:
+                self.tlog.write_many(bufs)
             if not self._signalled:
                 self._signalled = True
                 try:
@@ -642,9 +642,9 @@ class CrazyflieLink:
     def send(self, specs: Sequence[MessageSpec]) -> None:
         now = time.monotonic()
         with self._lock:
-            if self._tlog is not None:
+            if self.tlog is not None:
                 bufs = [self._encode_ground(name, fields) for name, fields in specs]
-                self._tlog.write_many([b for b in bufs if b])
+                self.tlog.write_many([b for b in bufs if b])
             self.stats.packets_out += len(specs)
             if self._cf is None or not self._alive(now):
                 return  # a dead radio carries nothing
@@ -818,8 +818,8 @@ class CrazyflieLink:
 
     def flush(self) -> None:
         with self._lock:
-            if self._tlog is not None:
-                self._tlog.flush()
+            if self.tlog is not None:
+                self.tlog.flush()
 
     def close(self) -> None:
         """Land a vehicle still in the air (the high-level commander, the dead-man pings continuing
@@ -845,8 +845,8 @@ class CrazyflieLink:
             if self._feed is not None:
                 self._feed.close()
             with self._lock:
-                if self._tlog is not None:
-                    self._tlog.close()
+                if self.tlog is not None:
+                    self.tlog.close()
             self._wake_r.close()
             self._wake_w.close()
 

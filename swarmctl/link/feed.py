@@ -24,6 +24,10 @@ class WithFeed:
         return self.link.stats
 
     @property
+    def tlog(self) -> Any:
+        return self.link.tlog
+
+    @property
     def name(self) -> str:
         return self.link.name
 

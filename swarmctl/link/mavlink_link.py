@@ -25,7 +25,7 @@ from . import intake
 from .base import AUTOPILOT_COMPID, GROUND_COMPID, GROUND_SYSID, LinkStats, MessageSpec
 from .frames import FrameCodec
 from .signing import Signer, SigningConfig, Verifier, crc_extras, now_timestamp
-from .tlog import TlogWriter
+from .tlog import TlogWriter, tlog_writer
 from .transport import MAX_DATAGRAM, MemoryTransport, StreamTransport, Transport, datagrams, open_transport
 from .url import LinkUrl, parse_url
 
@@ -62,7 +62,7 @@ class MavlinkLink:
         *,
         sysid: int | None = None,
         source: tuple[int, int] = (GROUND_SYSID, GROUND_COMPID),
-        tlog: Path | None = None,
+        tlog: Path | TlogWriter | None = None,
         wall_clock: Callable[[], float] = time.time,
         name: str = "link",
         signing: SigningConfig | None = None,
@@ -88,7 +88,7 @@ class MavlinkLink:
         self._datagrams = not isinstance(transport, StreamTransport)
         self._tails: dict[Any, bytes] = {}
         """Per sender: the end of its last datagram that may be a packet continued in the next one."""
-        self._tlog = TlogWriter(tlog, wall_clock) if tlog is not None else None
+        self.tlog = tlog_writer(tlog, wall_clock)
         self._crc_extras: dict[int, int] | None = None
         """{msgid: CRC extra}, made when a packet encoded elsewhere must be signed."""
         self._scanner = intake.Scanner(intake.tables(self._dialect)) if intake.AVAILABLE and self._datagrams else None
@@ -135,8 +135,8 @@ class MavlinkLink:
                 p if p[0] != 0xFD or p[2] & 1 else signer.sign(p, extras.get(p[7] | p[8] << 8 | p[9] << 16, 0))
                 for p in packets
             ]
-        if self._tlog is not None:
-            self._tlog.write_many(packets)
+        if self.tlog is not None:
+            self.tlog.write_many(packets)
         size = sum(map(len, packets))
         self.stats.packets_out += len(packets)
         self.stats.bytes_out += size
@@ -213,8 +213,8 @@ class MavlinkLink:
         self.stats.packets_in += len(kept)
         self.stats.bytes_in += sum(map(len, kept))
         self.transport.accept_from(sender)
-        if self._tlog is not None:
-            self._tlog.write_many(kept)
+        if self.tlog is not None:
+            self.tlog.write_many(kept)
 
     def route_hot(self, telemetry: Any) -> None:
         """Let the compiled intake put the hot messages (:data:`.intake.HOT`) of clean datagrams straight into
@@ -264,7 +264,7 @@ class MavlinkLink:
         pass: only the other messages of the vehicle become objects."""
         own = self.sysid
         assert own is not None and self._hot_row is not None
-        tlog = self._tlog
+        tlog = self.tlog
         summary = scanner.scan_into(data, own, *self._hot_row, -1 if tlog is None else tlog.stamp())
         if summary is None:
             return False
@@ -297,20 +297,20 @@ class MavlinkLink:
         return self.transport.fileno()
 
     def flush(self) -> None:
-        if self._tlog is not None:
-            self._tlog.flush()
+        if self.tlog is not None:
+            self.tlog.flush()
 
     def close(self) -> None:
         self.transport.close()
-        if self._tlog is not None:
-            self._tlog.close()
+        if self.tlog is not None:
+            self.tlog.close()
 
 
 def open_link(
     url: str | LinkUrl,
     *,
     sysid: int | None = None,
-    tlog: Path | None = None,
+    tlog: Path | TlogWriter | None = None,
     wall_clock: Callable[[], float] = time.time,
     source: tuple[int, int] = (GROUND_SYSID, GROUND_COMPID),
     signing: SigningConfig | None = None,
@@ -329,7 +329,7 @@ def open_link(
 
 
 def memory_link_pair(
-    vehicle_sysid: int, *, tlog: Path | None = None, wall_clock: Callable[[], float] = time.time
+    vehicle_sysid: int, *, tlog: Path | TlogWriter | None = None, wall_clock: Callable[[], float] = time.time
 ) -> tuple[MavlinkLink, MavlinkLink]:
     """An in-memory (swarm side, vehicle side) pair for tests: the swarm side filters on
     ``vehicle_sysid``, the vehicle side sends as (``vehicle_sysid``, 1) and hears the ground process."""

@@ -295,6 +295,10 @@ class MavsdkLink:
         return self.inner.stats
 
     @property
+    def tlog(self) -> Any:
+        return self.inner.tlog
+
+    @property
     def name(self) -> str:
         return f"{self.inner.name} (MAVSDK)"
 

@@ -11,6 +11,6 @@ Layout (every file is written incrementally; ``metrics.json`` comes last and mar
 """
 
 from .reader import RunData, load_run
-from .writer import RunWriter
+from .writer import OutputFailures, RunWriter
 
-__all__ = ["RunData", "RunWriter", "load_run"]
+__all__ = ["OutputFailures", "RunData", "RunWriter", "load_run"]

@@ -25,11 +25,58 @@ from ..runtime.metrics import SERIES
 FloatArray = NDArray[np.float64]
 
 
+class OutputFailures:
+    """The run's files that could not be written (a full disk, a read-only or vanished directory).
+
+    A failed write never ends the run: it is recorded here, once per file, with ``report(path, error)``
+    called the first time, and the file is left alone from then on; what it would have held stays in
+    memory (the recorder, the events) and is written again, whole, when the run ends
+    (:meth:`RunOutput.finish`). ``failed`` maps each file to its error; ``recovered`` lists those that
+    the end's rewrite saved after all.
+    """
+
+    def __init__(self, report: Callable[[Path, OSError], None] | None = None) -> None:
+        self.failed: dict[str, str] = {}
+        self.recovered: list[str] = []
+        self.report = report
+
+    def __call__(self, path: Path, exc: OSError) -> None:
+        key = str(path)
+        if key in self.failed:
+            return
+        self.failed[key] = exc.strerror or str(exc)
+        if self.report is not None:
+            self.report(path, exc)
+
+    def lost(self) -> dict[str, str]:
+        """The files still not written (failed and not recovered)."""
+        return {k: v for k, v in self.failed.items() if k not in self.recovered}
+
+    def attempt(self, path: Path, write: Callable[[], None], *, again: bool = False) -> bool:
+        """Run ``write`` (which writes ``path``), recording an OSError; False if it failed or ``path`` has
+        failed before (``again``: try anyway, and count a success as recovered)."""
+        key = str(path)
+        if key in self.failed and not again:
+            return False
+        try:
+            write()
+        except OSError as exc:
+            self(path, exc)
+            return False
+        if key in self.failed and key not in self.recovered:
+            self.recovered.append(key)
+        return True
+
+
 def _atomic_write(path: Path, text: str) -> None:
     # The process id keeps writers of one file apart (the agents of a flight share their mission.yaml).
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)  # a full disk: leave no half file behind (the old one, if any, stays)
+        raise
 
 
 def resolved_mission(loaded: LoadedMission, overrides: dict[str, Any]) -> dict[str, Any]:
@@ -133,19 +180,22 @@ class RunWriter:
     """
 
     def __init__(self, run_dir: Path, loaded: LoadedMission, overrides: dict[str, Any] | None,
-                 wall_clock: Callable[[], float]) -> None:
+                 wall_clock: Callable[[], float], failures: OutputFailures | None = None) -> None:
         self.run_dir = run_dir
         self.period_s = loaded.mission.period
         self._wall = wall_clock
+        self.failures = failures or OutputFailures()
+        """Where a failed write goes once the files are open (before, a failure raises: nothing has flown)."""
         run_dir.mkdir(parents=True, exist_ok=True)
         for stale in ("metrics.json", "timeseries.csv", "events.jsonl"):
             (run_dir / stale).unlink(missing_ok=True)  # a reused directory must not look complete
         write_mission(run_dir, resolved_mission(loaded, overrides or {}))
         self.names = timeseries_names(loaded.mission.vehicles.count)
         # Closed in close(); line buffering would flush every row, so flush() paces the writes instead.
-        self._csv = open(run_dir / "timeseries.csv", "w", encoding="utf-8")  # noqa: SIM115
+        self._csv_path, self._events_path = run_dir / "timeseries.csv", run_dir / "events.jsonl"
+        self._csv = open(self._csv_path, "w", encoding="utf-8")  # noqa: SIM115
         self._csv.write(",".join(self.names) + "\n")
-        self._events = open(run_dir / "events.jsonl", "w", encoding="utf-8")  # noqa: SIM115
+        self._events = open(self._events_path, "w", encoding="utf-8")  # noqa: SIM115
         self.rows_written = 0
         self._flushers: list[Callable[[], None]] = []
         self._last_flush = -math.inf
@@ -158,8 +208,13 @@ class RunWriter:
     def event(self, ev: dict[str, Any]) -> None:
         """Append one event (adds its Unix ``wall`` time, s, if it has none) and write it through."""
         ev.setdefault("wall", round(self._wall(), 3))
-        self._events.write(json.dumps(ev) + "\n")
-        self._events.flush()
+        line = json.dumps(ev) + "\n"
+
+        def write() -> None:
+            self._events.write(line)
+            self._events.flush()
+
+        self.failures.attempt(self._events_path, write)
 
     def rows(self, arrays: dict[str, FloatArray], series: dict[str, FloatArray]) -> None:
         """Append the next recorded steps (arrays and series cut to those steps)."""
@@ -173,7 +228,7 @@ class RunWriter:
         per = max(1, PART_VALUES // max(1, table.shape[1]))
         for r in range(0, table.shape[0], per):
             part = table[r : r + per]
-            self._csv.write(_format_rows(part))
+            self.failures.attempt(self._csv_path, lambda part=part: self._csv.write(_format_rows(part)))
             self.rows_written += part.shape[0]
             yield
 
@@ -183,33 +238,57 @@ class RunWriter:
 
     def flush(self) -> None:
         """Push every file's buffer to the operating system (it survives the death of this process)."""
-        self._csv.flush()
-        self._events.flush()
+        self.failures.attempt(self._csv_path, self._csv.flush)
+        self.failures.attempt(self._events_path, self._events.flush)
         for flush in self._flushers:
             flush()
         self._last_flush = self._wall()
 
     def replace_timeseries(self, arrays: dict[str, FloatArray], series: dict[str, FloatArray]) -> None:
-        """Rewrite timeseries.csv whole (atomically), e.g. once the ground truth of a flight is known."""
-        self._csv.close()
+        """Rewrite timeseries.csv whole (atomically), e.g. once the ground truth of a flight is known, or
+        after a failed write (the recorder holds every step)."""
+        _close_quietly(self._csv)
         table = timeseries_table(arrays, series, self.period_s)
-        _atomic_write(self.run_dir / "timeseries.csv", ",".join(self.names) + "\n" + _format_rows(table))
+        text = ",".join(self.names) + "\n" + _format_rows(table)
+        self.failures.attempt(self._csv_path, lambda: _atomic_write(self._csv_path, text), again=True)
         self.rows_written = table.shape[0]
-        self._csv = open(self.run_dir / "timeseries.csv", "a", encoding="utf-8")  # noqa: SIM115
+        self._csv = _reopen(self._csv_path, self.failures)
 
     def replace_events(self, events: list[dict[str, Any]]) -> None:
-        """Rewrite events.jsonl whole (atomically), e.g. merged and sorted at the end of a flight."""
-        self._events.close()
+        """Rewrite events.jsonl whole (atomically), e.g. merged and sorted at the end of a flight, or after a
+        failed write."""
+        _close_quietly(self._events)
         for ev in events:
             ev.setdefault("wall", round(self._wall(), 3))
-        _atomic_write(self.run_dir / "events.jsonl", "".join(json.dumps(ev) + "\n" for ev in events))
-        self._events = open(self.run_dir / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        text = "".join(json.dumps(ev) + "\n" for ev in events)
+        self.failures.attempt(self._events_path, lambda: _atomic_write(self._events_path, text), again=True)
+        self._events = _reopen(self._events_path, self.failures)
 
     def finish(self, metrics: dict[str, Any]) -> None:
-        """Flush everything, then write metrics.json: the mark of a complete run."""
+        """Flush everything, then write metrics.json: the mark of a complete run (its ``outputs`` block says
+        which files failed, as far as metrics.json itself can be written)."""
         self.flush()
-        write_metrics(self.run_dir, metrics)
+        if self.failures.failed:
+            metrics["outputs"] = {"failed": dict(self.failures.failed), "recovered": list(self.failures.recovered)}
+        self.failures.attempt(self.run_dir / "metrics.json", lambda: write_metrics(self.run_dir, metrics), again=True)
 
     def close(self) -> None:
-        self._csv.close()
-        self._events.close()
+        _close_quietly(self._csv)
+        _close_quietly(self._events)
+
+
+def _close_quietly(fh: Any) -> None:
+    """Close a file whose last buffered write may fail again (a full disk): that failure is already known."""
+    try:
+        fh.close()
+    except OSError:
+        pass
+
+
+def _reopen(path: Path, failures: OutputFailures) -> Any:
+    """``path`` opened for appending, or a sink that drops what is written when it cannot be (still full)."""
+    try:
+        return open(path, "a", encoding="utf-8")  # noqa: SIM115 (closed in RunWriter.close)
+    except OSError as exc:
+        failures(path, exc)
+        return open(os.devnull, "w", encoding="utf-8")  # noqa: SIM115

@@ -286,6 +286,13 @@ class Flight:
 
     def __post_init__(self) -> None:
         self._wall0 = self.clock.now()
+        self._landing: str | None = None
+
+    def request_landing(self, reason: str) -> None:
+        """Land every vehicle at the next tick, as on Ctrl-C but with ``reason`` as the flight's error (a
+        failed output under ``safety.on_output_failure: land``)."""
+        if self._landing is None:
+            self._landing = reason
 
     # ------------------------------------------------------------------ events
 
@@ -355,6 +362,8 @@ class Flight:
     def _check_stop(self) -> None:
         if self.stop.is_set():
             raise FlightAborted("interrupted: landing every vehicle")
+        if self._landing is not None:
+            raise FlightAborted(f"{self._landing}: landing every vehicle")
 
     def _keepalive(self) -> None:
         for v in self.vehicles:

@@ -57,6 +57,7 @@ from ..link.mavlink_link import MavlinkLink, open_link
 from ..link.network import NetworkTransport
 from ..link.signing import mission_signing
 from ..link.telemetry import VehicleTelemetry
+from ..rundir.writer import OutputFailures
 from ..truth.bridge import SensorBridge, open_bridge
 from .clock import Clock, MonotonicClock
 from .crazyflie_child import CrazyflieProcess
@@ -997,6 +998,7 @@ def run_fly(
     port_rng: random.Random | None = None,
     dashboard: DashboardOptions | None = None,
     shared_port: bool = False,
+    on_output_failure: Callable[[Path, OSError], None] | None = None,
 ) -> FlyResult:
     """Fly ``loaded`` over MAVLink (see the module docstring) and write the run directory.
 
@@ -1006,6 +1008,9 @@ def run_fly(
     ``shared_port``: the built-in emulator's vehicles share one UDP port, as on a swarm radio network
     (:mod:`swarmctl.link.network`; a ground HEARTBEAT then reaches every vehicle), else each has its
     own as in PX4 SITL.
+    A file of the run directory that cannot be written (a full disk) never stops the flight's control: it is
+    reported once to ``on_output_failure(path, error)``, and the flight goes on or lands every vehicle as
+    ``safety.on_output_failure`` says; ``FlyResult.outputs_lost`` is what the end could not write either.
     Returns the metrics and how the flight ended; raises ConfigError for settings fly cannot use and
     LinkError when the links cannot be opened. A KeyboardInterrupt (second Ctrl-C) kills the
     emulator child and propagates at once.
@@ -1024,17 +1029,24 @@ def run_fly(
             where = "real vehicles" if external else "the emulator (its odometry is its exact state)"
             raise ConfigError(f"{fault.kind} cannot be injected into {where}; use swarmctl sim",
                               source=str(loaded.path), key=f"faults[{i}].kind")
-    tmp: tempfile.TemporaryDirectory[str] | None = None
     if run_dir is not None:
         run_dir.mkdir(parents=True, exist_ok=True)
-        work = run_dir / "sitl"
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="swarmctl-fly-")
-        work = Path(tmp.name)
+    # The emulator's files (its log, the truth) are written outside the run directory and copied in at the end:
+    # a run directory on a full disk must not stop the vehicles' stand-in, nor lose the truth.
+    tmp = tempfile.TemporaryDirectory(prefix="swarmctl-fly-")
+    work = Path(tmp.name)
     _, rng_comms, agent_seed = seeds(m.seed)
     agents = SwarmAgents(loaded, rng_comms, agent_seed, m.steps, engine)
+    flight_ref: list[Flight] = []
+
+    def output_failed(path: Path, exc: OSError) -> None:
+        if on_output_failure is not None:
+            on_output_failure(path, exc)
+        if m.safety.on_output_failure == "land" and flight_ref:
+            flight_ref[0].request_landing(f"cannot write {path.name} ({exc.strerror or exc})")
+
     out = RunOutput(loaded, agents, run_dir, overrides, dashboard or DashboardOptions(), clock.wall, mavlink=True,
-                    realtime=realtime)
+                    realtime=realtime, on_output_failure=output_failed)
     # A compiled engine loads in the first call: do it now, not in the first formation step.
     if progress is not None and agents.engine_name == "compiled":  # numba compiles once, then caches
         progress(FlyStatus(LOADING_PHASE, 0.0, -1, m.steps, math.nan, math.nan, ()))
@@ -1064,6 +1076,8 @@ def run_fly(
     vehicles: list[VehicleIO] = []
     for link in links:
         out.add_flusher(link.flush)
+        if link.tlog is not None:
+            link.tlog.on_failure = out.failures
     try:
         # The vehicles with link: mavsdk get MAVSDK on their link, connected before the flight starts.
         links, close_mavsdk = mavsdk_backend.attach(loaded, links, lockstep=not realtime)
@@ -1101,6 +1115,7 @@ def run_fly(
         if bridge is not None:
             formation.on_start = bridge.start_mission
         flight = Flight(vehicles, clock, loop.flight_time, formation, stop, cfg, on_event=out.event)
+        flight_ref.append(flight)
         sim0: list[float] = []
         wall0: list[float] = []
         """Flight and wall clocks at the first tick (the flight proper starts there)."""
@@ -1141,6 +1156,8 @@ def run_fly(
         if child is not None:
             child.kill()
         out.close()  # what was recorded so far stays readable
+        if run_dir is not None:
+            _keep_emulator_files(work, run_dir / "sitl", out.failures)
         raise
     finally:
         for close in reversed(closers):
@@ -1155,14 +1172,13 @@ def run_fly(
         truth_info = _fill_truth(agents, load_truth(child.truth_path), formation.epochs, formation.period_us)
     elif bridge is not None:
         truth = bridge.truth()
-        if run_dir is not None:
-            (run_dir / "sitl").mkdir(exist_ok=True)
-            bridge.save_truth(run_dir / "sitl" / "truth.npz")
+        bridge.save_truth(work / "truth.npz")  # copied into the run directory below
         truth_info = _fill_truth(agents, truth, formation.epochs, formation.period_us)
         truth_info["sensor_bridge"] = {"source": m.sensors.source, "ticks": bridge.k, "skipped": bridge.skipped,
                                        "messages": bridge.sent}
-    if tmp is not None:
-        tmp.cleanup()
+    if run_dir is not None:
+        _keep_emulator_files(work, run_dir / "sitl", out.failures)
+    tmp.cleanup()
     steps = agents.rec.count
     formation_wall = formation.wall_end - formation.wall_start if steps else 0.0
     transport = "crazyflie-realtime" if cflib else "mavlink-realtime" if realtime else "mavlink-lockstep"
@@ -1223,6 +1239,21 @@ def run_fly(
         arrays=arrays,
         events=events,
         run_dir=run_dir,
+        outputs_lost=out.failures.lost(),
         error=error,
         interrupted=interrupted,
     )
+
+
+def _keep_emulator_files(work: Path, dest: Path, failures: OutputFailures) -> None:
+    """Copy the emulator's files (``emulator.log``, ``truth.npz``, its mission copy) into the run directory."""
+    import shutil
+
+    for src in sorted(p for p in work.iterdir() if p.is_file()):
+        target = dest / src.name
+
+        def copy(src: Path = src, target: Path = target) -> None:
+            dest.mkdir(exist_ok=True)
+            shutil.copyfile(src, target)
+
+        failures.attempt(target, copy)

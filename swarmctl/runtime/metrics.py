@@ -7,7 +7,6 @@ The recorder stores raw per-step arrays; the series are computed once, vectorise
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field
 from typing import Any
 

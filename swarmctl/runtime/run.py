@@ -22,7 +22,7 @@ from ..core import agent as agent_module
 from ..core.agent import Command, Measurements
 from ..core.pattern import spread_error
 from ..dashboard import Dashboard, DashboardOptions, Scene
-from ..rundir.writer import FLUSH_S, RunWriter
+from ..rundir.writer import FLUSH_S, OutputFailures, RunWriter
 from . import metrics as mx
 from .bus import Bus, MessageFaults
 from .params import agent_params
@@ -273,13 +273,19 @@ class RunOutput:
         *,
         mavlink: bool = False,
         realtime: bool = False,
+        on_output_failure: Callable[[Path, OSError], None] | None = None,
     ) -> None:
         m = loaded.mission
         self.loaded, self.agents, self.run_dir = loaded, agents, run_dir
         self.radius, self.safe = m.formation.radius, m.safe_distance()
         self.wall_clock = wall_clock
         self.realtime = realtime
-        self.writer = RunWriter(run_dir, loaded, overrides, wall_clock) if run_dir is not None else None
+        self.failures = OutputFailures(on_output_failure)
+        """The files that could not be written (the run goes on; :meth:`finish` writes them again)."""
+        self.events: list[dict[str, Any]] = []
+        """Every event sent (what events.jsonl holds, kept to write it again after a failed write)."""
+        self.writer = RunWriter(run_dir, loaded, overrides, wall_clock, self.failures) if run_dir is not None \
+            else None
         self.dashboard: Dashboard | None = None
         live = bool(dashboard.urls)
         if live or (dashboard.record and run_dir is not None):
@@ -297,6 +303,7 @@ class RunOutput:
 
     def event(self, ev: dict[str, Any]) -> None:
         """One event of the run, written through at once."""
+        self.events.append(ev)
         if self.writer is not None:
             self.writer.event(ev)
         if self.dashboard is not None:
@@ -370,23 +377,32 @@ class RunOutput:
     ) -> None:
         """Send the rest; with ``arrays``/``series`` (the ground truth became known at the end) rewrite
         timeseries.csv and send the errors again; with ``events`` rewrite events.jsonl; then
-        metrics.json and the figures."""
+        metrics.json and the figures. A file that failed during the run is written again, whole, from
+        memory (``metrics["outputs"]`` says which failed and which that saved)."""
         self.poll(force=True)
+        failed = set(self.failures.failed)
+        if arrays is None and self.writer is not None and str(self.writer.run_dir / "timeseries.csv") in failed:
+            arrays = self.agents.rec.view()
+            params = self.agents.params
+            series = mx.error_series(arrays, params.nbr, params.edge_slots, self.radius)
         if arrays is not None and series is not None:
             if self.writer is not None:
                 self.writer.replace_timeseries(arrays, series)
             if self.dashboard is not None:
                 self.dashboard.truth(arrays, series)
+        if events is None and self.writer is not None and str(self.writer.run_dir / "events.jsonl") in failed:
+            events = self.events
         if events is not None and self.writer is not None:
             self.writer.replace_events(events)
         if self.writer is not None:
             self.writer.finish(metrics)
         self.close()
-        if self.run_dir is not None:
+        if self.run_dir is not None and not self.failures.lost():
             from ..report.figures import render_figures
             from ..rundir import load_run
 
-            render_figures(load_run(self.run_dir), self.run_dir / "figures")
+            figures = self.run_dir / "figures"
+            self.failures.attempt(figures, lambda: render_figures(load_run(self.run_dir), figures))
 
     def close(self) -> None:
         """Close the files and the dashboard (also after a failure: what was sent stays readable)."""

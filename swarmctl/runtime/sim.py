@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,8 @@ class RunResult:
     arrays: dict[str, np.ndarray]
     events: list[dict[str, Any]]
     run_dir: Path | None
+    outputs_lost: dict[str, str] = field(default_factory=dict)
+    """The run directory's files that could not be written, even at the end: {path: error}."""
 
 
 def seeds(seed: int) -> tuple[np.random.Generator, np.random.Generator, int]:
@@ -52,7 +54,8 @@ def seeds(seed: int) -> tuple[np.random.Generator, np.random.Generator, int]:
 def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, overrides: dict[str, Any] | None = None,
                  progress: Progress | None = None, engine: str = "auto",
                  dashboard: DashboardOptions | None = None,
-                 wall_clock: Callable[[], float] = time.time) -> RunResult:
+                 wall_clock: Callable[[], float] = time.time,
+                 on_output_failure: Callable[[Path, OSError], None] | None = None) -> RunResult:
     """Fly ``loaded`` in the simulated world with every agent in this process.
 
     ``run_dir`` (created if needed) receives the run directory (:mod:`swarmctl.rundir`) as the run
@@ -61,7 +64,9 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
     ``dashboard`` says where the rerun dashboard goes (default: ``dashboard.rrd`` in ``run_dir``).
     ``progress(step, steps, tracking_m)`` is called every 250 steps. A mission the compiled loop can
     run (:func:`swarmctl.fast.rollout.eligible`) goes 250 steps per compiled call. Raises
-    ConfigError for a fault only MAVLink vehicles can have (``MAVLINK_ONLY``).
+    ConfigError for a fault only MAVLink vehicles can have (``MAVLINK_ONLY``). A file that cannot be written
+    (a full disk) is reported once to ``on_output_failure(path, error)`` and the run goes on
+    (``RunResult.outputs_lost``: what is still lost at the end).
     """
     m, prof = loaded.mission, loaded.profile
     for i, fault in enumerate(m.faults):
@@ -75,7 +80,8 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
     velocity_kind = world.kind == "velocity"
     first = world.sense()
     agents.warm_up(first)
-    out = RunOutput(loaded, agents, run_dir, overrides, dashboard or DashboardOptions(), wall_clock)
+    out = RunOutput(loaded, agents, run_dir, overrides, dashboard or DashboardOptions(), wall_clock,
+                    on_output_failure=on_output_failure)
     try:
         start = time.perf_counter()
         limit = m.safety.hard_separation
@@ -114,7 +120,8 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
         out.finish(metrics)
     finally:
         out.close()
-    return RunResult(metrics=metrics, series=series, arrays=arrays, events=events, run_dir=run_dir)
+    return RunResult(metrics=metrics, series=series, arrays=arrays, events=events, run_dir=run_dir,
+                     outputs_lost=out.failures.lost())
 
 
 def _too_close(world: World, limit: float, t: float) -> dict[str, Any] | None:

@@ -185,3 +185,33 @@ def test_a_real_process_prints_no_traceback(tmp_path):
     )
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"swarmctl: error: {path}: formation.radius: must be > 0, got -1"
+
+
+def test_floats_in_any_notation_are_numbers_in_files_and_on_the_command_line(tmp_path):
+    """PyYAML alone reads 1e-1 and 1.0e7 as strings (YAML 1.1): refused as 'not a number' before."""
+    text = (MISSIONS / "track.yaml").read_text()
+    path = tmp_path / "m.yaml"
+    path.write_text(text.replace("kp: 0.9", "kp: 9e-1").replace("duration: 150 ", "duration: 1.5e2"))
+    lm = load_mission(path)
+    assert lm.mission.controller.kp == 0.9 and lm.mission.duration == 150.0
+    assert main(["check", str(path), "--set", "controller.u_max=7E-1", "--set", "sensors.range_noise=1.0e-2"]) == 0
+    assert load_mission(path, {"controller": {"kp": 1.2}}).mission.controller.kp == 1.2
+
+
+def test_a_file_over_1_mb_is_refused_before_it_is_read(tmp_path, capsys):
+    path = tmp_path / "huge.yaml"
+    path.write_text((MISSIONS / "track.yaml").read_text() + "#" * 1_100_000 + "\n")
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "huge.yaml: larger than 1 MB" in err
+
+
+def test_a_mesh_open_to_the_network_without_a_signing_key_is_warned_about(capsys):
+    assert main(["check", str(MISSIONS / "track.yaml"), "--set", "comms.mesh.host=0.0.0.0"]) == 0
+    out = capsys.readouterr().out
+    assert "warning: comms.mesh.host: 0.0.0.0 takes the swarm's messages from the network unsigned" in out
+    key = "ab" * 32
+    assert main(["check", str(MISSIONS / "track.yaml"), "--set", "comms.mesh.host=0.0.0.0",
+                 "--set", f"security.signing_key='{key}'"]) == 0
+    assert "warning: comms.mesh.host" not in capsys.readouterr().out
+    assert not [w for w in load_mission(MISSIONS / "track.yaml").warnings if w[0] == "comms.mesh.host"]

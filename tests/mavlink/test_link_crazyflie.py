@@ -149,7 +149,7 @@ def test_a_crazyflie_looks_like_a_px4_vehicle_and_flies_the_sequence(vehicle: An
     assert v.command(cmds.disarm(force=True)) == 0 and not tel.armed and v.fw.setpoint_kind == "stop"
     assert not v.swarm.motors[0]
     v.link.close()
-    log = dialect.mavlink_connection(str(v.link._tlog.path))  # type: ignore[operator,union-attr]
+    log = dialect.mavlink_connection(str(v.link.tlog.path))  # type: ignore[operator,union-attr]
     kinds = set()
     while (m := log.recv_match()) is not None:
         kinds.add(m.get_type())
