@@ -29,7 +29,10 @@ controller:
   # saturated k_v = 0.5 loop in a large circling oscillation (seed 19: formation tail 4.8 m); k_v = 1.0,
   # well inside Theorem 2's interval, damps it, and its tails are lower on every seed (docs/safety.md).
   kv: 1.0
-  u_max: 0.7                    # U_trac, m/s^2
+  # U_trac: the paper's 0.7 m/s^2 is less than the collision term's U_safe, which it then cannot undo: on rings
+  # of 6 or 8 and complete graphs of 6 or 8 some starts deadlock (formation tails up to 31 m). U_trac = U_safe,
+  # the rule of docs/large-swarms.md: no deadlock on any of them, the same tails, settled 7 s sooner.
+  u_max: 1.0                    # U_trac, m/s^2
   # The vector-field term of the paper's experiments, with the yield (docs/algorithm.md): without it the
   # unconverged start sends all four through one point (0.006 m apart at t = 2.8 s, seed 2).
   collision: {k1: 30, k2: 5, d_safe: 2.5, u_max: 1.0, yield_distance: 1.0}

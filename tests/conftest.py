@@ -18,6 +18,11 @@ ROOT = Path(__file__).resolve().parents[1]
 MISSIONS = ROOT / "missions"
 
 
+PAPER_CONTROLLER = {"kp": 0.9, "kv": 0.5, "u_max": 0.7, "setpoint": "acceleration"}
+"""The track missions' controller as the paper flew it: no collision term, k_v 0.5, U_trac 0.7 m/s^2 (two
+vehicles pass within centimetres in the start: docs/safety.md, "Separation")."""
+
+
 def mission(name: str, **overrides: Any) -> LoadedMission:
     """Load ``missions/<name>.yaml`` with top-level overrides."""
     return load_mission(MISSIONS / f"{name}.yaml", overrides)

@@ -25,8 +25,8 @@ def test_version_and_help(capsys):
 def test_check_prints_the_derived_quantities(capsys):
     assert main(["check", str(MISSIONS / "track.yaml")]) == 0
     out = capsys.readouterr().out
-    assert "eigenvalues of L_f (with the target links): 0.3333 0.9999 0.9999 1.666" in out
-    assert "k_p T = 0.09 < k_v < 4/(lambda_n T U_trac) = 34.29" in out
+    assert "eigenvalues of L_f (with the target links): 0.3333 0.9999 0.9999 1.667" in out
+    assert "k_p T = 0.09 < k_v < 4/(lambda_n T U_trac) = 24" in out
     assert "circling speed v_c = 2 rho sin(dtheta/2) / T = 2 m/s" in out
     assert "needed speed v_max0 + v_c = 1 + 2 = 3 m/s; profile max_speed 10 m/s: OK" in out
     assert ("safety: lost after 1.5 s without a heartbeat, rejoin on, unsafe below 1 m (twice the airframe span), "

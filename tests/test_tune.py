@@ -35,7 +35,7 @@ def test_every_point_of_the_box_is_a_valid_mission_within_the_acceleration_limit
     u_star = circling_accel(lm)
     assert u_star == pytest.approx(4 * (2 * np.sin(0.025) / 0.1) ** 2)  # rho (2 sin(dtheta / 2) / T)^2, ~1 m/s^2
     u_safe = lm.mission.controller.collision.u_max  # the collision term's share of the budget
-    assert box.u_limit == pytest.approx(3.0 - u_star - u_safe) and box.contains(Gains(0.9, 1.0, 0.7, 0.3333))
+    assert box.u_limit == pytest.approx(3.0 - u_star - u_safe) and box.contains(Gains(0.9, 1.0, 1.0, 0.3333))
     raw = read_yaml(TRACK)
     eig = graph.eigenvalues_f(lm.mission.adjacency(), lm.mission.target_weights())
     rng = np.random.default_rng(7)

@@ -59,7 +59,7 @@ def eigenvalues_f(adjacency: FloatArray, target_weights: FloatArray) -> FloatArr
 
 def is_symmetric(adjacency: FloatArray) -> bool:
     """True if a_ij == a_ji (undirected)."""
-    a = np.asarray(adjacency)
+    a = np.asarray(adjacency, dtype=float)
     return bool(np.abs(a - a.T).max(initial=0.0) <= 1e-12)
 
 
@@ -104,8 +104,8 @@ def diameter(adjacency: FloatArray, circulant: bool | None = None) -> int:
 
 
 def is_circulant(adjacency: FloatArray) -> bool:
-    """True if every row is the previous row shifted right by one."""
-    a = np.asarray(adjacency)
+    """True if every row is the previous row shifted right by one (weights or a boolean pattern)."""
+    a = np.asarray(adjacency, dtype=float)
     n = a.shape[0]
     cols = np.arange(n)
     for start in range(0, n, 256):  # row i should be np.roll(a[0], i): a[0][(j - i) % n]; 256 rows at a time

@@ -259,7 +259,9 @@ class ArduCopter:
     setpoints with the altitude held by a vertical correction, C-cast parameters.
 
     ``accel_lag_s``: the lag with which the vehicle realises an acceleration (s; 0: no lead). One instance
-    per vehicle: the lead remembers that vehicle's previous acceleration.
+    per vehicle: the lead remembers that vehicle's previous acceleration. ``max_accel`` (m/s^2, horizontal):
+    the led acceleration is cut to it (a step of the command, the collision term's onset, would else ask
+    several times the airframe's limit).
     """
 
     name = "ardupilot"
@@ -272,8 +274,9 @@ class ArduCopter:
     arm_until_armable = True
     param_bytewise = False
 
-    def __init__(self, accel_lag_s: float = 0.0) -> None:
+    def __init__(self, accel_lag_s: float = 0.0, max_accel: float = math.inf) -> None:
         self.accel_lag_s = float(accel_lag_s)
+        self.max_accel = float(max_accel)
         self._last: tuple[int, tuple[float, float, float]] | None = None
         """(time_boot_ms, acceleration NED m/s^2) of the previous acceleration setpoint."""
 
@@ -325,6 +328,10 @@ class ArduCopter:
             if 0.0 < dt <= MAX_LEAD_GAP_S:  # after a gap (a rejoin, a lost step run) start afresh
                 k = self.accel_lag_s / dt
                 sent = tuple(x + k * (x - x0) for x, x0 in zip(u, last[1], strict=True))  # type: ignore[assignment]
+                norm = math.hypot(sent[0], sent[1])
+                if norm > self.max_accel:
+                    scale = self.max_accel / norm
+                    sent = (sent[0] * scale, sent[1] * scale, sent[2])
         return sp.acceleration_only_setpoint(sent, time_boot_ms, target)
 
     def failsafe_params(self, failsafe: FailsafeSection) -> dict[str, int | float]:
@@ -379,7 +386,7 @@ def for_profile(autopilot: str, accel_lag_s: float = 0.0, max_speed: float = mat
 def for_vehicle(profile: Any) -> Autopilot:
     """A vehicle's adapter from its profile (:class:`swarmctl.config.vehicle.VehicleProfile`)."""
     if profile.autopilot == "ardupilot":
-        return ArduCopter(profile.velocity_time_constant)
+        return ArduCopter(profile.velocity_time_constant, profile.max_accel)
     return Px4(profile.max_speed, profile.accel_lag, profile.linear_drag,
                profile.px4_acceleration == "velocity_target")
 

@@ -1031,10 +1031,6 @@ def run_fly(
                               source=str(loaded.path), key=f"faults[{i}].kind")
     if run_dir is not None:
         run_dir.mkdir(parents=True, exist_ok=True)
-    # The emulator's files (its log, the truth) are written outside the run directory and copied in at the end:
-    # a run directory on a full disk must not stop the vehicles' stand-in, nor lose the truth.
-    tmp = tempfile.TemporaryDirectory(prefix="swarmctl-fly-")
-    work = Path(tmp.name)
     _, rng_comms, agent_seed = seeds(m.seed)
     agents = SwarmAgents(loaded, rng_comms, agent_seed, m.steps, engine)
     flight_ref: list[Flight] = []
@@ -1055,6 +1051,10 @@ def run_fly(
     child: EmulatorProcess | None = None
     bridge: SensorBridge | None = None
     wall_start = clock.now()
+    # The emulator's files (its log, the truth) are written outside the run directory and copied in at the end:
+    # a run directory on a full disk must not stop the vehicles' stand-in, nor lose the truth.
+    tmp = tempfile.TemporaryDirectory(prefix="swarmctl-fly-")
+    work = Path(tmp.name)
     try:
         if cflib:
             child = None if external else CrazyflieProcess(loaded, work, rng=port_rng)
@@ -1069,6 +1069,7 @@ def run_fly(
             links = child.start(open_child_link(run_dir, clock.wall))
     except BaseException:
         out.close()
+        tmp.cleanup()
         raise
     closers: list[Callable[[], None]] = [link.close for link in links]
     if bridge is not None:
@@ -1158,6 +1159,7 @@ def run_fly(
         out.close()  # what was recorded so far stays readable
         if run_dir is not None:
             _keep_emulator_files(work, run_dir / "sitl", out.failures)
+        tmp.cleanup()
         raise
     finally:
         for close in reversed(closers):

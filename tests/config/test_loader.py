@@ -55,7 +55,7 @@ CASES = [
     ),
     ("theorem 2", _with("controller.kv", 0.05), "controller.kv", "Theorem 2"),
     ("theorem 2 upper", _with("controller.kv", 40), "controller.kv", "Theorem 2"),
-    ("unstable inside the paper's interval", _with("controller.kv", 30), "controller.kv", "unstable"),
+    ("unstable inside the paper's interval", _with("controller.kv", 20), "controller.kv", "unstable"),
     ("no excitation", _with("formation.phase_step", 0), "formation.phase_step", "excites the RLSE"),
     ("phase step too large", _with("formation.phase_step", 2.5), "formation.phase_step", "2 pi / 3"),
     ("unknown motion kind", _with("target.motion", {"kind": "teleport"}), "target.motion", "unknown kind"),

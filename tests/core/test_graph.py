@@ -124,3 +124,21 @@ def test_diameter_of_rings_circulants_custom_and_split_graphs() -> None:
     cut[0, 1] = cut[1, 0] = cut[5, 6] = cut[6, 5] = 0.0
     assert graph.diameter(cut) == 10  # disconnected: n
     assert graph.diameter(np.zeros((1, 1))) == 0
+
+
+def test_the_circulant_shortcuts_agree_with_the_dense_solver_and_take_boolean_patterns() -> None:
+    """eigenvalues_f goes by the FFT for circulant graphs with one target weight (check at n = 4096)."""
+    rng = np.random.default_rng(3)
+    for a, w in ((graph.ring(6, 0.3), np.full(6, 0.3)), (graph.circulant(16, [1, 6], 0.33), np.full(16, 0.33)),
+                 (graph.complete(5, 0.2), np.full(5, 0.1))):
+        lf = graph.laplacian_f(a, w)
+        assert np.allclose(graph.eigenvalues_f(a, w), np.sort(np.linalg.eigvalsh(lf)), atol=1e-12)
+    directed = graph.circulant(8, [1], 0.3)
+    directed[np.arange(8), (np.arange(8) - 1) % 8] = 0.0  # one way round: L_f's symmetric part
+    lf = graph.laplacian_f(directed, np.full(8, 0.3))
+    assert np.allclose(graph.eigenvalues_f(directed, np.full(8, 0.3)), np.sort(np.linalg.eigvalsh(0.5 * (lf + lf.T))))
+    a = graph.ring(7, 0.3)
+    assert graph.is_circulant(a > 0) and graph.is_symmetric(a > 0) and graph.diameter(a > 0) == 3
+    b = a.copy()
+    b[0, 3] = b[3, 0] = rng.random()
+    assert not graph.is_circulant(b) and graph.is_symmetric(b) and not graph.is_symmetric(directed)

@@ -6,7 +6,7 @@ import pytest
 from swarmctl.fast import kernel, rollout
 from swarmctl.runtime import run, sim
 from swarmctl.runtime.sim import run_headless
-from tests.conftest import mission
+from tests.conftest import PAPER_CONTROLLER, mission
 
 CASES = {
     "track": ("track", {}),
@@ -22,8 +22,8 @@ CASES = {
                                                                                    [0, 5]]},
                                     "world": {"process_noise": 0.002},
                                     "formation": {"radius": 5, "phase_step": 0.04, "phase_weight": 0.2}}),
-    # the separation guard stops the run at the transient (docs/safety.md)
-    "stopped": ("track", {"safety": {"hard_separation": 0.5}}),
+    # the separation guard stops the run at the start (the paper's controller: no collision term; docs/safety.md)
+    "stopped": ("track", {"controller": PAPER_CONTROLLER, "safety": {"hard_separation": 0.5}}),
 }
 
 

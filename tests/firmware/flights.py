@@ -132,9 +132,11 @@ def fly(mission: Path, run_dir: Path, *args: str) -> FlyRun:
 PHASES = ("connected", "preflight_ok", "arm", "takeoff", "at_altitude", "offboard", "land", "landed", "disarmed")
 
 
-def assert_flown(run: FlyRun, n: int, phases: Sequence[str] = PHASES) -> None:
-    """Exit 0, every vehicle through every phase, the formation started and ended."""
-    assert run.returncode == 0, (run.returncode, run.stderr[-2000:])
+def assert_flown(run: FlyRun, n: int, phases: Sequence[str] = PHASES, *, unsafe_ok: bool = False) -> None:
+    """Exit 0 (``unsafe_ok``: or 3, with the unsafe passes in metrics.json), every vehicle through every phase,
+    the formation started and ended."""
+    unsafe = unsafe_ok and run.returncode == 3 and bool(run.metrics.get("unsafe_passes"))
+    assert run.returncode == 0 or unsafe, (run.returncode, run.stderr[-2000:])
     for phase in phases:
         assert run.vehicle_events(phase) == list(range(1, n + 1)), (phase, run.vehicle_events(phase))
     names = [e["event"] for e in run.events]

@@ -27,12 +27,11 @@ pytestmark = pytest.mark.firmware
 
 N = 4
 FORMATION_S = 90.0
-# Collision avoidance on, and k_v 1 (inside Theorem 2's interval, 0.09 < k_v < 34): without the collision term
-# the start passes two vehicles within centimetres while the relative estimates converge; with the paper's
-# k_v 0.5 the slowest formation mode keeps 17 deg of phase margin, which a real autopilot's latency (about
-# 0.15 s here) nearly takes (PX4 SIH: tracking 0.52 m, formation 0.81 m against 0.43 m and 0.69 m with 1.0).
-SAFE = {"controller": {"kv": 1.0, "collision": {"k1": 30, "k2": 5, "d_safe": 2.5, "u_max": 1.0,
-                                                 "yield_distance": 1.0}}}
+# missions/track.yaml as shipped: collision avoidance on and k_v 1 (inside Theorem 2's interval, 0.09 < k_v < 34).
+# Without the collision term the start passes two vehicles within centimetres while the relative estimates
+# converge; with the paper's k_v 0.5 the slowest formation mode keeps 17 deg of phase margin, which a real
+# autopilot's latency (about 0.15 s here) nearly takes (PX4 SIH: tracking 0.52 m, formation 0.81 m against
+# 0.43 m and 0.69 m with 1.0).
 FLEETS: dict[str, Callable[..., Any]] = {"px4": px4_fleet, "arducopter": arducopter_fleet}
 
 
@@ -43,7 +42,7 @@ START_SEPARATION_XFAIL = ("ArduCopter's start: 4 s into the formation, while the
 
 
 def _check_track(run: FlyRun) -> dict[str, Any]:
-    assert_flown(run, N)
+    assert_flown(run, N, unsafe_ok=True)  # exit 3: a pass inside safety.min_separation, judged below
     m = run.metrics
     assert m["ground_truth"] is True and m["flight"]["completed"] is True
     e = m["errors"]
@@ -61,7 +60,7 @@ def _check_track(run: FlyRun) -> dict[str, Any]:
 
 @pytest.mark.parametrize("kind", ["px4", "arducopter"])
 def test_track_twice_on_one_boot(kind: str, autopilots: Path, fw_work: Path) -> None:
-    with FLEETS[kind](autopilots, fw_work, N, FORMATION_S, **SAFE) as fleet:
+    with FLEETS[kind](autopilots, fw_work, N, FORMATION_S) as fleet:
         first = fly(fleet.mission, fw_work / "first")
         second = fly(fleet.mission, fw_work / "second", "--duration", "15")
     m = _check_track(first)
@@ -118,7 +117,7 @@ def test_offboard_and_data_link_loss_on_real_firmware(kind: str, autopilots: Pat
 
     from tests.conftest import free_port_block
 
-    with FLEETS[kind](autopilots, fw_work, N, 110.0, **SAFE) as fleet:
+    with FLEETS[kind](autopilots, fw_work, N, 110.0) as fleet:
         doc = yaml.safe_load(fleet.mission.read_text())
         base = free_port_block(N)
         for i, entry in enumerate(doc["vehicles"]["fleet"]):

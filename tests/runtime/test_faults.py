@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from swarmctl.runtime.sim import run_headless
-from tests.conftest import mission
+from tests.conftest import PAPER_CONTROLLER, mission
 
 NLOS = [{"kind": "uwb_outliers", "probability": 0.05, "bias": 2.0}]
 
@@ -226,9 +226,10 @@ def test_late_messages_in_a_latency_window_are_ridden_out() -> None:
 def test_the_separation_guard_stops_a_run_that_comes_too_close(tmp_path) -> None:
     import json
 
-    # track.yaml's vehicles pass 0.10 m apart in the transient (it has no collision term): a 0.5 m hard
-    # limit stops the run there; the lab missions (collision term on) never trip their 0.08 m.
-    r = run_headless(mission("track", safety={"hard_separation": 0.5}), tmp_path / "run")
+    # With the paper's controller (no collision term) track.yaml's vehicles pass 0.10 m apart in the start: a
+    # 0.5 m hard limit stops the run there; the lab missions (collision term on) never trip their 0.08 m.
+    r = run_headless(mission("track", controller=PAPER_CONTROLLER, safety={"hard_separation": 0.5}),
+                     tmp_path / "run")
     stops = [e for e in map(json.loads, (tmp_path / "run" / "events.jsonl").read_text().splitlines())
              if e["event"] == "emergency_stop"]
     assert len(stops) == 1 and stops[0]["distance_m"] < 0.5 and len(stops[0]["vehicles"]) == 2

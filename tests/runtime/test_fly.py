@@ -252,12 +252,13 @@ def test_lockstep_runs_are_deterministic(runs: Any) -> None:
 
 @pytest.mark.realtime
 def test_realtime_keeps_its_10_hz_loop_and_converges_as_in_lockstep(runs: Any) -> None:
-    rt = runs("track", realtime=True, duration=20)
+    # 35 s: the formation has settled (about 21 s in), so the last 5 s compare two settled flights.
+    rt = runs("track", realtime=True, duration=35)
     _completed(rt, slip_steps=1)
     loop = rt.metrics["loop"]["formation"]
-    assert rt.metrics["transport"] == "mavlink-realtime" and loop["ticks"] == 200
+    assert rt.metrics["transport"] == "mavlink-realtime" and loop["ticks"] == 350
     assert loop["later_than_period"] == 0 and loop["max_late_s"] < T
-    ls = runs("track", duration=20)
+    ls = runs("track", duration=35)
     for name, tol in (
         ("tracking", 0.1),
         ("formation", 0.15),

@@ -16,9 +16,6 @@ from swarmctl.runtime.metrics import separation_safety
 from swarmctl.runtime.sim import run_headless
 from tests.conftest import MISSIONS, mission
 
-# The track missions as they were shipped before the collision term: seed 2 passes two vehicles 6 mm apart.
-PAPER_GAINS = {"controller": {"kp": 0.9, "kv": 0.5, "u_max": 0.7, "setpoint": "acceleration"}}
-
 
 def _arrays(p: np.ndarray, alive: np.ndarray | None = None) -> dict[str, np.ndarray]:
     a = {"p": p, "alt": np.full(p.shape[:2], 15.0)}
@@ -48,12 +45,13 @@ def test_each_pass_inside_the_limit_is_one_event_naming_its_closest_moment_and_p
 
 
 def test_a_near_collision_is_an_unsafe_event_a_summary_line_and_exit_status_3(tmp_path: Path) -> None:
+    """track.yaml as it was shipped (the paper's k_v and U_trac, no collision term): seed 2 passes 6 mm apart."""
     mission_file = tmp_path / "paper.yaml"
     text = (MISSIONS / "track.yaml").read_text()
     mission_file.write_text(text.replace("duration: 150 ", "duration: 20  "))
     args = [sys.executable, "-m", "swarmctl", "sim", str(mission_file), "--seed", "2", "--no-record", "--out",
             str(tmp_path / "r"),
-            "--set", "controller.kv=0.5", "--set", "controller.collision=null"]
+            "--set", "controller.kv=0.5", "--set", "controller.u_max=0.7", "--set", "controller.collision=null"]
     p = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert p.returncode == 3, p.stdout + p.stderr
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())
@@ -64,7 +62,7 @@ def test_a_near_collision_is_an_unsafe_event_a_summary_line_and_exit_status_3(tm
     assert len(unsafe) == m["unsafe_passes"] and unsafe[0]["vehicles"] == [1, 3]
     assert "error: unsafe: " in p.stdout and "at t = 2.8 s (vehicles 1 and 3)" in p.stdout
     # the same flight with the shipped defaults: no pass, exit 0
-    args = args[:-4] + ["--out", str(tmp_path / "ok")]
+    args = args[:-6]
     args[args.index(str(tmp_path / "r"))] = str(tmp_path / "r2")
     p = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout + p.stderr

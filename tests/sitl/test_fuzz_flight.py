@@ -291,7 +291,7 @@ def test_a_flight_under_fuzzing_still_meets_its_bounds(tmp_path: Path, monkeypat
     profile = mission("track").profile
     assert np.hypot(v[..., 0], v[..., 1]).max() <= profile.max_speed
     dv = np.diff(v, axis=0) / T
-    assert np.hypot(dv[..., 0], dv[..., 1]).max() <= profile.max_accel
+    assert np.hypot(dv[..., 0], dv[..., 1]).max() <= profile.max_accel * (1 + 1e-9)  # clamped at it (float32)
 
     # The sender: >= 10^5 datagrams during the formation, of every kind.
     assert campaign.steps == 1499 and campaign.sent >= 100_000

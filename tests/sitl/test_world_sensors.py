@@ -20,7 +20,7 @@ from sitl.world import World
 from swarmctl.link.mavlink_link import open_link
 from swarmctl.link.telemetry import VehicleTelemetry
 from swarmctl.runtime.sim import seeds
-from tests.conftest import mission
+from tests.conftest import PAPER_CONTROLLER, mission
 
 
 def _ned(world: World) -> np.ndarray:
@@ -235,7 +235,7 @@ def test_world_sensors_carry_the_headless_proximity_only_with_a_collision_term()
         near += int(np.isfinite(meas.proximity[..., 0]).sum())
         world.step(rng.normal(0, 0.3, (4, 2)))
     assert near > 0
-    track = mission("track")
+    track = mission("track", controller=PAPER_CONTROLLER)  # no collision term
     assert WorldSensors(track.mission, track.profile).sense(0, np.zeros((4, 3))).proximity is None
     forced = WorldSensors(track.mission, track.profile, proximity_reach=3.0).sense(0, np.zeros((4, 3)))
     assert forced.proximity is not None and forced.proximity_reach == 3.0
