@@ -163,6 +163,10 @@ def metrics_lines(metrics: dict[str, Any]) -> list[str]:
     if m.get("unsafe_passes"):
         lines.append(f"error: unsafe: {m['unsafe_passes']} pass(es) closer than safety.min_separation "
                      f"{m['min_separation_limit_m']:g} m, the closest {_closest(m)}; see events.jsonl")
+    groups = m.get("phase_groups")
+    if groups is not None and groups < m["vehicles"]:
+        lines.append(f"warning: the phases ended in {groups} groups for {m['vehicles']} vehicles: vehicles share a "
+                     "desired point (the oscillator's clusters; formation.phase_graph, docs/algorithm.md)")
     if m.get("desired_separation_warnings"):
         lines.append(
             f"warning: desired positions came closer than the safe distance "

@@ -259,6 +259,19 @@ def summarize(series: dict[str, FloatArray], *, tail_fraction: float, settle_thr
     }
 
 
+def phase_groups(theta: FloatArray, tol_rad: float = 0.05) -> int:
+    """How many distinct desired points the final phases (n,) give: phases closer than ``tol_rad`` (on the
+    circle) count once. n for an even spread; fewer when the oscillator settled into clusters (the paper's
+    literal ring, ``formation.phase_graph: topology``), where vehicles share a desired point."""
+    n = theta.shape[0]
+    finite = np.sort(np.mod(theta[np.isfinite(theta)], 2.0 * np.pi))
+    if finite.size < 2:
+        return int(finite.size)
+    gaps = np.diff(np.concatenate([finite, finite[:1] + 2.0 * np.pi]))
+    apart = int((gaps > tol_rad).sum())
+    return max(1, apart) if finite.size == n else apart + (n - finite.size)
+
+
 def final_spread_error(theta: FloatArray) -> float:
     """phase_spread_error_rad: largest deviation of the final phase gaps from 2 pi / n."""
     return spread_error(theta)

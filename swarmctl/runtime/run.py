@@ -243,6 +243,7 @@ def run_metrics(
         "realtime_factor": round(sim_s / max(wall_s, 1e-9), 3),
         **summary,
         "phase_spread_error_rad": spread_error(agents.state.theta),
+        "phase_groups": mx.phase_groups(agents.state.theta),
         "occluded_steps": int((arrays["visible"] < 0.5).any(axis=1).sum()),
         "desired_separation_warnings": sum(1 for e in events if e["event"] == "desired_positions_too_close"),
         "messages": {"sent": agents.bus.sent, "delivered": agents.bus.delivered,

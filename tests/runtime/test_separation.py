@@ -14,7 +14,7 @@ import pytest
 
 from swarmctl.runtime.metrics import separation_safety
 from swarmctl.runtime.sim import run_headless
-from tests.conftest import MISSIONS, mission
+from tests.conftest import MISSIONS, PAPER_CONTROLLER, mission
 
 
 def _arrays(p: np.ndarray, alive: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -91,3 +91,19 @@ def test_shipped_missions_keep_their_separation_on_every_seed(name: str) -> None
         worst.append(r.metrics["min_separation_m"])
         assert r.metrics["unsafe_passes"] == 0, (seed, r.metrics["min_separation_m"])
     assert min(worst) >= bound, worst
+
+
+def test_the_papers_literal_ring_is_flagged_in_the_results_not_only_in_check() -> None:
+    """formation.phase_graph: topology settles into two clusters on the ring of four: two pairs share a point."""
+    from swarmctl.report.text import metrics_lines
+    from swarmctl.runtime.metrics import phase_groups
+
+    assert phase_groups(np.array([0.0, 0.01, np.pi, np.pi + 0.02])) == 2
+    assert phase_groups(np.array([0.0, np.pi / 2, np.pi, 3 * np.pi / 2])) == 4
+    assert phase_groups(np.array([0.0, 2 * np.pi - 0.01])) == 1  # across 0
+    literal = run_headless(mission("track", formation={"radius": 4, "phase_step": 0.05, "phase_graph": "topology"},
+                                   controller=PAPER_CONTROLLER))
+    m = literal.metrics
+    assert m["phase_groups"] == 2 and m["unsafe_passes"] >= 1
+    assert any("the phases ended in 2 groups for 4 vehicles" in line for line in metrics_lines(m))
+    assert run_headless(mission("track")).metrics["phase_groups"] == 4
