@@ -212,7 +212,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     result = tune(args.mission, objective=args.objective, budget=args.budget, seeds=args.seeds,
                   workers=args.workers, max_accel=args.max_accel, validate=args.validate, seed=args.seed,
-                  profile_out=profile, progress=progress)
+                  profile_out=profile, progress=progress, engine=args.engine, scheduler=args.scheduler)
     for line in report_lines(result):
         print(line)
     if not result.improved:
@@ -637,7 +637,14 @@ def parser() -> argparse.ArgumentParser:
                     help="candidates to fly, each over --seeds seeds (default 60)")
     tu.add_argument("--seeds", type=_count, default=5, metavar="N",
                     help="seeds per candidate, from the mission's seed on (default 5)")
-    tu.add_argument("--workers", type=_count, default=1, metavar="N", help="local processes (default 1)")
+    tu.add_argument("--workers", type=_count, default=1, metavar="N",
+                    help="local processes, or the LocalCluster's with --engine dask (default 1)")
+    tu.add_argument("--engine", choices=("local", "dask"), default="local",
+                    help="where the candidates' runs go: local processes (default) or a Dask cluster, as for "
+                         "swarmctl sweep (docs/sweeps.md)")
+    tu.add_argument("--scheduler", metavar="ADDR",
+                    help="with --engine dask: an existing scheduler (its workers need swarmctl and the mission "
+                         "at the same path); else a LocalCluster of --workers on 127.0.0.1")
     tu.add_argument("--max-accel", type=_positive_float, metavar="A",
                     help="tune for the mission's vehicle profile with max_accel A m/s^2 (the profile with it is "
                          "written next to --out as <out>-profile.yaml, and the tuned mission names it)")

@@ -349,10 +349,12 @@ def _latin_hypercube(n: int, d: int, rng: np.random.Generator) -> np.ndarray:
 
 def tune(mission: str | os.PathLike[str], *, objective: str = "settle", budget: int = 60, seeds: int = 5,
          workers: int = 1, max_accel: float | None = None, validate: int = 0, seed: int | None = None,
-         profile_out: Path | None = None, progress: Callable[[int, int, Candidate], None] | None = None
-         ) -> TuneResult:
+         profile_out: Path | None = None, progress: Callable[[int, int, Candidate], None] | None = None,
+         engine: str = "local", scheduler: str | None = None) -> TuneResult:
     """Search the gains of ``mission`` (see the module's text); ``budget`` candidates over ``seeds`` seeds
-    (the mission's seed and those after it) on ``workers`` local processes.
+    (the mission's seed and those after it) on ``workers`` local processes, or on a Dask cluster
+    (``engine="dask"``: the scheduler at ``scheduler``, else a LocalCluster of ``workers``; its workers need the
+    mission, and with ``max_accel`` the temporary profile, at the same absolute paths: :class:`RunPool`).
 
     ``max_accel`` (m/s^2): tune for the mission's vehicle profile with this acceleration limit (every
     run flies a copy of the profile with it, written to ``profile_out`` when given). ``validate``: fly the
@@ -379,7 +381,8 @@ def tune(mission: str | os.PathLike[str], *, objective: str = "settle", budget: 
             extra["vehicles.profile"] = str(prof)
         # One load of the mission's own gains as a candidate: a bad key fails here, before any run.
         load_mission(path, overrides_for(raw, {**base.point(), **extra}, m.seed))
-        with RunPool(path, workers=workers) as pool:
+        where = path.resolve() if engine == "dask" else path
+        with RunPool(where, workers=workers, engine=engine, scheduler=scheduler) as pool:
             evaluate = _Evaluator(pool, raw, run_seeds, m.duration, extra)
             baseline = evaluate([base])[0]
             if baseline.failed:

@@ -93,3 +93,14 @@ def test_bad_input_is_one_line_naming_file_and_key_and_exit_2(tmp_path: Path) ->
         assert p.returncode == 2, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1 and text in p.stderr and "Traceback" not in p.stderr
     assert ROOT.is_dir()
+
+
+def test_tune_on_a_dask_cluster_finds_what_the_local_engine_finds(tmp_path: Path) -> None:
+    """--engine dask (a LocalCluster of two workers on loopback): the same candidates, scores and winner."""
+    short = tmp_path / "short.yaml"
+    short.write_text(TRACK.read_text().replace("duration: 150 ", "duration: 20  "))
+    local = tune(short, budget=5, seeds=1, workers=1)
+    remote = tune(short, budget=5, seeds=1, workers=2, engine="dask")
+    assert [c.evaluation.gains for c in remote.candidates] == [c.evaluation.gains for c in local.candidates]
+    assert [c.score for c in remote.candidates] == [c.score for c in local.candidates]
+    assert remote.best.evaluation.gains == local.best.evaluation.gains
