@@ -121,7 +121,9 @@ def test_four_agent_processes_fly_track_to_the_metrics_of_fly(swarm: Any, tmp_pa
 
 @pytest.mark.slow
 def test_a_killed_agent_leaves_its_vehicle_to_its_failsafes_and_the_others_re_form(swarm: Any) -> None:
-    s = swarm(duration=90.0)
+    # 120 s: the kill lands 30 s into the formation or somewhat later (the agents run on while we poll), and the
+    # three left need about 30 s to re-spread around the collision term; the tail (the last 30 s) starts after.
+    s = swarm(duration=120.0)
     deadline = time.monotonic() + 180
     while s.steps(3) < 300 and time.monotonic() < deadline:  # 30 s into the formation
         time.sleep(0.2)
@@ -133,7 +135,7 @@ def test_a_killed_agent_leaves_its_vehicle_to_its_failsafes_and_the_others_re_fo
     agents = m["agents"]
     assert not agents["3"]["finished"] and 300 <= agents["3"]["steps"] < 900
     for k in ("1", "2", "4"):
-        assert agents[k]["completed"] and agents[k]["steps"] == 900
+        assert agents[k]["completed"] and agents[k]["steps"] == 1200
         assert agents[k]["mesh"]["silent"] == [3]  # its neighbours, and vehicle 1 through its bypass edge
     run = s.run
     header = (run / "timeseries.csv").read_text().splitlines()[0].split(",")
@@ -142,6 +144,7 @@ def test_a_killed_agent_leaves_its_vehicle_to_its_failsafes_and_the_others_re_fo
     alive3 = table[:, col["v3_alive"]]
     killed = int(np.argmin(alive3 > 0.5))
     assert 300 <= killed < 900 and not alive3[killed:].any()
+    print(f"vehicle 3 killed at step {killed}")
     # Vehicle 3 failed safe on its own: PX4's offboard loss (Hold), then the lost ground link (Land).
     truth = np.load(run / "sitl" / "truth.npz")
     assert -truth["p"][-1, 2, 2] < 0.5, "vehicle 3 did not land"
