@@ -494,6 +494,18 @@ def _dashboard_args(p: argparse.ArgumentParser) -> None:
     _viewer_ports(g)  # type: ignore[arg-type]
 
 
+def _pool_args(p: argparse.ArgumentParser) -> None:
+    """--workers, --engine and --scheduler: where ``sweep`` and ``tune`` send their runs (swarmctl.sweep.RunPool)."""
+    p.add_argument("--workers", type=_count, default=1, metavar="N",
+                   help="local processes, or the LocalCluster's with --engine dask (default 1)")
+    p.add_argument("--engine", choices=("local", "dask"), default="local",
+                   help="where the runs go: local processes (default) or a Dask distributed cluster: the one at "
+                        "--scheduler, or a LocalCluster of --workers processes on 127.0.0.1 (docs/sweeps.md)")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="with --engine dask: an existing scheduler, e.g. tcp://host:8786 (its workers need "
+                        "swarmctl and the mission file at the same path); --workers is then ignored")
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="swarmctl",
@@ -602,17 +614,10 @@ def parser() -> argparse.ArgumentParser:
     sw.add_argument("--seeds", type=_count, default=10, metavar="N", help="seeds per grid point (default 10)")
     sw.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=V1,V2,...",
                     help="a mission key and the values to sweep, e.g. controller.kp=0.5,0.9,1.5 (repeatable)")
-    sw.add_argument("--workers", type=_count, default=1, metavar="N",
-                    help="local processes, or the LocalCluster's with --engine dask (default 1)")
     sw.add_argument("--transport", choices=("headless", "mavlink"), default="headless",
                     help="headless (swarmctl sim, default) or mavlink (swarmctl fly against the built-in emulator, "
                          "lockstep, each run on its own private ports)")
-    sw.add_argument("--engine", choices=("local", "dask"), default="local",
-                    help="where the runs go: local processes (default) or a Dask distributed cluster: the one at "
-                         "--scheduler, or a LocalCluster of --workers processes on 127.0.0.1 (docs/sweeps.md)")
-    sw.add_argument("--scheduler", metavar="ADDR",
-                    help="with --engine dask: an existing scheduler, e.g. tcp://host:8786 (its workers need "
-                         "swarmctl and the mission file at the same path); --workers is then ignored")
+    _pool_args(sw)
     sw.add_argument("--out", type=Path, metavar="DIR",
                     help="sweep directory (default sweeps/<mission>-<time>; an existing one is resumed)")
     sw.add_argument("--new-series", action="store_true",
@@ -637,14 +642,7 @@ def parser() -> argparse.ArgumentParser:
                     help="candidates to fly, each over --seeds seeds (default 60)")
     tu.add_argument("--seeds", type=_count, default=5, metavar="N",
                     help="seeds per candidate, from the mission's seed on (default 5)")
-    tu.add_argument("--workers", type=_count, default=1, metavar="N",
-                    help="local processes, or the LocalCluster's with --engine dask (default 1)")
-    tu.add_argument("--engine", choices=("local", "dask"), default="local",
-                    help="where the candidates' runs go: local processes (default) or a Dask cluster, as for "
-                         "swarmctl sweep (docs/sweeps.md)")
-    tu.add_argument("--scheduler", metavar="ADDR",
-                    help="with --engine dask: an existing scheduler (its workers need swarmctl and the mission "
-                         "at the same path); else a LocalCluster of --workers on 127.0.0.1")
+    _pool_args(tu)
     tu.add_argument("--max-accel", type=_positive_float, metavar="A",
                     help="tune for the mission's vehicle profile with max_accel A m/s^2 (the profile with it is "
                          "written next to --out as <out>-profile.yaml, and the tuned mission names it)")
