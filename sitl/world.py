@@ -7,6 +7,7 @@ The ground truth stays here; :meth:`World.sense` returns only sensor data.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +47,24 @@ class Draws:
     accel: FloatArray
     target_p: FloatArray
     target_v: FloatArray
+
+
+def noise_applied(mission: Mission, *, sensors_by: str, vehicles_by: str | None) -> dict[str, dict[str, Any]]:
+    """metrics.json's ``noise``: each of the mission's noise models and who applied it.
+
+    ``sensors_by`` applied the range and camera noise (std m); ``vehicles_by`` the odometry noise
+    (std m per step, on each displacement delta_i,k) and the process noise w (variance Q_i,
+    (m/s^2)^2), or None when the vehicles are real firmware: their odometry is their own estimator's
+    and their disturbances their simulator's, and the mission's figures were not applied (null).
+    """
+    s, q = mission.sensors, mission.world.process_noise
+    own = "autopilot"
+    return {
+        "odometry": {"std_m": s.odometry_noise if vehicles_by else None, "applied_by": vehicles_by or own},
+        "process": {"q": q if vehicles_by else None, "applied_by": vehicles_by or own},
+        "range": {"std_m": s.range_noise, "applied_by": sensors_by},
+        "camera": {"std_m": s.target_noise, "applied_by": sensors_by},
+    }
 
 
 class World:

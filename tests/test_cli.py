@@ -94,7 +94,7 @@ def test_sim_writes_the_run_directory(tmp_path, capsys):
         "target_velocity",
         "formation",
     }
-    assert {"final", "tail_mean", "tail_max", "settle_s"} == set(metrics["errors"]["tracking"])
+    assert {"final", "tail_mean", "tail_max", "settle_s", "settle_threshold"} == set(metrics["errors"]["tracking"])
     header = (out / "timeseries.csv").read_text().splitlines()[0].split(",")
     assert header[:3] == ["step", "t", "err_tracking"] and "v4_target_x" in header
     assert len((out / "timeseries.csv").read_text().splitlines()) == 201

@@ -453,6 +453,10 @@ class Emulator:
         yaw0 = None if config.spawn_yaw_deg is None else np.radians(np.asarray(config.spawn_yaw_deg))
         self.phys = PointMassSwarm(n, yaw0)
         self._vel_cmd = np.zeros((n, 3))
+        self._drift = np.zeros((n, 3))
+        """North/east/down m each vehicle's reported position is off by (its estimate's error: the sensor
+        provider's ``odometry_drift``); local position setpoints are taken in that reported frame."""
+        self._drifting = False
         self._limits_cache: Limits | None = None
         self._limits_version = -1
         self._loss_cache = np.zeros(n, dtype=np.int64)
@@ -2099,6 +2103,9 @@ class Emulator:
             return
         yaw, yaw_rate = setpoint[9], setpoint[10]
         if frame == MAV_FRAME_LOCAL_NED:
+            if self._drifting:  # a position in the frame the vehicle reports: where it is in truth
+                setpoint[0] -= float(self._drift[i, 0])
+                setpoint[1] -= float(self._drift[i, 1])
             self._sp[i] = setpoint  # position, velocity, acceleration, yaw, yaw rate in one row
             self.sp_time_us[i] = self._t_us
             return
@@ -2353,6 +2360,8 @@ class Emulator:
                 yaw = float(wrap_pi(np.array(heading + yaw)))
         if pos is not None and frame in ap.OFFSET_FRAMES:
             pos = [pos[k] + float(self.phys.p[i, k]) for k in range(3)]
+        elif pos is not None and self._drifting:  # a position in the frame the vehicle reports
+            pos = [pos[k] - float(self._drift[i, k]) for k in range(3)]
         now = self._t_us
         self.mode[i] = _OFFBOARD  # a setpoint ends a guided takeoff
         if kind == GuidedSub.POSITION:
@@ -2410,7 +2419,7 @@ class Emulator:
         for row in np.flatnonzero(self.ap[v] & (self.mode[v] == _OFFBOARD)).tolist():
             i = int(v[row])
             sub = int(self.g_sub[i])
-            pos = self.sp_pos[i] if sub <= GuidedSub.POSITION else np.zeros(3)
+            pos = self.sp_pos[i] + self._drift[i] if sub <= GuidedSub.POSITION else np.zeros(3)
             vel = self.sp_vel[i] if sub == GuidedSub.VELOCITY else np.zeros(3)
             acc = self.g_a[i] if sub >= GuidedSub.VELOCITY else np.zeros(3)
             mask = {GuidedSub.VELOCITY: ap.ECHO_VELOCITY, GuidedSub.ACCELERATION: ap.ECHO_ACCELERATION}.get(
@@ -2546,7 +2555,7 @@ class Emulator:
         ticks, now, quiet = _quiet_ticks(
             ph.p, ph.v, ph.yaw, ph.on_ground, controlled, frozen, pos, vel, acc, yaw, yaw_rate,
             limits.vel_xy, limits.vel_up, limits.vel_down, limits.acc_xy, limits.acc_up, limits.acc_down,
-            limits.pos_gain_xy, limits.pos_gain_z, limits.yaw_rate,
+            limits.pos_gain_xy, limits.pos_gain_z, limits.yaw_rate, ph.wind(),
             self._tick, self._t_us, self.period_us, self.substeps, max_ticks, self._min_due,
             self.armed, self.landed, self.contact_since_us, self.mode, _TAKEOFF, _RTL, _OFFBOARD,
             self.sp_time_us, self._loss_t_us(),
@@ -2588,10 +2597,11 @@ class Emulator:
         return self._after_tick(now)
 
     def _after_tick(self, now: int) -> bool:
-        """After the physics and rules of a tick: the due streams, and at a boundary the step's messages."""
+        """After the physics and rules of a tick: at a boundary the step's checks and sensor frame, then
+        the due streams (reporting the frame's drift from this step on), then the step's messages."""
         self._derived_dirty = self._status_dirty = True  # recomputed when an encoder needs them
-        self._emit_due_streams(now)
         boundary = self._tick % self.substeps == 0
+        frame = None
         if boundary:
             self._step += 1
             if self._ap_stage < 3:
@@ -2599,11 +2609,22 @@ class Emulator:
             if self._any_gcs or self._bat_watch or self._fence_version != self.params.version or self._fence_on:
                 self._step_checks(now)
             if self.sensors is not None:
-                self._emit_sensors(self.sensors.sense(self._step, self.phys.p + self.spawn))
-            if self.config.clock is ClockMode.LOCKSTEP:
-                self._emit_swarm_step(self._api_index)
+                frame = self.sensors.sense(self._step, self.phys.p + self.spawn)
+                self._apply_vehicle_noise(frame)
+        self._emit_due_streams(now)
+        if frame is not None:
+            self._emit_sensors(frame)
+        if boundary and self.config.clock is ClockMode.LOCKSTEP:
+            self._emit_swarm_step(self._api_index)
         self._flush()
         return boundary
+
+    def _apply_vehicle_noise(self, frame: SwarmSensorFrame) -> None:
+        """Take a frame's odometry drift and disturbance (:class:`SwarmSensorFrame`) from this step on."""
+        if frame.odometry_drift is not None:
+            self._drift[:, :2] = frame.odometry_drift
+            self._drifting = True
+        self.phys.disturbance = frame.disturbance
 
     def _update_state_machine(self, now: int) -> None:
         # Each block runs only when a vehicle could be affected, so a steady formation flight costs a
@@ -3273,7 +3294,7 @@ class Emulator:
         # time_boot_ms (u4), then x, y, z, vx, vy, vz (f4): the floats as two block copies of a float32 view
         # (the same float64 -> float32 rounding as field by field; this stream runs every step).
         f = r.view(np.float32).reshape(len(v), 7)
-        f[:, 1:4] = self.phys.p[v]
+        f[:, 1:4] = self.phys.p[v] + self._drift[v] if self._drifting else self.phys.p[v]
         f[:, 4:7] = self.phys.v[v]
         r["time_boot_ms"] = self._time_boot_ms()
         return r
@@ -3315,7 +3336,7 @@ class Emulator:
 
     def _enc_odometry(self, v: np.ndarray) -> np.ndarray:
         r = self._rows("ODOMETRY", len(v))
-        p, vel = self.phys.p[v], self.phys.v[v]
+        p, vel = self.phys.p[v] + self._drift[v], self.phys.v[v]
         r["time_usec"] = self._t_us
         r["frame_id"] = 1  # MAV_FRAME_LOCAL_NED
         r["child_frame_id"] = 1  # velocity in NED, as PX4 copies from EKF2
@@ -3412,7 +3433,7 @@ class Emulator:
 
     def _enc_position_target_local_ned(self, v: np.ndarray) -> np.ndarray:
         r = self._rows("POSITION_TARGET_LOCAL_NED", len(v))
-        pos, vel, acc = self._ctl_pos[v], self._vel_cmd[v], self._ctl_acc[v]
+        pos, vel, acc = self._ctl_pos[v] + self._drift[v], self._vel_cmd[v], self._ctl_acc[v]  # the reported frame
         yaw, yaw_rate = self._ctl_yaw[v], self._ctl_yaw_rate[v]
         r["time_boot_ms"] = self._time_boot_ms()
         mask = np.zeros(len(v), dtype=np.int64)

@@ -83,6 +83,10 @@ class PointMassSwarm:
         self.yaw = np.zeros(n) if yaw is None else wrap_pi(np.asarray(yaw, dtype=np.float64).copy())
         self.yaw_rate = np.zeros(n)
         self.on_ground = np.ones(n, dtype=bool)
+        self.disturbance: np.ndarray | None = None
+        """(n, 2) north/east m/s^2 added to a flying vehicle's acceleration, held until changed (None: none);
+        it is not part of ``a``, the controller's acceleration."""
+        self._calm = np.zeros((n, 2))
         if self._kernel is not None:
             self._warm_up()
 
@@ -155,6 +159,8 @@ class PointMassSwarm:
         acc[hold, :] = 0.0
 
         v = self.v + acc * dt
+        if self.disturbance is not None:
+            v[:, :2] += np.where((controlled & ~hold)[:, None], self.disturbance * dt, 0.0)
         v[hold, :] = 0.0
         # Speed limits apply to powered flight only (a free fall is not limited).
         limited = _limit_xy(v, np.where(controlled, limits.vel_xy * 1.001, np.inf))
@@ -195,9 +201,13 @@ class PointMassSwarm:
         self._kernel(self.p, self.v, self.yaw, self.on_ground, float(dt), controlled, frozen, pos_sp, vel_sp,
                      acc_sp, yaw_sp, yaw_rate_sp, limits.vel_xy, limits.vel_up, limits.vel_down,
                      limits.acc_xy, limits.acc_up, limits.acc_down, limits.pos_gain_xy, limits.pos_gain_z,
-                     limits.yaw_rate, p, v, a, yaw, rate, ground, vel_cmd)
+                     limits.yaw_rate, self.wind(), p, v, a, yaw, rate, ground, vel_cmd)
         self.p, self.v, self.a, self.yaw, self.yaw_rate, self.on_ground = p, v, a, yaw, rate, ground
         return vel_cmd
+
+    def wind(self) -> np.ndarray:
+        """:attr:`disturbance` as the compiled kernels take it: (n, 2), zeros for none."""
+        return self._calm if self.disturbance is None else self.disturbance
 
     def attitude(self) -> tuple[np.ndarray, np.ndarray]:
         """Roll and pitch (rad) a multicopter needs for the current acceleration (zero at rest)."""

@@ -71,6 +71,7 @@ def step_kernel(
     gain_xy,
     gain_z,
     yaw_rate_max,
+    dist,
     p_out,
     v_out,
     a_out,
@@ -79,7 +80,8 @@ def step_kernel(
     ground_out,
     vel_cmd_out,
 ):  # pragma: no cover - compiled
-    """One tick for every vehicle; writes the new state into the ``*_out`` arrays (same shapes)."""
+    """One tick for every vehicle; writes the new state into the ``*_out`` arrays (same shapes). ``dist`` (n, 2)
+    is the horizontal disturbance added to a flying vehicle's acceleration, m/s^2."""
     n = p.shape[0]
     for i in range(n):
         # ---- control(): position -> velocity -> acceleration, per axis
@@ -122,6 +124,9 @@ def step_kernel(
         nv = np.empty(3)
         for k in range(3):
             nv[k] = 0.0 if hold else v[i, k] + acc[k] * dt
+        if controlled[i] and not hold:
+            nv[0] += dist[i, 0] * dt
+            nv[1] += dist[i, 1] * dt
         limit = vel_xy[i] * 1.001 if controlled[i] else np.inf
         s = _scale(nv[0], nv[1], limit)
         nv[0] *= s
@@ -205,6 +210,7 @@ def quiet_ticks(
     gain_xy,
     gain_z,
     yaw_rate_max,
+    dist,
     tick0,
     t_us0,
     period_us,
@@ -265,6 +271,7 @@ def quiet_ticks(
             gain_xy,
             gain_z,
             yaw_rate_max,
+            dist,
             p_out,
             v_out,
             a_out,

@@ -143,6 +143,11 @@ class SwarmSensorFrame:
     (m, NaN if unknown). ``proximity`` (n, M, 2), if given, holds vehicle i's sensed points as vectors
     from the vehicle to each point (north, east, m; NaN rows: nothing), as ``sitl.sensors.proximity``;
     it goes out as one OBSTACLE_DISTANCE per vehicle with ``proximity_reach`` (m) as its range.
+
+    Two optional parts act on the vehicles rather than their swarm sensors, from this step on:
+    ``odometry_drift`` (n, 2), north/east m, is added to every position the vehicle reports (its
+    estimate's accumulated error: LOCAL_POSITION_NED, ODOMETRY), and ``disturbance`` (n, 2),
+    north/east m/s^2, is added to an airborne vehicle's acceleration (process noise w).
     """
 
     ranges: Sequence[Sequence[RangeMeasurement]]
@@ -151,6 +156,8 @@ class SwarmSensorFrame:
     target_std: np.ndarray
     proximity: np.ndarray | None = None
     proximity_reach: float = 0.0
+    odometry_drift: np.ndarray | None = None
+    disturbance: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.ranges)
@@ -164,6 +171,10 @@ class SwarmSensorFrame:
                 raise ValueError(f"proximity must be ({n}, M, 2), got {shape}")
             if not 0.0 < self.proximity_reach <= MAX_REACH_M:
                 raise ValueError(f"proximity_reach must be in (0, {MAX_REACH_M}] m, got {self.proximity_reach}")
+        for name in ("odometry_drift", "disturbance"):
+            value = getattr(self, name)
+            if value is not None and (value.shape != (n, 2) or not np.isfinite(value).all()):
+                raise ValueError(f"{name} must be finite and ({n}, 2), got {value.shape}")
 
     @staticmethod
     def empty(n: int) -> SwarmSensorFrame:

@@ -12,7 +12,10 @@ The mission clock (target motion, occlusion windows, faults) starts at the first
 every vehicle is armed in Offboard, i.e. when the swarm takes control; until then the target waits at
 its initial position. From that step on, the noise comes from the same generators, in the same order,
 as a headless run of the mission with the same seed (:func:`swarmctl.runtime.sim.seeds`), so a lockstep
-flight sees the headless run's range and camera noise.
+flight sees the headless run's noise: range and camera noise in the sensor messages, and (unless
+``vehicle_noise`` is off, as for real autopilots) the odometry noise as a drift of the reported position
+and the process noise as a disturbance of the vehicle (``SwarmSensorFrame.odometry_drift``,
+``disturbance``).
 
 With a collision term in the mission (``controller.collision``) every frame also carries the proximity
 sensor of :class:`sitl.world.World`: ``sitl.sensors.proximity`` of the true positions with reach
@@ -30,6 +33,7 @@ on its own failsafes, ``low_battery`` sets its battery (:meth:`Emulator.set_batt
 from __future__ import annotations
 
 import copy
+import json
 import os
 from pathlib import Path
 from typing import Any, Protocol
@@ -43,6 +47,7 @@ from sitl.mavlink.config import ClockMode, EmulatorConfig, Geofence, PortLayout,
 from sitl.mavlink.px4 import MODE_INDEX, MODES, Mode
 from sitl.mavlink.sensing import RangeTable, SwarmSensorFrame, obstacle_distances
 from sitl.target import Target
+from sitl.world import noise_applied
 from swarmctl.config.mission import Mission
 from swarmctl.config.vehicle import VehicleProfile as Airframe
 from swarmctl.runtime.sim import seeds
@@ -123,7 +128,8 @@ class WorldSensors:
         World; else no proximity sensor), a positive value always sends it, 0 never.
     """
 
-    def __init__(self, mission: Mission, airframe: Airframe, proximity_reach: float | None = None) -> None:
+    def __init__(self, mission: Mission, airframe: Airframe, proximity_reach: float | None = None, *,
+                 vehicle_noise: bool = True) -> None:
         self.mission = mission
         if proximity_reach is None:  # as World: the sensor sees twice as far as d_safe
             col = mission.controller.collision
@@ -135,7 +141,7 @@ class WorldSensors:
         self.n = mission.vehicles.count
         self.period_s = mission.period
         # The same split as World: (dynamics, sensing, target, setup) from the world generator.
-        _, self._rng_sense, rng_target, rng_setup = seeds(mission.seed)[0].spawn(4)
+        self._rng_dyn, self._rng_sense, rng_target, rng_setup = seeds(mission.seed)[0].spawn(4)
         self._rng_idle = rng_setup.spawn(1)[0]  # noise before the mission starts: leaves the others untouched
         self.target = Target(mission.target, mission.period, rng_target)
         self.faults = Faults(mission, fault_rng(mission.seed))
@@ -160,6 +166,14 @@ class WorldSensors:
         self._cut = np.zeros((self.n, 2), dtype=bool)  # (up, down) applied to the emulator
         self._battery = np.full(self.n, np.nan)  # per cent applied to the emulator (NaN: untouched)
         self._no_status = (np.full(self.n, _UNKNOWN_MODE, dtype=np.int64), np.zeros(self.n, dtype=bool))
+        self.vehicle_noise = vehicle_noise
+        """Whether the frames carry the odometry drift and process noise (an emulator applies them; a real
+        autopilot, fed by :mod:`swarmctl.truth`, has its own)."""
+        self.noise = noise_applied(mission, sensors_by="emulator" if vehicle_noise else "sensor bridge",
+                                   vehicles_by="emulator" if vehicle_noise else None)
+        """metrics.json's ``noise`` for a flight in this world (:func:`sitl.world.noise_applied`)."""
+        self._drift = np.zeros((self.n, 2))
+        self._sqrt_q = float(np.sqrt(mission.world.process_noise))
 
     def attach(self, emulator: _Vehicles) -> None:
         """Read modes and velocities from ``emulator``; without it the mission starts at the first period."""
@@ -210,9 +224,16 @@ class WorldSensors:
             self.target.step()
         s = self.mission.sensors
         rng = self._rng_sense if k >= 0 else self._rng_idle
-        # One draw per step, shaped as World.sense's (its odometry columns stay unused: the
-        # autopilot's odometry is the emulator's exact state).
+        # One draw per step, shaped as World.sense's: odometry (2), camera (2), ranges.
         noise = rng.standard_normal((self.n, 4 + self._primary_slots))
+        drift = disturbance = None
+        if self.vehicle_noise and k >= 0:
+            # World.sense adds the odometry noise to each displacement: the reported position carries
+            # their sum, so that two consecutive reports differ by the headless delta_i,k.
+            self._drift += s.odometry_noise * noise[:, 0:2]
+            drift = self._drift.copy()
+            if self._sqrt_q > 0.0:  # World.step's draw of w for this period, from the same stream
+                disturbance = self._rng_dyn.normal(0.0, self._sqrt_q, (self.n, 2))
         p = np.ascontiguousarray(positions_world, dtype=np.float64)
         xy = p[:, :2]
         p3 = p * _ALTITUDE_UP  # altitude up, as World.position3 (only differences of it matter)
@@ -269,15 +290,18 @@ class WorldSensors:
             target_std=self._target_std,
             proximity=prox,
             proximity_reach=reach or 0.0,
+            odometry_drift=drift,
+            disturbance=disturbance,
         )
 
     def truth(self) -> dict[str, np.ndarray]:
         """Per emulator step: ``step`` (S,), ``mission_step`` (S,; -1 before the start), ``p``/``v`` (S, n, 3)
         world NED m and m/s, ``p0``/``v0`` (S, 2) target world x/y, ``visible`` (S, n), ``mode`` (S, n)
         codes into ``mode_names`` (e.g. ``mode_names[mode[s, i]] == "HOLD"``) and ``armed`` (S, n), read
-        at the step boundary after the step's failsafes."""
+        at the step boundary after the step's failsafes; ``noise`` (0-d str) the JSON of :attr:`noise`."""
         n = self.n
         names = np.array(MODE_NAMES)
+        noise = np.array(json.dumps(self.noise))  # a str array: read back without pickle
         if not self._rows:
             return {
                 "step": np.zeros(0, dtype=np.int64),
@@ -290,6 +314,7 @@ class WorldSensors:
                 "mode": np.zeros((0, n), dtype=np.int64),
                 "armed": np.zeros((0, n), dtype=bool),
                 "mode_names": names,
+                "noise": noise,
             }
         cols = list(zip(*self._rows, strict=True))
         p = np.stack(cols[2])
@@ -305,6 +330,7 @@ class WorldSensors:
             "mode": np.stack(cols[7]).astype(np.int64),
             "armed": np.stack(cols[8]),
             "mode_names": names,
+            "noise": noise,
         }
 
     def save_truth(self, path: Path) -> None:
@@ -319,3 +345,8 @@ def load_truth(path: Path) -> dict[str, np.ndarray]:
     """Read a file written by :meth:`WorldSensors.save_truth`."""
     with np.load(path) as data:
         return {k: data[k] for k in data.files}
+
+
+def truth_noise(truth: dict[str, np.ndarray]) -> dict[str, Any] | None:
+    """The ``noise`` of a truth (:attr:`WorldSensors.noise`), None in a file written before it was kept."""
+    return json.loads(str(truth["noise"])) if "noise" in truth else None

@@ -600,7 +600,33 @@ class Mission(Section):
         return np.broadcast_to(np.asarray(alt, dtype=float), (self.vehicles.count,)).copy()
 
     def settle_threshold(self) -> float:
+        """m: ``metrics.settle_threshold``, else 0.1 rho (the estimation series' threshold)."""
         return self.metrics.settle_threshold or 0.1 * self.formation.radius
+
+    def target_accel_bound(self) -> float | None:
+        """U_0, m/s^2: the largest ||u_0,k|| of the target's motion (0 at constant velocity, v^2 / r on a
+        circle); None for waypoints, whose corners turn the velocity within one step (no bound)."""
+        motion = self.target.motion
+        if isinstance(motion, ConstantVelocity):
+            return 0.0
+        if isinstance(motion, RotatingAcceleration):
+            return motion.magnitude
+        if isinstance(motion, Circle):
+            return motion.speed**2 / motion.radius
+        return None
+
+    def lag_bound(self) -> float | None:
+        """m: Theorem 3's ultimate bound T U_0 / (1 - sigma_max) for this mission's gains, graph and target
+        (eta = 0: the settle threshold stands for the noise); None when U_0 is unknown."""
+        u0 = self.target_accel_bound()
+        if u0 is None:
+            return None
+        if u0 == 0.0:
+            return 0.0
+        c = self.controller
+        eig = graph.eigenvalues_f(self.adjacency(), self.target_weights())
+        radius = graph.theorem2(c.kp, c.kv, self.period, c.u_max, eig).spectral_radius
+        return graph.theorem3_bound(radius, self.period, u0)
 
     def consensus_gain(self) -> float:
         """epsilon of the DKF's consensus: ``estimator.dkf.consensus_gain``, else CONSENSUS_BUDGET over

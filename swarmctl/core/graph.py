@@ -238,6 +238,15 @@ class GainCheck:
     """The exact upper bound 2 / (lambda_n T) + k_p T / 2 from the same Routh conditions (s_i = 1)."""
 
 
+def theorem3_bound(spectral_radius: float, period_s: float, u0: float, eta: float = 0.0) -> float:
+    """Theorem 3's ultimate bound (eta + T U_0) / (1 - sigma_max) on the tracking error ||e_k||_inf, m, for a
+    target whose input stays below U_0 (m/s^2); ``eta`` bounds the estimation error's share. sigma_max is
+    the linear error dynamics' :attr:`GainCheck.spectral_radius`; inf when it is not below 1."""
+    if not spectral_radius < 1.0:
+        return float("inf")
+    return (eta + period_s * u0) / (1.0 - spectral_radius)
+
+
 def theorem2(kp: float, kv: float, period_s: float, u_trac: float, eigenvalues: FloatArray) -> GainCheck:
     """Check the gains against Theorem 2 (eq. ``kpkv``) for the eigenvalues of L_f."""
     lam_n = float(np.max(eigenvalues))

@@ -257,18 +257,25 @@ def _settle(metrics: dict[str, Any], name: str) -> float | None:
     return None if s is None else float(s)
 
 
+def _threshold(metrics: dict[str, Any], name: str, default: float) -> float:
+    """The series' settle threshold of metrics.json (with a varying target's lag), else ``default``."""
+    errors = metrics.get("errors") or {}
+    value = errors.get(name, {}).get("settle_threshold")
+    return default if value is None else float(value)
+
+
 def errors_figure(run: RunData) -> Figure:
     """The five paper errors over mission time, s (1600 x 1000 px): see :func:`render_figures`."""
     fig = _new_figure(ERRORS_SIZE_PX)
     m = run.loaded.mission
     axes = fig.subplots(len(SERIES), 1, sharex=True)
     intervals = occlusion_intervals(run)
-    threshold = m.settle_threshold()
     series = run.series
     for k, (ax, name) in enumerate(zip(axes, SERIES, strict=True)):
         _shade(ax, intervals, "occlusion" if k == 0 else None)
         ax.plot(run.t, series[name], color=vehicle_colour(0), lw=1.2)
-        ax.axhline(threshold, color="k", ls=":", lw=1, label=f"settle threshold {threshold:g}")
+        threshold = _threshold(run.metrics, name, m.settle_threshold())
+        ax.axhline(threshold, color="k", ls=":", lw=1, label=f"settle threshold {threshold:.3g}")
         s = _settle(run.metrics, name)
         if s is not None:
             ax.axvline(s, color=vehicle_colour(2), ls="--", lw=1.2, label=f"settled at {s:.1f} s")
@@ -314,7 +321,6 @@ def render_comparison(runs: list[RunData], labels: list[str], out_path: Path) ->
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig = _new_figure(ERRORS_SIZE_PX)
     axes = fig.subplots(len(SERIES), 1, sharex=True)
-    thresholds = sorted({r.loaded.mission.settle_threshold() for r in runs})
     t_end = max((float(r.t[-1]) for r in runs if r.steps), default=None)
     for ax, name in zip(axes, SERIES, strict=True):
         for j, (run, label) in enumerate(zip(runs, labels, strict=True)):
@@ -324,7 +330,7 @@ def render_comparison(runs: list[RunData], labels: list[str], out_path: Path) ->
             s = _settle(run.metrics, name)
             if s is not None:
                 ax.axvline(s, color=c, ls="--", lw=1)
-        for thr in thresholds:
+        for thr in sorted({_threshold(r.metrics, name, r.loaded.mission.settle_threshold()) for r in runs}):
             ax.axhline(thr, color="k", ls=":", lw=1)
         ax.set_ylabel(SYMBOLS[name])
         ax.set_ylim(bottom=0)

@@ -142,6 +142,24 @@ def _closest(m: dict[str, Any]) -> str:
     return text
 
 
+def noise_line(noise: dict[str, Any]) -> str:
+    """One line of which noise models a run applied, and who applied them (metrics.json's ``noise``)."""
+    figures = {"odometry": ("std_m", "m per step"), "process": ("q", "(m/s^2)^2"), "range": ("std_m", "m"),
+               "camera": ("std_m", "m")}
+    by: dict[str, list[str]] = {}
+    own = []
+    for name, (key, unit) in figures.items():
+        entry = noise.get(name) or {}
+        if entry.get(key) is None:
+            own.append(name)
+        else:
+            by.setdefault(entry.get("applied_by", "?"), []).append(f"{name} {entry[key]:g} {unit}")
+    parts = [f"{', '.join(items)} (by the {who})" for who, items in by.items()]
+    if own:
+        parts.append(f"{' and '.join(own)} noise: the autopilot's own, not the mission's")
+    return "noise: " + "; ".join(parts)
+
+
 def metrics_lines(metrics: dict[str, Any]) -> list[str]:
     """A one-screen summary of metrics.json."""
     m = metrics
@@ -160,6 +178,8 @@ def metrics_lines(metrics: dict[str, Any]) -> list[str]:
         f"min separation {_closest(m)} (tail {m['tail_min_separation_m']:.3f} m), "
         f"phase spread error {m['phase_spread_error_rad']:.2e} rad, occluded steps {m['occluded_steps']}"
     )
+    if m.get("noise"):
+        lines.append(noise_line(m["noise"]))
     if m.get("unsafe_passes"):
         lines.append(f"error: unsafe: {m['unsafe_passes']} pass(es) closer than safety.min_separation "
                      f"{m['min_separation_limit_m']:g} m, the closest {_closest(m)}; see events.jsonl")
@@ -185,6 +205,8 @@ def fly_lines(metrics: dict[str, Any]) -> list[str]:
     else:
         lines = [f"{m['mission']}: {m['vehicles']} vehicles, {m['duration_s']:g} s of formation, "
                  f"{m['transport']}, seed {m['seed']} (no ground truth: errors need the world's positions)"]
+        if m.get("noise"):
+            lines.append(noise_line(m["noise"]))
     status = "completed" if f["completed"] else ("interrupted" if f["interrupted"] else "FAILED")
     lines.append(f"flight {status} ({f['phase']}): {f['sim_s']:.1f} s flown in {f['wall_s']:.3g} s wall"
                  + (f" ({f['realtime_factor']:.3g}x)" if f.get("realtime_factor") else "")

@@ -137,7 +137,7 @@ def partial_metrics(loaded: LoadedMission, columns: dict[str, FloatArray]) -> di
     known = steps > 0 and bool(np.isfinite(series["tracking"]).any())
     summary: dict[str, Any] = (
         summarize(series, tail_fraction=m.metrics.tail_fraction, settle_threshold=m.settle_threshold(),
-                  period_s=m.period)
+                  period_s=m.period, lag_m=m.lag_bound())
         if known
         else {"errors": None, "min_separation_m": None, "tail_min_separation_m": None}
     )

@@ -515,7 +515,7 @@ def merge_parts(run_dir: Path, loaded: LoadedMission, truth_path: Path | None = 
     Steps are aligned by their formation step k (the start barrier began every agent's step 0 at the
     same flight time); an agent that stopped early (killed) counts as lost from its last step on.
     """
-    from sitl.mavlink.world_sensors import load_truth
+    from sitl.mavlink.world_sensors import load_truth, truth_noise
 
     from ..rundir.writer import RunWriter
     from .fly import _fill_truth
@@ -553,14 +553,17 @@ def merge_parts(run_dir: Path, loaded: LoadedMission, truth_path: Path | None = 
     rec.count = steps
     agents.state = dataclasses.replace(agents.state, theta=theta)
     truth_path = truth_path or run_dir / "sitl" / "truth.npz"
-    truth = {"ground_truth": False}
+    truth: dict[str, Any] = {"ground_truth": False}
+    noise = None
     if truth_path.is_file() and steps:
         # Every agent's vehicle is on the emulator's clock: the epoch of step k is the same for all.
-        truth = _fill_truth(agents, load_truth(truth_path), epochs.tolist(), int(round(m.period * 1e6)))
+        world = load_truth(truth_path)
+        truth = _fill_truth(agents, world, epochs.tolist(), int(round(m.period * 1e6)))
+        noise = truth_noise(world)
     walls = rec.arrays["wall"][:steps]
     wall_s = float(np.nanmax(walls) - np.nanmin(walls)) if steps and np.isfinite(walls).any() else 0.0
     metrics, series, arrays, monitor = run_metrics(loaded, agents, transport="mavlink-agents", wall_s=wall_s,
-                                                   ground_truth=truth["ground_truth"])
+                                                   ground_truth=truth["ground_truth"], noise=noise)
     metrics["ground_truth"] = truth.pop("ground_truth")
     metrics["agents"] = {str(i + 1): docs.get(i, {"missing": True}) for i in range(n)}
     metrics["flight"] = {"completed": all(d.get("completed") for d in docs.values()) and len(docs) == n,

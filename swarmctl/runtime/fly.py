@@ -1168,14 +1168,18 @@ def run_fly(
     interrupted = stop.is_set()
 
     truth_info: dict[str, Any] = {"ground_truth": False}
+    noise = None
     if child is not None and child.truth_path.exists():
-        from sitl.mavlink.world_sensors import load_truth
+        from sitl.mavlink.world_sensors import load_truth, truth_noise
 
-        truth_info = _fill_truth(agents, load_truth(child.truth_path), formation.epochs, formation.period_us)
+        truth = load_truth(child.truth_path)
+        truth_info = _fill_truth(agents, truth, formation.epochs, formation.period_us)
+        noise = truth_noise(truth)
     elif bridge is not None:
         truth = bridge.truth()
         bridge.save_truth(work / "truth.npz")  # copied into the run directory below
         truth_info = _fill_truth(agents, truth, formation.epochs, formation.period_us)
+        noise = bridge.sensors.noise
         truth_info["sensor_bridge"] = {"source": m.sensors.source, "ticks": bridge.k, "skipped": bridge.skipped,
                                        "messages": bridge.sent}
     if run_dir is not None:
@@ -1185,7 +1189,8 @@ def run_fly(
     formation_wall = formation.wall_end - formation.wall_start if steps else 0.0
     transport = "crazyflie-realtime" if cflib else "mavlink-realtime" if realtime else "mavlink-lockstep"
     metrics, series, arrays, monitor = run_metrics(
-        loaded, agents, transport=transport, wall_s=formation_wall, ground_truth=truth_info["ground_truth"]
+        loaded, agents, transport=transport, wall_s=formation_wall, ground_truth=truth_info["ground_truth"],
+        noise=noise,
     )
     # The live monitor sent its events as they happened; the separation's need the truth, known only now.
     events = _merge_events(flight, out.monitor + [ev for ev in monitor if ev["event"] == "unsafe"], formation)

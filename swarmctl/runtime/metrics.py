@@ -228,32 +228,46 @@ def separation_safety(a: dict[str, FloatArray], separation: FloatArray, limit_m:
     return figures, events
 
 
-def settle_time(series: FloatArray, threshold: float, period_s: float) -> float | None:
-    """Earliest time (s) after which ``series`` stays below ``threshold``; None if it never does."""
+LAGGING = ("tracking", "formation")
+"""The series a varying target holds away from zero (Theorem 3): their settle threshold adds its lag."""
+
+
+def settle_time(series: FloatArray, threshold: float, period_s: float, hold_steps: int = 0) -> float | None:
+    """Earliest time (s) after which ``series`` stays below ``threshold`` to its end; None if it never does,
+    or only for the last ``hold_steps`` steps (a stretch too short to call settled: the tail window)."""
     above = np.flatnonzero(series >= threshold)
     if above.size == 0:
         return 0.0
     last = int(above[-1])
-    return None if last + 1 >= series.shape[0] else round((last + 1) * period_s, 6)
+    return None if last + 1 > series.shape[0] - max(hold_steps, 1) else round((last + 1) * period_s, 6)
 
 
 def summarize(series: dict[str, FloatArray], *, tail_fraction: float, settle_threshold: float,
-              period_s: float) -> dict[str, Any]:
-    """The ``errors`` block and separation figures of metrics.json."""
+              period_s: float, lag_m: float | None = 0.0) -> dict[str, Any]:
+    """The ``errors`` block and separation figures of metrics.json.
+
+    Each series settles below ``settle_threshold`` (m, m/s for the target velocity), the :data:`LAGGING`
+    ones below it plus ``lag_m``, the target's lag (m; :meth:`Mission.lag_bound`, None: unknown, 0
+    added), and must stay there for at least the tail window.
+    """
     steps = series["tracking"].shape[0]
-    tail = slice(max(0, steps - max(1, int(round(tail_fraction * steps)))), steps)
+    tail_steps = max(1, int(round(tail_fraction * steps)))
+    tail = slice(max(0, steps - tail_steps), steps)
     errors = {}
     for name in SERIES:
         s = series[name]
+        threshold = settle_threshold + ((lag_m or 0.0) if name in LAGGING else 0.0)
         errors[name] = {
             "final": float(s[-1]),
             "tail_mean": float(s[tail].mean()),
             "tail_max": float(s[tail].max()),
-            "settle_s": settle_time(s, settle_threshold, period_s),
+            "settle_s": settle_time(s, threshold, period_s, tail_steps),
+            "settle_threshold": round(threshold, 6),
         }
     sep = series["min_separation"]
     return {
         "errors": errors,
+        "lag_bound_m": None if lag_m is None else round(lag_m, 6),
         "min_separation_m": float(sep.min()),
         "tail_min_separation_m": float(sep[tail].min()),
     }

@@ -201,11 +201,14 @@ class SwarmAgents:
 
 
 def run_metrics(
-    loaded: LoadedMission, agents: SwarmAgents, *, transport: str, wall_s: float, ground_truth: bool = True
+    loaded: LoadedMission, agents: SwarmAgents, *, transport: str, wall_s: float, ground_truth: bool = True,
+    noise: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], dict[str, np.ndarray], dict[str, np.ndarray], list[dict[str, Any]]]:
     """The metrics document, error series, recorded arrays and monitor events of the recorded steps.
 
     Without ``ground_truth`` (real vehicles) the error figures are None: they need the true positions.
+    ``noise`` is the world's account of the noise models it applied (:func:`sitl.world.noise_applied`;
+    None: not known).
     """
     m = loaded.mission
     steps = agents.rec.count
@@ -219,6 +222,7 @@ def run_metrics(
             series,
             tail_fraction=m.metrics.tail_fraction,
             settle_threshold=m.settle_threshold(),
+            lag_m=m.lag_bound(),
             period_s=m.period,
         )
         safety, unsafe = mx.separation_safety(arrays, series["min_separation"], loaded.separation_limit(), m.period)
@@ -241,6 +245,7 @@ def run_metrics(
         "engine": agents.engine_name,
         "wall_s": round(wall_s, 6),
         "realtime_factor": round(sim_s / max(wall_s, 1e-9), 3),
+        "noise": noise,
         **summary,
         "phase_spread_error_rad": spread_error(agents.state.theta),
         "phase_groups": mx.phase_groups(agents.state.theta),

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl.world import World
+from sitl.world import World, noise_applied
 
 from ..config.loader import LoadedMission
 from ..config.mission import MAVLINK_ONLY
@@ -111,7 +111,9 @@ def run_headless(loaded: LoadedMission, run_dir: Path | None = None, *, override
                 progress(k, steps, float(np.hypot(e_t[0], e_t[1])))
             k += 1
         wall = time.perf_counter() - start
-        metrics, series, arrays, events = run_metrics(loaded, agents, transport="headless", wall_s=wall)
+        metrics, series, arrays, events = run_metrics(
+            loaded, agents, transport="headless", wall_s=wall,
+            noise=noise_applied(m, sensors_by="world", vehicles_by="world"))
         for ev in events:
             if ev["event"] == "unsafe":  # the other monitors' went out live
                 out.event(ev)

@@ -120,7 +120,7 @@ class SensorBridge:
         self.source = source
         self.feeds = list(feeds)
         self.sysids = np.asarray(sysids, dtype=np.int64)
-        self.sensors = WorldSensors(m, loaded.profile)
+        self.sensors = WorldSensors(m, loaded.profile, vehicle_noise=False)  # the autopilots have their own
         self._control = _Control(self.n)
         self.sensors.attach(self._control)
         self.altitudes = np.asarray(m.altitudes(loaded.profile.altitude), dtype=float)

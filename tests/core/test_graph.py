@@ -142,3 +142,22 @@ def test_the_circulant_shortcuts_agree_with_the_dense_solver_and_take_boolean_pa
     b = a.copy()
     b[0, 3] = b[3, 0] = rng.random()
     assert not graph.is_circulant(b) and graph.is_symmetric(b) and not graph.is_symmetric(directed)
+
+
+def test_theorem_3_bounds_the_linear_error_dynamics_under_a_rotating_target_input() -> None:
+    """e_k+1 = E e_k - T u_n0,k (eq. error_dynamic_2) on the paper's ring of four, the target input of its
+    simulation 2 (0.1 m/s^2 turning once in 450 steps): the error stays inside (T U_0) / (1 - sigma_max)."""
+    n, period, kp, kv, u0 = 4, 0.1, 0.9, 1.0, 0.1
+    lap = graph.laplacian_f(graph.ring(n, 1 / 3), np.full(n, 1 / 3))  # the target pins every vehicle
+    e_mat = np.block([[np.eye(n), period * np.eye(n)], [-kp * period * lap, np.eye(n) - kv * period * lap]])
+    chk = graph.theorem2(kp, kv, period, 1.0, np.linalg.eigvalsh(lap))
+    bound = graph.theorem3_bound(chk.spectral_radius, period, u0)
+    assert bound == pytest.approx(period * u0 / (1 - chk.spectral_radius)) and 0.6 < bound < 0.7
+    e, worst = np.zeros((2 * n, 2)), 0.0
+    for k in range(12000):
+        a = 2 * np.pi * k / 450
+        e = e_mat @ e
+        e[n:] -= period * u0 * np.array([-np.sin(a), np.cos(a)])
+        worst = max(worst, float(np.abs(e).max()))
+    assert 0.2 < worst < bound  # 0.35 m against 0.65 m: the bound holds, with room
+    assert graph.theorem3_bound(1.0, period, u0) == float("inf")

@@ -180,13 +180,18 @@ def test_the_dashboard_of_a_flight_has_its_status_and_the_truth_merged_at_the_en
     assert r.run_dir is not None
     data = read_rrd(r.run_dir / "dashboard.rrd")
     run = load_run(r.run_dir)
-    # Live rows: where each vehicle's telemetry put it (exact in the emulator), then the truth.
+    # Live rows: where each vehicle's telemetry put it (its estimate: the truth plus the odometry drift), then
+    # the truth.
     vehicles = data["/world/vehicles"]
     assert vehicles.num_rows == 2 * 1500
     # sorted by step (stably): each step's live row, then its truth row
     xy = vehicles["Points2D:positions"].combine_chunks().flatten().flatten().to_numpy().reshape(1500, 2, 4, 2)
     np.testing.assert_allclose(xy[:, 1], run.positions, atol=1e-4)
-    np.testing.assert_allclose(xy[:, 0], run.positions, atol=0.05)  # the telemetry is a sample behind at most
+    # The drift is the running sum of the 0.01 m odometry noise: inside 4 sigma sqrt(k) per axis, plus a
+    # sample behind at most; and the estimate is not the truth.
+    off = np.abs(xy[:, 0] - run.positions)
+    assert (off <= 0.05 + 4 * 0.01 * np.sqrt(np.arange(1, 1501))[:, None, None]).all()
+    assert off.max() > 0.1
     assert data["/world/target/true"].num_rows == 1500  # known only at the end, sent then
     tracking = data["/errors/tracking"]["Scalars:scalars"].combine_chunks().flatten().to_numpy()
     np.testing.assert_allclose(tracking, run.series["tracking"], rtol=1e-7, atol=1e-9)
@@ -199,18 +204,26 @@ def test_the_dashboard_of_a_flight_has_its_status_and_the_truth_merged_at_the_en
     assert figures == ["errors.png", "paths.png"]
 
 
-def test_same_seed_as_headless_bounded_difference(runs: Any) -> None:
-    """The emulator has no process noise and exact odometry, so the MAVLink run is at least as good."""
+def test_same_seed_as_headless_sees_the_same_noise(runs: Any) -> None:
+    """The emulator applies the mission's odometry, process, range and camera noise from the headless
+    world's streams: estimation agrees step by step to millimetres, the formation by the integration."""
     h = run_headless(mission("track"))
     f = runs("track")
-    for name, margin in (
-        ("tracking", 0.01),
-        ("relative_localization", 0.02),
-        ("target_position", 0.01),
-        ("target_velocity", 0.02),
-        ("formation", 0.02),
+    tail = slice(-375, None)
+    for name, bound in (
+        ("tracking", 0.005),
+        ("relative_localization", 0.005),
+        ("target_position", 0.002),
+        ("target_velocity", 0.015),
+        ("formation", 0.08),
     ):
-        assert f.metrics["errors"][name]["tail_mean"] <= h.metrics["errors"][name]["tail_mean"] + margin, name
+        diff = float(np.abs(h.series[name] - f.series[name])[tail].mean())
+        assert diff < bound, (name, diff)
+    # The relative localization is the noise's witness: 0.28 m with the odometry noise, 0.1 m without.
+    assert f.metrics["errors"]["relative_localization"]["tail_mean"] > 0.2
+    for kind, figure in (("odometry", "std_m"), ("process", "q"), ("range", "std_m"), ("camera", "std_m")):
+        assert (f.metrics["noise"][kind]["applied_by"], h.metrics["noise"][kind]["applied_by"]) == ("emulator", "world")
+        assert f.metrics["noise"][kind][figure] == h.metrics["noise"][kind][figure] > 0
     # The oscillators only see relayed phases: they agree to the float32 of the first camera bearing.
     assert np.abs(f.arrays["theta"] - h.arrays["theta"]).max() < 1e-6
 
@@ -259,8 +272,10 @@ def test_realtime_keeps_its_10_hz_loop_and_converges_as_in_lockstep(runs: Any) -
     assert rt.metrics["transport"] == "mavlink-realtime" and loop["ticks"] == 350
     assert loop["later_than_period"] == 0 and loop["max_late_s"] < T
     ls = runs("track", duration=35)
+    # A loaded host may slip the target's clock by a period against the swarm's: |v_0| T = 0.1 m of tracking.
+    slip = max(abs(o) for o in rt.metrics["flight"]["target_clock_offset_steps"]) * 1.0 * T
     for name, tol in (
-        ("tracking", 0.1),
+        ("tracking", 0.1 + slip),
         ("formation", 0.15),
         ("relative_localization", 0.05),
         ("target_position", 0.05),

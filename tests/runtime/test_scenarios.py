@@ -46,6 +46,24 @@ def test_track_varying_stays_bounded():
     assert r.metrics["duration_s"] == 200
 
 
+def test_varying_targets_settle_against_theorem_3s_lag_bound():
+    """A varying target holds the tracking error near T U_0 / (1 - sigma_max) (Theorem 3); the tracking
+    and formation errors settle against the threshold plus that lag, and within the bound. Measured
+    (seed 1): track_varying lag 0.654 m, tracking tail max 0.426 m, settled at 21.2 s (the bare 0.4 m
+    threshold: 197.9 s of 200); lab_varying lag 0.146 m, tracking settled at 19.2 s."""
+    for name, lag, settled_by in (("track_varying", 0.654, 40.0), ("lab_varying", 0.146, 40.0)):
+        r = run_headless(mission(name))
+        m, e = r.metrics, r.metrics["errors"]
+        assert m["lag_bound_m"] == pytest.approx(lag, abs=0.001), name
+        base = e["target_position"]["settle_threshold"]
+        assert e["tracking"]["settle_threshold"] == pytest.approx(base + m["lag_bound_m"]), name
+        assert e["tracking"]["tail_max"] < m["lag_bound_m"] + base, name  # inside the ultimate bound
+        assert e["tracking"]["settle_s"] is not None and e["tracking"]["settle_s"] < settled_by, (name, e)
+    steady = run_headless(mission("track", duration=60))
+    assert steady.metrics["lag_bound_m"] == 0.0  # constant velocity: Theorem 2, no lag
+    assert steady.metrics["errors"]["tracking"]["settle_threshold"] == 0.4
+
+
 def test_track_occlusion_keeps_tracking_through_the_window():
     r = run_headless(mission("track_occlusion"))
     t = np.arange(r.series["tracking"].shape[0]) * 0.1

@@ -248,7 +248,8 @@ def test_a_flight_under_fuzzing_still_meets_its_bounds(tmp_path: Path, monkeypat
     campaign = Campaign(links, seed=20261213)
     start = time.perf_counter()
     try:
-        r = run_fly(mission("track"), None, progress=campaign)
+        # No process noise: the check below needs every displacement to be the commanded one exactly.
+        r = run_fly(mission("track", world={"process_noise": 0.0}), None, progress=campaign)
     finally:
         campaign.close()
     wall = time.perf_counter() - start

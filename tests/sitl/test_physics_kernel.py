@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from typing import Any
@@ -15,6 +16,7 @@ from sitl.mavlink import ClockMode, Emulator, Mode
 from sitl.mavlink.client import MavClient
 from sitl.mavlink.codec import Codec
 from sitl.mavlink.physics import Limits, PointMassSwarm
+from sitl.mavlink.sensing import SwarmSensorFrame
 from swarmctl.mavlink import dialect
 
 
@@ -48,6 +50,8 @@ def test_compiled_step_equals_the_numpy_step_bit_for_bit() -> None:
             yaw = np.where(rng.random(n) < 0.5, np.nan, rng.uniform(-4, 4, n))
             yaw_rate = np.where(rng.random(n) < 0.3, np.nan, rng.normal(0, 1, n))
             controlled, frozen = rng.random(n) < 0.8, rng.random(n) < 0.2
+            # process noise w, held over a period, or none
+            ref.disturbance = fast.disturbance = None if t % 120 == 0 else rng.normal(0, 0.5, (n, 2))
         a = ref.step(0.01, controlled, frozen, *sp, yaw, yaw_rate, lim)
         b = fast.step(0.01, controlled, frozen, *sp, yaw, yaw_rate, lim)
         for x, y in (
@@ -65,9 +69,17 @@ def test_compiled_step_equals_the_numpy_step_bit_for_bit() -> None:
     assert checked == 3000 and deepest < -1.0 and grounded > 1000  # flying and ground contact both visited
 
 
+class _Gusts:
+    """Frames with a new disturbance every step (drawn from the step number: the same in both flights)."""
+
+    def sense(self, step: int, positions_world: np.ndarray) -> SwarmSensorFrame:
+        w = np.random.default_rng(step).normal(0.0, 0.3, (2, 2))
+        return dataclasses.replace(SwarmSensorFrame.empty(2), disturbance=w)
+
+
 def _flight(make_emulator: Callable[..., Emulator], make_client: Callable[..., MavClient]) -> dict[str, Any]:
-    """A lockstep flight of two vehicles: arm, take off, offboard accelerations, land, auto-disarm."""
-    emu = make_emulator(((0.0, 0.0), (3.0, 0.0)), clock=ClockMode.LOCKSTEP)
+    """A lockstep flight of two vehicles in gusts: arm, take off, offboard accelerations, land, auto-disarm."""
+    emu = make_emulator(((0.0, 0.0), (3.0, 0.0)), _Gusts(), clock=ClockMode.LOCKSTEP)
     clients = [make_client(i, sysid=245, compid=190) for i in range(2)]
     trace: list[np.ndarray] = []
     modes: list[tuple[Mode, ...]] = []

@@ -18,6 +18,7 @@ from sitl.mavlink.client import MavClient
 from sitl.mavlink.codec import Inbound
 from sitl.mavlink.params import PARAM_DEFS, int_to_wire, wire_to_int
 from sitl.mavlink.px4 import custom_mode
+from sitl.mavlink.sensing import SwarmSensorFrame
 from swarmctl.mavlink import dialect
 
 NAN = math.nan
@@ -766,3 +767,45 @@ def test_sequence_numbers_go_out_in_order(make_emulator: MakeEmu, ports: PortLay
         gaps = [(a, b) for (a, _), (b, _) in zip(got, got[1:], strict=False) if b != (a + 1) % 256]
         assert len(got) > 1000 and gaps == [], (sysid, gaps[:5])
     assert all(master.mav_loss == 0 for master in masters)
+
+
+class _Estimator:
+    """A sensor provider whose frames carry only what acts on the vehicles: a fixed odometry drift and a
+    disturbance that can be changed (``SwarmSensorFrame.odometry_drift``, ``disturbance``)."""
+
+    def __init__(self, drift: tuple[float, float]) -> None:
+        self.drift = np.array([drift])
+        self.disturbance: np.ndarray | None = None
+
+    def sense(self, step: int, positions_world: np.ndarray) -> SwarmSensorFrame:
+        return replace(SwarmSensorFrame.empty(1), odometry_drift=self.drift, disturbance=self.disturbance)
+
+
+def test_the_reported_position_carries_the_odometry_drift_and_setpoints_are_taken_in_its_frame(
+    make_emulator: MakeEmu, make_client: MakeClient
+) -> None:
+    provider = _Estimator((0.3, -0.2))
+    emu = lockstep(make_emulator, sensors=provider)
+    client = make_client()
+    take_off(emu, client)  # the takeoff itself is judged on the truth
+    msgs = client.drain()
+    local = [m for m in msgs if m.name == "LOCAL_POSITION_NED"][-1].fields
+    true = emu.vehicle(0).position_local
+    assert (local["x"] - true[0], local["y"] - true[1], local["z"] - true[2]) == pytest.approx((0.3, -0.2, 0.0),
+                                                                                            abs=1e-6)
+    odo = [m for m in msgs if m.name == "ODOMETRY"][-1].fields
+    assert (odo["x"] - true[0], odo["y"] - true[1]) == pytest.approx((0.3, -0.2), abs=1e-6)
+    # A position setpoint means a point of the reported frame: the vehicle flies to it minus the drift.
+    pos_only = 3576
+    setpoint(client, type_mask=pos_only, x=1.0, y=1.0, z=-2.5)
+    exchange(emu, client)
+    assert set_mode(emu, client, Mode.OFFBOARD) == ACCEPTED
+    fly_offboard(emu, [client], 8.0, type_mask=pos_only, x=1.0, y=1.0, z=-2.5)
+    assert emu.vehicle(0).position_local[:2] == pytest.approx((0.7, 1.2), abs=0.02)
+    echo = [m for m in client.drain() if m.name == "POSITION_TARGET_LOCAL_NED"][-1].fields
+    assert (echo["x"], echo["y"]) == pytest.approx((1.0, 1.0), abs=1e-5)  # echoed as it was sent
+    # A disturbance pushes a flying vehicle: against a zero velocity setpoint the velocity loop (gain 3 /s)
+    # settles w / 3 downwind.
+    provider.disturbance = np.array([[0.6, 0.0]])
+    fly_offboard(emu, [client], 4.0, vx=0.0, vy=0.0, vz=0.0)
+    assert emu.vehicle(0).velocity[:2] == pytest.approx((0.2, 0.0), abs=0.01)

@@ -34,9 +34,15 @@ def test_mission_steps_see_the_headless_worlds_noise_and_sensors() -> None:
     world = World(lm.mission, lm.profile, seeds(lm.mission.seed)[0])
     ws = WorldSensors(lm.mission, lm.profile)  # no emulator attached: the mission starts at once
     rng = np.random.default_rng(0)
+    p_prev, drift_prev = world.position.copy(), np.zeros((4, 2))
     for k in range(30):
         frame = ws.sense(100 + k, _ned(world))
         meas = world.sense()
+        # Odometry: the reported position's drift grows by exactly the headless delta's noise.
+        assert frame.odometry_drift is not None and frame.disturbance is not None
+        np.testing.assert_allclose(frame.odometry_drift - drift_prev, meas.delta - (world.position - p_prev),
+                                   rtol=0, atol=1e-12)
+        p_prev, drift_prev = world.position.copy(), frame.odometry_drift
         d = np.full(meas.ranges.shape, np.nan)
         for i, row in enumerate(frame.ranges):
             for peer, value, std in row:
@@ -47,7 +53,12 @@ def test_mission_steps_see_the_headless_worlds_noise_and_sensors() -> None:
         # The camera reports target minus vehicle; the agents use minus that.
         np.testing.assert_allclose(-frame.target_ned[:, :2], meas.target, rtol=0, atol=1e-12)
         np.testing.assert_allclose(frame.target_ned[:, 2], lm.mission.vehicles.altitude)
-        world.step(rng.normal(0, 0.5, (4, 2)))
+        u, v_before = rng.normal(0, 0.5, (4, 2)), world.velocity.copy()
+        world.step(u)
+        # Process noise: the headless step's w, v+ = v + T (u + w), is the frame's disturbance.
+        np.testing.assert_allclose((world.velocity - v_before) / lm.mission.period - u, frame.disturbance,
+                                   rtol=0, atol=1e-9)
+    assert np.abs(drift_prev).max() > 0.01  # the odometry noise was there to compare
     truth = ws.truth()
     assert list(truth["mission_step"]) == list(range(30)) and ws.start_step == 100
     np.testing.assert_allclose(truth["p0"][-1], [2.9, 0.0])  # 1 m/s east... along x for 29 steps
