@@ -231,6 +231,9 @@ class WorldSensors:
             # World.sense adds the odometry noise to each displacement: the reported position carries
             # their sum, so that two consecutive reports differ by the headless delta_i,k.
             self._drift += s.odometry_noise * noise[:, 0:2]
+            shift = self.faults.origin_shift(t)
+            if shift is not None:  # origin_jump: the estimate resets by the offset, as World's origin moves
+                self._drift += shift
             drift = self._drift.copy()
             if self._sqrt_q > 0.0:  # World.step's draw of w for this period, from the same stream
                 disturbance = self._rng_dyn.normal(0.0, self._sqrt_q, (self.n, 2))

@@ -424,8 +424,9 @@ class LowBattery(Section):
     remaining: Annotated[Num, Field(ge=0, le=100)]
 
 
-HEADLESS_ONLY = ("odometry_dropout", "origin_jump")
-"""Fault kinds ``swarmctl fly`` cannot inject (the emulator's odometry is its exact state)."""
+HEADLESS_ONLY = ("odometry_dropout",)
+"""Fault kinds ``swarmctl fly`` cannot inject: over MAVLink a vehicle without odometry leaves the formation and
+holds, where the headless agent dead-reckons (``origin_jump`` is the emulator's: its reported position jumps)."""
 MAVLINK_ONLY = ("link_cut", "controller_stopped", "low_battery")
 """Fault kinds that need a MAVLink vehicle's link and failsafes: ``swarmctl sim`` refuses them."""
 

@@ -1026,7 +1026,8 @@ def run_fly(
     realtime = realtime or cflib
     for i, fault in enumerate(m.faults):
         if fault.kind in HEADLESS_ONLY or external:
-            where = "real vehicles" if external else "the emulator (its odometry is its exact state)"
+            where = "real vehicles" if external else (
+                "the emulator (over MAVLink a vehicle without odometry leaves the formation and holds)")
             raise ConfigError(f"{fault.kind} cannot be injected into {where}; use swarmctl sim",
                               source=str(loaded.path), key=f"faults[{i}].kind")
     if run_dir is not None:

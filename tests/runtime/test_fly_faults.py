@@ -122,3 +122,22 @@ def test_a_stopped_controller_and_a_low_battery(tmp_path: Path) -> None:
     back = _events(r, "vehicle_rejoined", 3)[0]["t"] - _formation_t0(r)
     assert r.series["tracking"][ts >= back + 100.0].max() < 0.3
     assert np.nanmin(r.series["min_separation"][ts >= 30.0]) > 0.5
+
+
+def test_an_origin_jump_over_mavlink_is_ridden_out_as_headless(tmp_path: Path) -> None:
+    """The emulator jumps vehicle 3's reported position by 5.8 m at 60 s, as the headless world jumps its
+    odometry frame: the agents' screen refuses the displacement the same way, step by step."""
+    from swarmctl.runtime.sim import run_headless
+
+    faults = [{"kind": "origin_jump", "at": 60.0, "offset": [5.0, -3.0], "vehicles": [3]}]
+    r, truth = _fly(tmp_path, "jump", 90.0, faults)
+    h = run_headless(mission("track", duration=90.0, faults=faults))
+    assert r.error is None and r.metrics["flight"]["completed"]
+    t = np.arange(r.series["relative_localization"].shape[0]) * T
+    after = (t >= 60) & (t < 70)
+    rel_f, rel_h = r.series["relative_localization"], h.series["relative_localization"]
+    assert rel_f[after].max() < 1.5 and np.abs(rel_f - rel_h)[after].mean() < 0.01
+    assert r.metrics["errors"]["tracking"]["tail_mean"] < 0.1
+    # The truth did not jump: only the vehicle's report of it (its estimate) did.
+    p = truth["p"][truth["mission_step"] >= 0]
+    assert np.abs(np.diff(p[:, 2, :2], axis=0)).max() < 0.5
