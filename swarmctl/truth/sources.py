@@ -13,7 +13,10 @@ own clock beside it, so that the bridge can stamp measurements as the vehicle's 
   the vehicle (``sensors.truth_urls``, e.g. its SERIAL1 TCP port), with ATTITUDE beside it for the clock.
 
 Both are read by :meth:`poll` (non-blocking) and sampled by :meth:`at` at a wall instant, extrapolated from the
-newest sample with its velocity (at most :data:`MAX_AGE_S`).
+newest sample with its velocity (at most :data:`MAX_AGE_S`). A sample's age is counted on the vehicle's clock from
+the stamp of the clock message just before it in the stream (HIL_ACTUATOR_CONTROLS, ATTITUDE), not from when the
+bridge read it: the bridge reads once a tick, so by arrival a 25 Hz sample's time is only known to within 40 ms,
+which at the circling's 2 m/s put up to 8 cm of time jitter into the ranges made from it.
 """
 
 from __future__ import annotations
@@ -49,11 +52,13 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True)
 class TruthSample:
-    """One vehicle's true state: ``wall`` s (arrival), ``p`` (3,) world NED m, ``v`` (3,) NED m/s."""
+    """One vehicle's true state: ``wall`` s (arrival), ``p`` (3,) world NED m, ``v`` (3,) NED m/s, and ``vehicle_us``
+    the vehicle's clock when it was taken, µs (None: not known; the arrival counts)."""
 
     wall: float
     p: tuple[float, float, float]
     v: tuple[float, float, float]
+    vehicle_us: float | None = None
 
 
 class TruthSource(Protocol):
@@ -92,6 +97,9 @@ class _Links:
         self.n = len(self.links)
         self.clocks = [ClockOffset() for _ in self.links]
         self.latest: list[TruthSample | None] = [None] * self.n
+        self.stamp_us: list[float | None] = [None] * self.n
+        """Per vehicle, the stamp of its newest clock message, µs of its clock: a truth sample after it was taken
+        then (the firmware sends both from one loop)."""
         self._wall = wall
 
     def at(self, wall: float) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
@@ -101,7 +109,8 @@ class _Links:
         for i, s in enumerate(self.latest):
             if s is None:
                 continue
-            age = wall - s.wall
+            now_us = self.clocks[i].vehicle_us(wall * 1e6)
+            age = wall - s.wall if s.vehicle_us is None or now_us is None else (now_us - s.vehicle_us) * 1e-6
             if not -MAX_AGE_S <= age <= MAX_AGE_S:
                 continue
             p[i] = np.add(s.p, np.multiply(s.v, age))
@@ -145,9 +154,11 @@ class Px4SihTruth(_Links):
                 kind = msg.get_type()
                 if kind == "HIL_ACTUATOR_CONTROLS" and msg.time_usec > 0:
                     self.clocks[i].update(wall * 1e6, float(msg.time_usec))
+                    self.stamp_us[i] = float(msg.time_usec)
                 elif kind == "HIL_STATE_QUATERNION":
                     p = geodetic_to_world(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, self.origin)
-                    self.latest[i] = TruthSample(wall, p, (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01))
+                    self.latest[i] = TruthSample(wall, p, (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01),
+                                                 self.stamp_us[i])
 
 
 class ArduPilotSitlTruth(_Links):
@@ -181,11 +192,12 @@ def take(source: ArduPilotSitlTruth, i: int, msg: Any, wall: float) -> None:
     kind = msg.get_type()
     if kind == "ATTITUDE":
         source.clocks[i].update(wall * 1e6, float(msg.time_boot_ms) * 1e3)
+        source.stamp_us[i] = float(msg.time_boot_ms) * 1e3
     elif kind == "SIM_STATE":
         lat = msg.lat_int * 1e-7 if getattr(msg, "lat_int", 0) else float(msg.lat)
         lon = msg.lon_int * 1e-7 if getattr(msg, "lon_int", 0) else float(msg.lon)
         p = geodetic_to_world(lat, lon, float(msg.alt), source.origin)
-        source.latest[i] = TruthSample(wall, p, (float(msg.vn), float(msg.ve), float(msg.vd)))
+        source.latest[i] = TruthSample(wall, p, (float(msg.vn), float(msg.ve), float(msg.vd)), source.stamp_us[i])
 
 
 __all__ = [

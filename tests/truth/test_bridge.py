@@ -7,6 +7,7 @@ import time
 from typing import Any
 
 import numpy as np
+import pytest
 
 from swarmctl.link.mavlink_link import open_link
 from swarmctl.link.telemetry import VehicleTelemetry
@@ -72,3 +73,37 @@ def test_the_bridge_sends_each_vehicle_its_sensors_on_its_own_clock() -> None:
     truth = bridge.truth()
     assert truth["p"].shape == (20, 4, 3) and truth["t_us"][-1] == int((wall - 1.0) * 1e6)
     assert (truth["mission_step"] == -1).all()  # the mission clock waits for fly's start_mission()
+
+
+def test_a_px4_truth_sample_is_aged_on_the_vehicle_clock_from_when_it_was_taken() -> None:
+    """The bridge reads once a tick; a 25 Hz HIL_STATE_QUATERNION read 40 ms after it was taken must be moved on
+    by those 40 ms (here 8 cm at 2 m/s north), not by the time since it was read (0)."""
+    from pymavlink import mavutil
+
+    from swarmctl.config.mission import GeodeticOrigin
+    from swarmctl.truth.sources import Px4SihTruth
+
+    base = free_port_block(1)
+    origin = GeodeticOrigin(lat=47.0, lon=8.0, alt=500.0)
+    wall = [100.0]
+    source = Px4SihTruth(base, [1], origin, lambda: wall[0])
+    sim = mavutil.mavlink_connection(f"udpout:127.0.0.1:{base}", source_system=1, source_component=1)
+    try:
+        def actuators(t_s: float) -> None:
+            sim.mav.hil_actuator_controls_send(int(t_s * 1e6), [0.0] * 16, 0, 0)
+
+        actuators(1.000)
+        sim.mav.hil_state_quaternion_send(0, [1, 0, 0, 0], 0, 0, 0, 470000000, 80000000, 515000, 200, 0, 0,
+                                          0, 0, 0, 0, 0)  # 15 m up at the origin, 2 m/s north; time_usec 0
+        for t in (1.008, 1.016, 1.024, 1.032, 1.040):
+            actuators(t)
+        time.sleep(0.05)
+        source.poll(wall[0])  # all of it read at once, at vehicle time 1.040 s
+        p, v, known = source.at(wall[0])
+        assert known[0] and v[0, 0] == 2.0
+        assert p[0, 0] == pytest.approx(0.08, abs=1e-6) and p[0, 2] == pytest.approx(-15.0, abs=1e-3)
+        p_later, _, _ = source.at(wall[0] + 0.1)
+        assert p_later[0, 0] == pytest.approx(0.28, abs=1e-6)
+    finally:
+        source.close()
+        sim.close()
