@@ -191,9 +191,23 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
+    made = None
+    if args.out is None:  # never into the current directory: a directory of its own under runs/
+        out = _run_dir(None, f"{args.mission.stem}-tune") / f"{args.mission.stem}-tuned.yaml"
+        made = out.parent
+        made.mkdir(parents=True, exist_ok=True)
+    else:
+        out = args.out
+    try:
+        return _tune(args, out)
+    finally:
+        if made is not None and not any(made.iterdir()):
+            made.rmdir()  # nothing written (an error, or no better gains): leave no empty directory
+
+
+def _tune(args: argparse.Namespace, out: Path) -> int:
     from .tune import report_lines, tune, write_tuned
 
-    out = args.out or Path(f"{args.mission.stem}-tuned.yaml")
     if not out.parent.is_dir():
         raise ConfigError("--out: no such directory", source=str(out.parent))
     if out.resolve() == args.mission.resolve():
@@ -373,7 +387,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         return EXIT_INPUT
     for line in compare_lines(runs, labels):
         print(line)
-    print(f"figure: {render_comparison(runs, labels, args.figure)}")
+    figure = args.figure or _run_dir(None, "compare") / "compare.png"
+    print(f"figure: {render_comparison(runs, labels, figure)}")
     return EXIT_OK
 
 
@@ -598,8 +613,8 @@ def parser() -> argparse.ArgumentParser:
                                     "curves in one figure (for parameter studies).")
     cp.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
     cp.add_argument("--labels", metavar="A,B,...", help="column labels (default: the directory names)")
-    cp.add_argument("--figure", type=Path, default=Path("compare.png"), metavar="PNG",
-                    help="where to write the overlay figure (default compare.png)")
+    cp.add_argument("--figure", type=Path, metavar="PNG",
+                    help="where to write the overlay figure (default runs/compare-<time>/compare.png)")
     cp.set_defaults(func=cmd_compare)
 
     sw = sub.add_parser("sweep", help="run a mission over seeds and a grid of settings (Monte Carlo)",
@@ -651,7 +666,7 @@ def parser() -> argparse.ArgumentParser:
                          "search's) and print that table too")
     tu.add_argument("--seed", type=_seed, help="the search's random seed (default: the mission's seed)")
     tu.add_argument("--out", type=Path, metavar="FILE",
-                    help="the tuned mission (default <mission>-tuned.yaml in the current directory)")
+                    help="the tuned mission (default runs/<mission>-tune-<time>/<mission>-tuned.yaml)")
     tu.add_argument("--quiet", action="store_true", help="no progress line per candidate")
     tu.set_defaults(func=cmd_tune)
 

@@ -145,7 +145,7 @@ def _listening(port: int) -> list[str]:
     return out
 
 
-def test_report_and_compare_read_run_directories(tmp_path, capsys):
+def test_report_and_compare_read_run_directories(tmp_path, capsys, monkeypatch):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["sim", str(MISSIONS / "track.yaml"), "--duration", "15", "--out", str(a), "--quiet"]) == 0
     assert main(["sim", str(MISSIONS / "track.yaml"), "--duration", "15", "--seed", "2", "--out", str(b),
@@ -164,6 +164,12 @@ def test_report_and_compare_read_run_directories(tmp_path, capsys):
     assert main(["compare", str(a), str(b), "--labels", "seed1,seed2", "--figure", str(figure)]) == 0
     table = capsys.readouterr().out
     assert "seed1" in table and "seed2" in table and figure.stat().st_size > 10_000
+    # Without --figure: into a directory of its own under runs/, never the current directory.
+    monkeypatch.chdir(tmp_path)
+    assert main(["compare", str(a), str(b)]) == 0
+    made = list((tmp_path / "runs").glob("compare-*/compare.png"))
+    assert len(made) == 1 and not (tmp_path / "compare.png").exists()
+    assert f"figure: {made[0].relative_to(tmp_path)}" in capsys.readouterr().out
     assert main(["compare", str(a), str(b), "--labels", "one"]) == 2
     assert "2 runs" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "nothing")]) == 2

@@ -92,6 +92,7 @@ def test_bad_input_is_one_line_naming_file_and_key_and_exit_2(tmp_path: Path) ->
                            text=True)
         assert p.returncode == 2, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1 and text in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())  # no empty output left
     assert ROOT.is_dir()
 
 

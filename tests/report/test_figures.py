@@ -7,6 +7,7 @@ import dataclasses
 import re
 import struct
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -15,6 +16,8 @@ from matplotlib.image import imread
 
 from swarmctl.report.figures import (
     ERRORS_SIZE_PX,
+    LEGEND_MAX_VEHICLES,
+    LOG_DECADES,
     PATHS_SIZE_PX,
     errors_figure,
     occlusion_intervals,
@@ -127,3 +130,45 @@ def test_comparison(occ_run: Path, occ_run_seed2: Path, tmp_path: Path) -> None:
     assert has_colour(img, vehicle_colour(0)) and has_colour(img, vehicle_colour(1))
     with pytest.raises(ValueError):
         render_comparison(runs, ["only one"], tmp_path / "x.png")
+
+
+def _legend_texts(fig: Any) -> list[str]:
+    return [t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
+
+
+def test_errors_are_on_log_axes_that_show_the_tails(occ_run: Path) -> None:
+    run = load_run(occ_run)
+    fig = errors_figure(run)
+    for ax in fig.axes:
+        assert ax.get_yscale() == "log"
+        low, high = ax.get_ylim()
+        assert 0 < low < high and high / low <= 1.5**2 * 10**LOG_DECADES
+    # The tracking tail (centimetres) lies inside the axis, decades under its metres of start transient.
+    tail = run.series["tracking"][-50:]
+    low, high = fig.axes[0].get_ylim()
+    assert low < tail.min() and high > 10 * tail.max()
+
+
+def test_the_paths_show_the_whole_run_the_start_and_the_last_turn_with_a_legend_beside(occ_run: Path) -> None:
+    fig = paths_figure(load_run(occ_run))
+    overview, start, end, key = fig.axes
+    assert "relative to the target" in start.get_title() and start.get_title().startswith("the start")
+    assert end.get_title().startswith("the last turn")
+    texts = _legend_texts(fig)
+    assert {"UAV 1", "UAV 4", "target", "start", "end"} <= set(texts) and texts.count("UAV 1") == 1
+    # The legend has its own panel: it covers none of the paths.
+    assert key.get_legend() is not None and all(ax.get_legend() is None for ax in (overview, start, end))
+
+
+def test_a_large_swarm_gets_a_colour_bar_not_a_legend_of_every_uav(tmp_path: Path) -> None:
+    from swarmctl.runtime.sim import run_headless
+    from tests.conftest import mission
+
+    run_headless(mission("swarm16", duration=10), tmp_path / "run")
+    run = load_run(tmp_path / "run")
+    assert run.n > LEGEND_MAX_VEHICLES
+    fig = paths_figure(run)
+    texts = _legend_texts(fig)
+    assert not any(t.startswith("UAV ") and t[4:].isdigit() for t in texts) and "target" in texts
+    bars = [bar for ax in fig.axes for bar in ax.child_axes if bar.get_ylabel() == "UAV id"]
+    assert len(bars) == 1 and bars[0].get_ylim() == (1.0, float(run.n))
