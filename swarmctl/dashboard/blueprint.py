@@ -39,6 +39,8 @@ grey), repeated for larger swarms; the figures use the same."""
 TARGET_COLOR = (255, 215, 0)
 ESTIMATE_COLOR = (255, 0, 255)
 CIRCLE_COLOR = (160, 160, 160)
+SCALE_COLOR = (230, 230, 230)
+"""The top view's scale bar and x, y arrows: near white on the viewer's dark background."""
 BLOCKED_COLOR = (255, 60, 60)
 LINK_COLOR = (90, 90, 110)
 OBSTACLE_COLOR = (160, 160, 160)
@@ -97,6 +99,6 @@ def blueprint(mavlink: bool) -> Any:
                          row_shares=[3, 2, 2, 2]),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="sim_time"),  # seconds of mission time, not steps
         collapse_panels=True,
     )

@@ -32,6 +32,7 @@ from .blueprint import (
     ESTIMATE_COLOR,
     LINK_COLOR,
     OBSTACLE_COLOR,
+    SCALE_COLOR,
     TARGET_COLOR,
     blueprint,
     vehicle_colors,
@@ -47,6 +48,12 @@ TRAIL_EVERY = 5
 TRAIL_STRIDE = 4
 """Steps between two trail points."""
 CIRCLE = np.stack([np.cos(np.linspace(0, 2 * np.pi, 65)), np.sin(np.linspace(0, 2 * np.pi, 65))], axis=1)
+
+
+def scale_length(radius_m: float) -> float:
+    """The top view's scale bar, m: the largest 1, 2 or 5 times a power of ten that is at most rho."""
+    power = 10.0 ** np.floor(np.log10(radius_m))
+    return float(max(f * power for f in (1.0, 2.0, 5.0) if f * power <= radius_m + 1e-12))
 
 _LEVELS = {"info": "INFO", "warning": "WARN", "error": "ERROR"}
 
@@ -144,6 +151,11 @@ class Dashboard:
         rec.log("world/formation/circle", rr.LineStrips2D.from_fields(colors=[CIRCLE_COLOR], radii=0.04),
                 static=True)
         rec.log("world/formation/desired", rr.Points2D.from_fields(colors=colors, radii=0.15), static=True)
+        length = scale_length(s.radius_m)
+        rec.log("world/scale", rr.LineStrips2D.from_fields(colors=[SCALE_COLOR], radii=0.03 * length,
+                                                           labels=[f"{length:g} m"], show_labels=True), static=True)
+        rec.log("world/axes", rr.Arrows2D.from_fields(colors=[SCALE_COLOR], radii=0.02 * length,
+                                                      labels=["x", "y"], show_labels=True), static=True)
         rec.log("world/links", rr.LineStrips2D.from_fields(colors=[LINK_COLOR], radii=0.025), static=True)
         rec.log("world/blocked", rr.LineStrips2D.from_fields(colors=[BLOCKED_COLOR], radii=0.05), static=True)
         if s.obstacles:
@@ -226,6 +238,14 @@ class Dashboard:
             yield
         centre = est.mean(axis=1)  # (T, 2): the swarm's mean estimate of the target
         strips("world/formation/circle", centre[:, None, :] + s.radius_m * CIRCLE[None], [1] * count)
+        yield
+        # A scale bar under the circle, and the x and y directions from its left end: the view has no axes.
+        length = scale_length(s.radius_m)
+        left = centre + np.array([-0.5 * length, -1.4 * s.radius_m])
+        strips("world/scale", np.stack([left, left + [length, 0.0]], axis=1), [1] * count)
+        axes = np.array([[0.5 * length, 0.0], [0.0, 0.5 * length]])
+        emit("world/axes", rr.Arrows2D, index, [2] * count, origins=np.repeat(left, 2, axis=0),
+             vectors=np.tile(axes, (count, 1)))
         yield
         points("world/formation/desired", est + s.radius_m * np.stack([np.cos(a["theta"]), np.sin(a["theta"])], -1))
         yield
