@@ -45,7 +45,7 @@ def test_entities_and_rows_per_timeline(occlusion_run: Path) -> None:
     steps = 400
     per_step = [
         "/world/vehicles", "/world/target/true", "/world/target/estimates", "/world/formation/circle",
-        "/world/formation/desired", "/world/setpoints", "/world/links", "/world/blocked",
+        "/world/formation/desired", "/world/scale", "/world/axes", "/world/setpoints", "/world/links", "/world/blocked",
         "/errors/tracking", "/errors/relative_localization", "/errors/target_position", "/errors/target_velocity",
         "/errors/formation", "/errors/min_separation", "/vehicles/relative_localization",
         "/vehicles/control_effort", "/vehicles/saturation",
@@ -113,3 +113,28 @@ def test_top_view_points_y_up(occlusion_run: Path) -> None:
     world = read_rrd(occlusion_run / "dashboard.rrd")["/world#static"]
     scale = world["Transform3D:scale"].combine_chunks().flatten().flatten().to_numpy()
     assert np.array_equal(scale, [1.0, -1.0, 1.0])
+
+
+def test_the_top_view_has_a_scale_bar_and_the_axes_directions(occlusion_run: Path) -> None:
+    from swarmctl.dashboard.recording import scale_length
+
+    assert [scale_length(r) for r in (0.4, 1.0, 4.0, 48.0, 0.092)] == [0.2, 1.0, 2.0, 20.0, 0.05]
+    data = read_rrd(occlusion_run / "dashboard.rrd")
+    run = load_run(occlusion_run)
+    bars = data["/world/scale"]["LineStrips2D:strips"].combine_chunks().flatten().flatten().flatten().to_numpy()
+    bars = bars.reshape(run.steps, 2, 2)
+    np.testing.assert_allclose(bars[:, 1, 0] - bars[:, 0, 0], 2.0, atol=1e-5)  # rho 4 m: a 2 m bar
+    label = data["/world/scale#static"]["LineStrips2D:labels"].combine_chunks().flatten().to_pylist()
+    assert label == ["2 m"]
+    arrows = data["/world/axes"]["Arrows2D:vectors"].combine_chunks().flatten().flatten().to_numpy()
+    np.testing.assert_allclose(arrows.reshape(run.steps, 2, 2)[0], [[1.0, 0.0], [0.0, 1.0]])
+    # The time panel opens on mission time in seconds.
+    reader = RrdReader(occlusion_run / "dashboard.rrd")
+    (bp,) = reader.blueprints()
+    timelines = []
+    for chunk in reader.stream(store=bp):
+        batch = chunk.to_record_batch()
+        for col in batch.schema.names:
+            if col.endswith(":timeline"):
+                timelines += [v for v in batch.column(col).to_pylist() if v is not None]
+    assert timelines and all(t in ("sim_time", ["sim_time"]) for t in timelines), timelines
