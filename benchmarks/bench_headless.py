@@ -1,8 +1,8 @@
 """Headless speed: real-time factor of ``swarmctl sim`` and the agents' cost per vehicle and step.
 
 Run: ``python benchmarks/bench_headless.py [--sizes 4 16 64] [--repeat 3] [--json out.json]``.
-n = 4 is ``missions/track.yaml`` itself; larger n follow ``missions/swarm64.yaml`` and the rules of
-docs/large-swarms.md (:func:`scaled_mission`). Prints a table; not a test.
+n = 4 is ``missions/track.yaml`` itself; larger n are ``swarmctl new n``: the rules of docs/large-swarms.md
+(:func:`scaled_mission`). Prints a table; not a test.
 """
 
 from __future__ import annotations
@@ -21,71 +21,25 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sitl.world import World  # noqa: E402
-from swarmctl.config import load_mission  # noqa: E402
+from swarmctl.config import load_mission, scaling  # noqa: E402
 from swarmctl.fast import engine  # noqa: E402
 from swarmctl.runtime.bus import Bus  # noqa: E402
 from swarmctl.runtime.params import agent_params  # noqa: E402
 from swarmctl.runtime.sim import run_headless, seeds  # noqa: E402
 
 
-def circulant_offsets(n: int, degree_half: int, tries: int = 400) -> list[int]:
-    """Offsets of a circulant graph on n vertices with ``degree_half`` offsets (degree twice that) and a
-    small diameter: 1 and a seeded random search for the rest (docs/large-swarms.md: the diameter must
-    stay under phase_max_age / T)."""
-    def diameter(offs: list[int]) -> int:
-        dist = np.full(n, -1)
-        dist[0] = 0
-        frontier = [0]
-        while frontier:
-            nxt = []
-            for v in frontier:
-                for o in offs:
-                    for w in ((v + o) % n, (v - o) % n):
-                        if dist[w] < 0:
-                            dist[w] = dist[v] + 1
-                            nxt.append(w)
-            frontier = nxt
-        return int(dist.max())
-
-    rng = np.random.default_rng(n)
-    best = list(range(1, degree_half + 1))
-    best_d = diameter(best)
-    for _ in range(tries):
-        cand = sorted({1, *rng.choice(np.arange(2, n // 2), degree_half - 1, replace=False).tolist()})
-        if len(cand) == degree_half and (d := diameter(cand)) < best_d:
-            best, best_d = cand, d
-    return best
-
-
 def scaled_mission(n: int, tmp: Path, duration: float | None = None) -> Path:
-    """``missions/track.yaml`` for n vehicles (n = 4: the file itself), with the rules of
-    docs/large-swarms.md (``missions/swarm64.yaml`` is n = 64 of them): a radius that keeps neighbours
-    4.7 m apart on the circle, a 4 m/s circling speed, (n - 1) a T = 0.1 (the default phase weight),
-    a small-diameter circulant graph with epsilon x degree = 0.2, an RLSE memory of 1.5 rad of the
-    turn, a camera that sees the circle, and a take-off grid 4 m apart over the target."""
+    """``missions/track.yaml`` for n vehicles (n = 4: the file itself), else the mission ``swarmctl new n`` writes:
+    the rules of docs/large-swarms.md (:mod:`swarmctl.config.scaling`)."""
     if n == 4:
-        doc = yaml.safe_load((ROOT / "missions" / "track.yaml").read_text())
         if duration is None:
             return ROOT / "missions" / "track.yaml"
+        doc = yaml.safe_load((ROOT / "missions" / "track.yaml").read_text())
         doc["duration"] = duration
         path = tmp / "track_n4.yaml"
         path.write_text(yaml.safe_dump(doc))
         return path
-    doc = yaml.safe_load((ROOT / "missions" / "swarm64.yaml").read_text())
-    side = int(np.ceil(np.sqrt(n)))
-    grid = [[4.0 * (i % side) - 2.0 * (side - 1) + 0.5, 4.0 * (i // side) - 2.0 * (side - 1)] for i in range(n)]
-    radius = 4.71 / (2.0 * np.sin(np.pi / n))
-    step = 2.0 * np.arcsin(4.0 * doc["period"] / (2.0 * radius))
-    half = 2 if n <= 32 else (3 if n <= 96 else 4)
-    doc["name"] = f"swarm{n}"
-    if duration is not None:
-        doc["duration"] = duration
-    doc["vehicles"].update(count=n, initial_positions=grid, altitude=float(np.ceil(1.25 * radius)))
-    doc["topology"].update(offsets=circulant_offsets(n, half))
-    doc["formation"].update(radius=round(float(radius), 3), phase_step=round(float(step), 6))
-    doc["formation"].pop("phase_weight", None)  # the default: (n - 1) a T = 0.1
-    doc["estimator"]["rlse"]["forgetting"] = round(float(1.0 - step / 1.5), 6)
-    doc["estimator"]["dkf"].pop("consensus_gain", None)  # the default: 0.2 / degree
+    doc = scaling.scaled_mission(n, duration=120.0 if duration is None else duration)
     path = tmp / f"swarm{n}-{duration}.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path

@@ -78,6 +78,48 @@ def _run_dir(out: Path | None, name: str) -> Path:
     return Path("runs") / f"{name}-{stamp}"
 
 
+def cmd_new(args: argparse.Namespace) -> int:
+    import tempfile
+
+    import yaml
+
+    from .config import load_mission
+    from .config.loader import load_profile, resolve_profile
+    from .config.scaling import header, scaled_mission
+
+    if args.count < 2:
+        raise ConfigError("N: a formation needs at least 2 vehicles", source="swarmctl new")
+    if args.radius is not None and not args.radius > 0:
+        raise ConfigError("--radius: must be > 0 m", source="swarmctl new")
+    out = args.out
+    if out is not None and not out.parent.is_dir():
+        raise ConfigError("--out: no such directory", source=str(out.parent))
+    profile = load_profile(resolve_profile(args.profile, (out or Path.cwd() / "new.yaml").resolve(), "--profile"))
+    shape = {"graph": args.graph, "radius": args.radius, "max_speed": profile.max_speed,
+             "max_accel": profile.max_accel}
+    doc = scaled_mission(args.count, name=args.name, profile=args.profile, seed=args.seed,
+                         duration=args.duration, **shape)
+    text = header(args.count, **shape) + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=110)
+    # The mission passes check before anything is written: loaded from a file beside its destination.
+    where = (out or Path.cwd() / "new.yaml").resolve().parent
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", dir=where if os.access(where, os.W_OK) else None,
+                                     delete=False, encoding="utf-8") as tmp:
+        tmp.write(text)
+    try:
+        lm = load_mission(tmp.name)
+    finally:
+        os.unlink(tmp.name)
+    for key, problem in lm.warnings:
+        print(f"swarmctl new: warning: {key}: {problem}", file=sys.stderr)
+    if out is None:
+        sys.stdout.write(text)
+    else:
+        out.write_text(text, encoding="utf-8")
+        print(f"mission: {out} ({args.count} vehicles, rho {doc['formation']['radius']:g} m, "
+              f"{doc['topology']['kind']} graph); check it with swarmctl check {out}", file=sys.stderr)
+    return EXIT_OK
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     from .config import load_mission
     from .report import check_lines
@@ -529,6 +571,22 @@ def parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--version", action="version", version=f"swarmctl {__version__}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    nw = sub.add_parser("new", help="write a mission for N vehicles from the large-swarm rules",
+                        description="Write a mission for N vehicles enclosing a target at a constant 1 m/s, each "
+                                    "value derived from N by the rules of docs/large-swarms.md (radius, phase "
+                                    "step, graph, RLSE memory, altitude, take-off grid), checked as swarmctl check "
+                                    "does before it is written. Without --out the YAML goes to stdout.")
+    nw.add_argument("count", type=int, metavar="N", help="number of vehicles (>= 2)")
+    nw.add_argument("--graph", choices=("circulant", "ring", "complete"), default="circulant",
+                    help="estimation graph (default circulant: the smallest diameter for its degree; a ring below 7)")
+    nw.add_argument("--radius", type=float, metavar="M", help="the formation radius rho (default: from N)")
+    nw.add_argument("--profile", default="generic_quad", help="vehicle profile (default generic_quad)")
+    nw.add_argument("--name", help="mission name (default swarm<N>)")
+    nw.add_argument("--seed", type=int, default=1, help="the mission's seed (default 1)")
+    nw.add_argument("--duration", type=float, default=120.0, metavar="S", help="seconds of formation (default 120)")
+    nw.add_argument("--out", type=Path, metavar="FILE", help="where to write the mission (default: stdout)")
+    nw.set_defaults(func=cmd_new)
 
     c = sub.add_parser("check", help="validate a mission and print its derived quantities",
                        description="Validate MISSION strictly and print the eigenvalues of L_f, the Theorem 2 "
