@@ -366,10 +366,7 @@ class LockstepLoop(_Loop):
             ):
                 return steps.pop()
             if self.clock.now() > deadline:
-                raise LinkTimeout(
-                    f"the emulator did not wait for this client within {self.step_timeout_s:g} s; "
-                    "is it in lockstep mode? (use --realtime for real vehicles)"
-                )
+                raise LinkTimeout(_engage_problem(self.vehicles, seen, self.step_timeout_s))
             self.wait(0.05)
 
     def wait_step(self, last: int) -> int:
@@ -1251,6 +1248,31 @@ def run_fly(
         error=error,
         interrupted=interrupted,
     )
+
+
+def _engage_problem(vehicles: Sequence[VehicleIO], seen: Sequence[tuple[int, int]], timeout_s: float) -> str:
+    """What a lockstep start waited for and did not get, per vehicle: no SWARM_STEP at all (the emulator is not
+    up, not in lockstep, or not on this port), a step not repeated (the emulator does not wait for us), or
+    different steps on different links."""
+    silent, moving, steps = [], [], set()
+    for v, (_, repeats) in zip(vehicles, seen, strict=True):
+        t = v.tel
+        if t.step is None:
+            silent.append(f"vehicle {v.vid}")
+        else:
+            steps.add(t.step.step)
+            if t.step_repeats <= repeats:
+                moving.append(f"vehicle {v.vid}")
+    parts = []
+    if silent:
+        parts.append(f"no SWARM_STEP from {', '.join(silent)} (is the emulator running, on these ports, in lockstep "
+                     "mode? real vehicles: --realtime)")
+    if moving:
+        parts.append(f"{', '.join(moving)} never repeated a step (the emulator does not wait for this client)")
+    if len(steps) > 1:
+        parts.append(f"the links are at different steps {sorted(steps)}")
+    return (f"lockstep start: waited {timeout_s:g} s for every vehicle's SWARM_STEP to repeat, the sign that the "
+            f"emulator waits for this client: " + "; ".join(parts or ["no step heard twice on every link"]))
 
 
 def _keep_emulator_files(work: Path, dest: Path, failures: OutputFailures) -> None:

@@ -89,3 +89,20 @@ def test_force_finishes_a_send_in_progress_and_the_steps_recorded_since(tmp_path
     out.close()
     rows = (tmp_path / "run" / "timeseries.csv").read_text().splitlines()
     assert [int(float(r.split(",")[0])) for r in rows[1:]] == list(range(STEPS))
+
+
+def test_a_lockstep_start_that_times_out_says_what_it_waited_for() -> None:
+    from types import SimpleNamespace
+
+    from swarmctl.runtime.fly import _engage_problem
+
+    def vehicle(vid: int, step: int | None, repeats: int) -> SimpleNamespace:
+        tel = SimpleNamespace(step=None if step is None else SimpleNamespace(step=step), step_repeats=repeats)
+        return SimpleNamespace(vid=vid, tel=tel)
+
+    vehicles = [vehicle(1, None, 0), vehicle(2, 7, 0), vehicle(3, 9, 2)]
+    text = _engage_problem(vehicles, [(-1, -1), (7, 0), (9, 1)], 10.0)  # type: ignore[arg-type]
+    assert text.startswith("lockstep start: waited 10 s for every vehicle's SWARM_STEP to repeat")
+    assert "no SWARM_STEP from vehicle 1 (is the emulator running" in text
+    assert "vehicle 2 never repeated a step" in text and "vehicle 3" not in text.split("never repeated")[0][-12:]
+    assert "different steps [7, 9]" in text
