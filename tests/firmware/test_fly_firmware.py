@@ -37,8 +37,9 @@ FLEETS: dict[str, Callable[..., Any]] = {"px4": px4_fleet, "arducopter": arducop
 
 START_SEPARATION_XFAIL = ("ArduCopter's start: 4 s into the formation, while the relative estimates converge, "
                           "the paper's start sends the four towards the target's point and two pass closer than "
-                          "1 m (measured 0.04-0.32 m; its velocity loop lags 0.33 s and the collision yield comes "
-                          "late); after the start they stay over 5 m apart. The start is issue 18's")
+                          "1 m (measured 0.04-0.69 m; its velocity loop lags 0.33 s and the collision yield comes "
+                          "late); after the start they stay over 5 m apart. The run says so (unsafe, exit 3); "
+                          "the bound is issue 17's, still open")
 
 
 def _check_track(run: FlyRun) -> dict[str, Any]:
