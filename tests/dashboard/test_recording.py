@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -89,18 +90,22 @@ def test_positions_and_errors_match_the_time_series(occlusion_run: Path) -> None
     assert counts[273:342].min() == 2 and counts[:270].max() == 0  # vehicles 3 and 4, 27.3 s to 34.2 s
 
 
-def test_blueprint_views(occlusion_run: Path) -> None:
-    reader = RrdReader(occlusion_run / "dashboard.rrd")
+def blueprint_values(rrd: Path, suffix: str) -> list[Any]:
+    """Every non-null value of the blueprint's columns whose name ends in ``suffix``."""
+    reader = RrdReader(rrd)
     (bp,) = reader.blueprints()
-    classes = []
-    names = []
+    out: list[Any] = []
     for chunk in reader.stream(store=bp):
-        table = chunk.to_record_batch()
-        for col in table.schema.names:
-            if col.endswith(":class_identifier"):
-                classes += [v for v in table.column(col).to_pylist() if v is not None]
-            if col.endswith("ViewBlueprint:display_name"):
-                names += [v for v in table.column(col).to_pylist() if v is not None]
+        batch = chunk.to_record_batch()
+        for col in batch.schema.names:
+            if col.endswith(suffix):
+                out += [v for v in batch.column(col).to_pylist() if v is not None]
+    return out
+
+
+def test_blueprint_views(occlusion_run: Path) -> None:
+    classes = blueprint_values(occlusion_run / "dashboard.rrd", ":class_identifier")
+    names = blueprint_values(occlusion_run / "dashboard.rrd", "ViewBlueprint:display_name")
     flat = [c for row in classes for c in (row if isinstance(row, list) else [row])]
     assert sorted(flat) == sorted(["2D", *["TimeSeries"] * 6, "TextLog"])
     flat_names = [n for row in names for n in (row if isinstance(row, list) else [row])]
@@ -129,12 +134,5 @@ def test_the_top_view_has_a_scale_bar_and_the_axes_directions(occlusion_run: Pat
     arrows = data["/world/axes"]["Arrows2D:vectors"].combine_chunks().flatten().flatten().to_numpy()
     np.testing.assert_allclose(arrows.reshape(run.steps, 2, 2)[0], [[1.0, 0.0], [0.0, 1.0]])
     # The time panel opens on mission time in seconds.
-    reader = RrdReader(occlusion_run / "dashboard.rrd")
-    (bp,) = reader.blueprints()
-    timelines = []
-    for chunk in reader.stream(store=bp):
-        batch = chunk.to_record_batch()
-        for col in batch.schema.names:
-            if col.endswith(":timeline"):
-                timelines += [v for v in batch.column(col).to_pylist() if v is not None]
+    timelines = blueprint_values(occlusion_run / "dashboard.rrd", ":timeline")
     assert timelines and all(t in ("sim_time", ["sim_time"]) for t in timelines), timelines
